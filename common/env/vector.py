@@ -1,0 +1,164 @@
+"""B navigation tasks stepped together with numpy: the environment actors and evaluators use.
+
+All scenes are concatenated into one global state table, so a step for every task is a handful of
+array lookups with no per-task Python loop. Observations are state ids (B, history); call
+:meth:`VectorNavigationEnv.features` to gather feature vectors only when a model needs them, so that
+stepping stays cheap and rollouts can travel by reference.
+
+Episodes reset in the same step they end: the returned ids, and ``info``'s state, distance, location
+and rotation, are the new episode's first frame, while ``info["final_state"]``,
+``info["episode_length"]`` and ``info["episode_return"]`` (present when any episode ended; -1 and 0
+elsewhere) describe the ended one. Start states are drawn from one generator per task, seeded ``seed + i`` like gymnasium's vector
+envs, with the same draw as :class:`~common.env.navigation.NavigationEnv`, so task i agrees step for
+step with a single env reset with ``seed + i``.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+from gymnasium.utils import seeding
+
+from common.env.rules import MAX_EPISODE_STEPS, reward_scheme, sample_start, shortest_path_actions, valid_starts
+from common.scenes.format import Scene
+
+
+class VectorNavigationEnv:
+    def __init__(
+        self,
+        scenes: Sequence[Scene],
+        tasks: Sequence[tuple[int, int]],
+        *,
+        history: int = 4,
+        reward: str = "training",
+        max_episode_steps: int | None = MAX_EPISODE_STEPS,
+        time_limit_terminal: bool = True,
+        feature_sample: int = 0,
+    ):
+        """``tasks`` are (scene index, goal state id) pairs, one per environment."""
+        if not tasks:
+            raise ValueError("a vector env needs at least one (scene, goal) task")
+        self.scenes = list(scenes)
+        self.tasks = [(int(s), int(g)) for s, g in tasks]
+        self.num_envs = len(self.tasks)
+        self.history = history
+        self.max_episode_steps = max_episode_steps
+        self.time_limit_terminal = time_limit_terminal
+        dims = {s.feature_dim for s in self.scenes}
+        if len(dims) != 1:
+            raise ValueError(f"all scenes must share one feature dimension, found {sorted(dims)}")
+        sizes = [s.num_states for s in self.scenes]
+        self.offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+        total = int(self.offsets[-1])
+        graphs = []
+        for scene, off in zip(self.scenes, self.offsets):
+            graphs.append(np.where(scene.graph >= 0, scene.graph + off, -1))
+        self.graph = np.concatenate(graphs)  # (S, 4) global ids, -1 blocked
+        self.feature_table = np.concatenate([s.features[:, feature_sample, :] for s in self.scenes]).astype(np.float32)
+        self.location = np.concatenate([s.location for s in self.scenes])
+        self.rotation = np.concatenate([s.rotation for s in self.scenes])
+        self.scene_of_state = np.repeat(np.arange(len(sizes)), sizes)
+
+        unique_tasks = sorted(set(self.tasks))
+        task_row = {t: i for i, t in enumerate(unique_tasks)}
+        # distance[row, global state] to that task's goal; -1 outside the task's scene
+        self.goal_distance = -np.ones((len(unique_tasks), total), dtype=np.int64)
+        self._starts = []
+        for row, (s, g) in enumerate(unique_tasks):
+            if not 0 <= s < len(self.scenes) or not 0 <= g < sizes[s]:
+                raise ValueError(f"task (scene {s}, goal {g}) does not name a scene and one of its states")
+            column = self.scenes[s].distance[:, g]
+            self.goal_distance[row, self.offsets[s] : self.offsets[s + 1]] = column
+            starts = valid_starts(column)
+            if len(starts) == 0:
+                raise ValueError(f"goal {g} of {self.scenes[s].name} cannot be reached from any other state")
+            self._starts.append(starts + self.offsets[s])
+        self.task_row = np.array([task_row[t] for t in self.tasks], dtype=np.int64)
+        self.goal = np.array([self.offsets[s] + g for s, g in self.tasks], dtype=np.int64)
+        self.scene_index = np.array([s for s, _ in self.tasks], dtype=np.int64)
+
+        scheme = reward_scheme(reward)
+        self._reward_goal, self._reward_collision, self._reward_step = scheme.goal, scheme.collision, scheme.step
+        self.state = np.zeros(self.num_envs, dtype=np.int64)
+        self.history_ids = np.zeros((self.num_envs, history), dtype=np.int64)
+        self.episode_length = np.zeros(self.num_envs, dtype=np.int64)
+        self.episode_return = np.zeros(self.num_envs, dtype=np.float64)
+        self._rngs = [seeding.np_random(None)[0] for _ in range(self.num_envs)]
+        self._env_index = np.arange(self.num_envs)
+
+    # --- episode bookkeeping -------------------------------------------------------------------
+    def _restart(self, envs: np.ndarray) -> None:
+        for i in envs:  # only the tasks whose episode just ended
+            self.state[i] = sample_start(self._rngs[i], self._starts[self.task_row[i]])
+        self.history_ids[envs] = self.state[envs, None]
+        self.episode_length[envs] = 0
+        self.episode_return[envs] = 0.0
+
+    def reset(self, seed: int | None = None) -> tuple[np.ndarray, dict]:
+        if seed is not None:
+            self._rngs = [seeding.np_random(seed + i)[0] for i in range(self.num_envs)]
+        self._restart(self._env_index)
+        return self.history_ids.copy(), self._info(np.zeros(self.num_envs, dtype=bool))
+
+    def _info(self, collided: np.ndarray) -> dict:
+        state = self.state
+        return {
+            "state": state.copy(),
+            "collided": collided,
+            "distance": self.goal_distance[self.task_row, state],
+            "location": self.location[state],
+            "rotation": self.rotation[state],
+        }
+
+    def step(self, actions: np.ndarray):
+        """(B,) actions -> ids (B, history), rewards, terminated, truncated, info (arrays of B)."""
+        actions = np.asarray(actions, dtype=np.int64)
+        nxt = self.graph[self.state, actions]
+        collided = nxt < 0
+        nxt = np.where(collided, self.state, nxt)
+        self.state = nxt
+        self.history_ids[:, :-1] = self.history_ids[:, 1:]
+        self.history_ids[:, -1] = nxt
+        self.episode_length += 1
+        terminated = nxt == self.goal
+        rewards = np.where(terminated, self._reward_goal, np.where(collided, self._reward_collision, self._reward_step))
+        self.episode_return += rewards
+        if self.max_episode_steps is not None:
+            cut = ~terminated & (self.episode_length >= self.max_episode_steps)
+        else:
+            cut = np.zeros(self.num_envs, dtype=bool)
+        truncated = cut if not self.time_limit_terminal else np.zeros(self.num_envs, dtype=bool)
+        terminated = terminated | (cut & self.time_limit_terminal)
+        done = terminated | truncated
+        ended = {}
+        if done.any():
+            ended = {
+                "final_state": np.where(done, nxt, -1),
+                "episode_length": np.where(done, self.episode_length, 0),
+                "episode_return": np.where(done, self.episode_return, 0.0),
+            }
+            self._restart(np.flatnonzero(done))
+        info = self._info(collided)  # describes the returned ids: a new episode's start where one ended
+        info["time_limit"] = cut
+        info.update(ended)
+        return self.history_ids.copy(), rewards, terminated, truncated, info
+
+    # --- what models and experts need ----------------------------------------------------------
+    def features(self, ids: np.ndarray) -> np.ndarray:
+        """Feature vectors for global state ids of any shape: (..., D) float32."""
+        return self.feature_table[ids]
+
+    def goal_ids(self) -> np.ndarray:
+        """(B, history) goal ids: the goal frame repeated, as the reference code feeds it."""
+        return np.repeat(self.goal[:, None], self.history, axis=1)
+
+    def expert_actions(self) -> np.ndarray:
+        """Shortest-path actions for every task's current state."""
+        rows = self.graph[self.state]
+        next_distance = self.goal_distance[self.task_row[:, None], np.where(rows >= 0, rows, self.state[:, None])]
+        return shortest_path_actions(rows, next_distance, self.goal_distance[self.task_row, self.state])
+
+    def local_state(self, ids: np.ndarray) -> np.ndarray:
+        """Global ids -> state ids within their own scene file."""
+        return ids - self.offsets[self.scene_of_state[ids]]

@@ -1,0 +1,86 @@
+"""Shared fixtures: a generated tiny scene (built once) and scene files in the exact public dump layout."""
+
+from __future__ import annotations
+
+import os
+from collections import deque
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+# A 4x3 grid of 0.5 m cells with one obstacle, plus one island cell that nothing connects to.
+GRID_CELLS = [(x, z) for x in range(4) for z in range(3) if (x, z) != (1, 1)] + [(6, 6)]
+HEADINGS = {0: (0, 1), 90: (1, 0), 180: (0, -1), 270: (-1, 0)}
+
+
+def public_layout_arrays() -> dict[str, np.ndarray]:
+    """A scene built by hand as the public dumps store it: graph with -1, spd with -1 and 1000."""
+    states = [(cell, r) for cell in GRID_CELLS for r in (0, 90, 180, 270)]
+    index = {s: i for i, s in enumerate(states)}
+    n = len(states)
+    graph = -np.ones((n, 4), dtype=np.int64)
+    for i, ((x, z), r) in enumerate(states):
+        dx, dz = HEADINGS[r]
+        for action, sign in ((0, 1), (3, -1)):
+            target = ((x + sign * dx, z + sign * dz), r)
+            graph[i, action] = index.get(target, -1)
+        graph[i, 1] = index[((x, z), (r + 90) % 360)]
+        graph[i, 2] = index[((x, z), (r - 90) % 360)]
+    spd = -np.ones((n, n), dtype=np.int64)
+    for s in range(n):  # plain BFS, independent of the project's code
+        spd[s, s] = 0
+        queue = deque([s])
+        while queue:
+            u = queue.popleft()
+            for v in graph[u]:
+                if v >= 0 and spd[s, v] < 0:
+                    spd[s, v] = spd[s, u] + 1
+                    queue.append(v)
+    unreachable = np.argwhere(spd < 0)
+    spd[tuple(unreachable[::2].T)] = 1000  # some dumps use 1000 for "unreachable"
+    rng = np.random.default_rng(0)
+    return {
+        "observation": rng.integers(0, 256, size=(n, 300, 400, 3), dtype=np.uint8),
+        "resnet_feature": rng.random((n, 10, 2048), dtype=np.float32),
+        "location": np.array([(0.5 * x, 0.5 * z) for (x, z), _ in states], dtype=np.float64),
+        "rotation": np.array([r for _, r in states], dtype=np.int64),
+        "graph": graph,
+        "shortest_path_distance": spd,
+    }
+
+
+def write_dump(path: Path, arrays: dict[str, np.ndarray], drop: tuple[str, ...] = ()) -> Path:
+    with h5py.File(path, "w") as f:
+        for key, value in arrays.items():
+            if key not in drop:
+                f.create_dataset(key, data=value)
+    return path
+
+
+@pytest.fixture(scope="session")
+def public_arrays() -> dict[str, np.ndarray]:
+    return public_layout_arrays()
+
+
+@pytest.fixture(scope="session")
+def public_dump(tmp_path_factory, public_arrays) -> Path:
+    return write_dump(tmp_path_factory.mktemp("public") / "bathroom_like.h5", public_arrays)
+
+
+@pytest.fixture(scope="session")
+def tiny_dir(tmp_path_factory) -> Path:
+    from common.scenes.build import build_preset
+
+    out = tmp_path_factory.mktemp("tiny")
+    build_preset("tiny", out, seed=0, quiet=True)
+    return out
+
+
+@pytest.fixture(scope="session")
+def tiny_path(tiny_dir) -> Path:
+    (path,) = sorted(tiny_dir.glob("*.h5"))
+    return path

@@ -1,0 +1,91 @@
+"""The `usfnav` command line as a user meets it: help, info, preview, features and the main job."""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import sys
+
+import h5py
+import numpy as np
+import pytest
+from PIL import Image
+
+from common.scenes.format import load_scene
+
+COMMANDS = [[], ["demo"], ["scenes"], ["scenes", "info"], ["scenes", "build"], ["scenes", "features"], ["scenes", "preview"]]
+
+
+def usfnav(*args: str, timeout: int = 300) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "common.cli", *args], capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.mark.parametrize("command", COMMANDS, ids=lambda c: " ".join(c) or "usfnav")
+def test_every_command_explains_itself(command):
+    result = usfnav(*command, "--help")
+    assert result.returncode == 0 and "usage: usfnav" in result.stdout
+    assert len(result.stdout.splitlines()) > 4
+
+
+def test_info_summarises_a_generated_scene(tiny_path):
+    result = usfnav("scenes", "info", str(tiny_path))
+    assert result.returncode == 0, result.stderr
+    scene = load_scene(tiny_path)
+    out = result.stdout
+    assert f"states            {scene.num_states}" in out
+    assert "0, 90, 180, 270 degrees" in out
+    assert f"extractor: {scene.feature_extractor}" in out
+    assert "reachability      100.0%" in out
+    assert "training goals    " + " ".join(map(str, scene.training_goals)) in out
+
+
+def test_preview_writes_a_contact_sheet(tiny_path, tmp_path):
+    out = tmp_path / "sheet.png"
+    result = usfnav("scenes", "preview", str(tiny_path), "--out", str(out), "--count", "4", "--width", "100")
+    assert result.returncode == 0, result.stderr
+    assert Image.open(out).size == (400, 75)
+
+
+def test_resnet50_without_weights_fails_clearly(tiny_path, tmp_path):
+    result = usfnav("scenes", "features", str(tiny_path), "--extractor", "resnet50")
+    assert result.returncode == 2 and "Traceback" not in result.stderr
+    assert "--weights PATH" in result.stderr
+    missing = usfnav("scenes", "features", str(tiny_path), "--extractor", "resnet50", "--weights", str(tmp_path / "none.pth"))
+    assert missing.returncode == 2 and "does not exist" in missing.stderr
+    fake = tmp_path / "resnet50.pth"
+    fake.write_bytes(b"not weights")
+    broken = usfnav("scenes", "features", str(tiny_path), "--extractor", "resnet50", "--weights", str(fake))
+    assert broken.returncode == 2 and "Traceback" not in broken.stderr
+    assert "torchvision" in broken.stderr or "state dict" in broken.stderr
+
+
+def test_features_command_rewrites_and_names_the_extractor(tiny_path, tmp_path):
+    copy = tmp_path / "copy.h5"
+    shutil.copy(tiny_path, copy)
+    with h5py.File(copy, "r+") as f:
+        del f["resnet_feature"]
+        f.create_dataset("resnet_feature", data=np.zeros((f["graph"].shape[0], 2048), np.float32))
+        f.attrs["feature_extractor"] = "zeros"
+    result = usfnav("scenes", "features", str(copy))
+    assert result.returncode == 0, result.stderr
+    rewritten, original = load_scene(copy), load_scene(tiny_path)
+    assert rewritten.feature_extractor == original.feature_extractor
+    np.testing.assert_allclose(rewritten.features, original.features)
+
+
+def test_main_job_builds_and_summarises(tmp_path):
+    result = usfnav("demo", "--out", str(tmp_path))
+    assert result.returncode == 0, result.stderr
+    assert "tiny_living_room" in result.stdout
+    lines = {line.split()[0]: line for line in result.stdout.splitlines() if "policy:" in line}
+    expert = lines["expert"].split("mean length ")[1].split(" steps, mean shortest path ")
+    assert float(expert[0]) == pytest.approx(float(expert[1].split()[0]))  # the expert walks shortest paths
+    random_length = float(lines["random"].split("mean length ")[1].split()[0])
+    assert random_length > float(expert[0])
+
+
+def test_bad_input_gets_a_message_not_a_traceback(tmp_path):
+    result = usfnav("scenes", "build", "--preset", "tiny", "--out", str(tmp_path), "--size", "big")
+    assert result.returncode == 2 and "HEIGHTxWIDTH" in result.stderr
+    empty = usfnav("scenes", "info", str(tmp_path))
+    assert empty.returncode == 1 and "at least one *.h5 scene" in empty.stderr

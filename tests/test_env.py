@@ -1,0 +1,176 @@
+"""The navigation rules (SPEC section 3), the expert, and agreement between single and vector envs."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import common.env  # noqa: F401  registers usfnav/Navigation-v0
+from common.env.expert import ShortestPathExpert
+from common.env.navigation import NavigationEnv
+from common.env.vector import VectorNavigationEnv
+from common.scenes.format import load_scene
+from tests.conftest import write_dump
+
+
+@pytest.fixture(params=["tiny", "public"])
+def scene_path(request, tiny_path, public_dump):
+    return tiny_path if request.param == "tiny" else public_dump
+
+
+def test_registered_env_passes_the_gymnasium_checker(scene_path):
+    env = gym.make("usfnav/Navigation-v0", scene_path=str(scene_path), goal=5)
+    check_env(env.unwrapped)
+    obs, info = env.reset(seed=0)
+    scene = load_scene(scene_path)
+    assert obs["state"].shape == (4, scene.feature_dim)
+    np.testing.assert_array_equal(obs["goal"], np.repeat(scene.features[5, 0][None], 4, axis=0))
+    assert set(info) >= {"collided", "distance", "location", "rotation"}
+
+
+def test_reset_starts_only_where_the_goal_is_reachable(public_dump):
+    scene = load_scene(public_dump)
+    goal = 0
+    env = NavigationEnv(public_dump, goal)
+    starts = {env.reset(seed=s)[1]["state"] for s in range(400)}
+    allowed = set(np.flatnonzero(scene.distance[:, goal] > 0).tolist())
+    assert starts <= allowed and len(starts) > 0.8 * len(allowed)
+    assert goal not in starts
+    island = set(range(scene.num_states - 4, scene.num_states))  # spd -1 or 1000 to the goal
+    assert not starts & island
+
+
+def test_history_collisions_rewards_and_terminal(public_dump):
+    scene = load_scene(public_dump)
+    blocked = int(np.argwhere(scene.graph[:, 0] == -1)[0, 0])
+    goal = int(scene.graph[blocked, 1])  # one right turn away
+    for reward, collision_reward, goal_reward in (("training", -0.01, 1.0), ("evaluation", -0.1, 10.0)):
+        env = NavigationEnv(public_dump, goal, reward=reward)
+        obs, _ = env.reset(seed=0, options={"start": blocked})
+        np.testing.assert_array_equal(obs["state"], np.repeat(scene.features[blocked, 0][None], 4, axis=0))
+        obs, r, terminated, truncated, info = env.step(0)  # into the wall
+        assert info["collided"] and info["state"] == blocked and r == pytest.approx(collision_reward)
+        assert not terminated and not truncated
+        obs, r, terminated, _, info = env.step(1)
+        assert terminated and r == pytest.approx(goal_reward) and info["distance"] == 0
+        np.testing.assert_array_equal(obs["state"][-1], scene.features[goal, 0])  # newest frame last
+        np.testing.assert_array_equal(obs["state"][:3], np.repeat(scene.features[blocked, 0][None], 3, axis=0))
+
+
+def test_time_limit_is_terminal_by_default_and_truncation_on_request(tiny_path):
+    scene = load_scene(tiny_path)
+    goal = 0
+    start = int(np.flatnonzero(scene.distance[:, goal] > 3)[0])
+    for terminal in (True, False):
+        env = NavigationEnv(tiny_path, goal, max_episode_steps=3, time_limit_terminal=terminal)
+        env.reset(seed=0, options={"start": start})
+        ends = [env.step(1)[2:4] for _ in range(3)]  # turning in place never reaches the goal
+        assert ends[:2] == [(False, False), (False, False)]
+        assert ends[2] == ((True, False) if terminal else (False, True))
+    assert NavigationEnv(tiny_path, goal).max_episode_steps == 5000
+
+
+def test_bad_arguments_are_clear(tiny_path):
+    with pytest.raises(ValueError, match="goal 999"):
+        NavigationEnv(tiny_path, 999)
+    with pytest.raises(ValueError, match="reward scheme"):
+        NavigationEnv(tiny_path, 0, reward="shaped")
+    env = NavigationEnv(tiny_path, 0)
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="action 7"):
+        env.step(7)
+
+
+def test_expert_reaches_every_goal_from_every_start_in_exactly_spd_steps(scene_path):
+    scene = load_scene(scene_path)
+    expert = ShortestPathExpert(scene)
+    pairs = np.argwhere(scene.distance > 0)
+    states, goals = pairs[:, 0].copy(), pairs[:, 1]
+    steps = np.zeros(len(pairs), dtype=np.int64)
+    active = np.ones(len(pairs), dtype=bool)
+    for _ in range(int(scene.distance.max()) + 1):  # vectorised walk over all pairs at once
+        actions = expert.actions(states[active], goals[active])
+        assert (actions >= 0).all()
+        states[active] = scene.graph[states[active], actions]
+        steps[active] += 1
+        active &= states != goals
+        if not active.any():
+            break
+    assert not active.any()
+    np.testing.assert_array_equal(steps, scene.distance[pairs[:, 0], pairs[:, 1]])
+
+
+def test_expert_inside_the_env_terminates_after_spd_steps(tiny_path):
+    scene = load_scene(tiny_path)
+    for goal in scene.training_goals:
+        env = NavigationEnv(tiny_path, goal)
+        for start in np.flatnonzero(scene.distance[:, goal] > 0):
+            env.reset(options={"start": int(start)})
+            for step in range(1, 100):
+                *_, terminated, _, info = env.step(env.expert_action())
+                if terminated:
+                    break
+            assert step == scene.distance[start, goal] and info["state"] == goal
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**31), actions=st.lists(st.integers(0, 3), min_size=1, max_size=200))
+def test_env_transitions_match_the_graph(public_dump, seed, actions):
+    scene = load_scene(public_dump)
+    env = NavigationEnv(public_dump, goal=7)
+    _, info = env.reset(seed=seed)
+    state = info["state"]
+    for a in actions:
+        _, _, terminated, _, info = env.step(a)
+        expected = scene.graph[state, a] if scene.graph[state, a] >= 0 else state
+        assert info["state"] == expected and info["collided"] == (scene.graph[state, a] < 0)
+        assert info["distance"] == scene.distance[expected, 7]
+        np.testing.assert_array_equal(info["location"], scene.location[expected])
+        state = expected
+        if terminated:
+            state = env.reset()[1]["state"]
+
+
+@pytest.fixture(scope="module")
+def public_like_tiny(tmp_path_factory, public_arrays, tiny_path):
+    """The public dump with features as wide as the generated scene's, so both fit one vector env."""
+    dim = load_scene(tiny_path).feature_dim
+    feats = np.random.default_rng(1).random((len(public_arrays["rotation"]), 10, dim), dtype=np.float32)
+    return write_dump(tmp_path_factory.mktemp("wide") / "wide.h5", dict(public_arrays, resnet_feature=feats))
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2**31), actions=st.lists(st.lists(st.integers(0, 3), min_size=6, max_size=6), min_size=1, max_size=120), limit=st.sampled_from([None, 7]), terminal=st.booleans())
+def test_vector_env_agrees_with_single_envs_step_for_step(tiny_path, public_like_tiny, seed, actions, limit, terminal):
+    paths = [tiny_path, public_like_tiny]
+    scenes = [load_scene(p) for p in paths]
+    tasks = [(0, 0), (0, 5), (1, 3), (1, 0), (0, 5), (1, 20)]
+    kwargs = dict(max_episode_steps=limit, time_limit_terminal=terminal)
+    vec = VectorNavigationEnv(scenes, tasks, **kwargs)
+    singles = [NavigationEnv(paths[s], g, **kwargs) for s, g in tasks]
+    ids, vinfo = vec.reset(seed=seed)
+    obs = [env.reset(seed=seed + i) for i, env in enumerate(singles)]
+    for i, (o, info) in enumerate(obs):
+        assert vec.local_state(vinfo["state"][i]) == info["state"]
+        np.testing.assert_array_equal(vec.features(ids[i]), o["state"])
+    for row in actions:
+        ids, rewards, terminated, truncated, vinfo = vec.step(np.array(row))
+        for i, env in enumerate(singles):
+            o, r, term, trunc, info = env.step(row[i])
+            assert (r, term, trunc) == (pytest.approx(rewards[i]), terminated[i], truncated[i])
+            assert info["collided"] == vinfo["collided"][i]
+            if term or trunc:
+                assert vec.local_state(vinfo["final_state"][i]) == info["state"]
+                o, info = env.reset()
+            assert vec.local_state(vinfo["state"][i]) == info["state"]
+            np.testing.assert_array_equal(vec.features(ids[i]), o["state"])
+            np.testing.assert_array_equal(vec.features(vec.goal_ids()[i]), o["goal"])
+    expert = ShortestPathExpert(scenes[0])
+    local = vec.local_state(vec.state)
+    for i, (s, g) in enumerate(tasks):
+        if s == 0:
+            assert vec.expert_actions()[i] == expert.action(local[i], g)
