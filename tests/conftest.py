@@ -17,9 +17,9 @@ GRID_CELLS = [(x, z) for x in range(4) for z in range(3) if (x, z) != (1, 1)] + 
 HEADINGS = {0: (0, 1), 90: (1, 0), 180: (0, -1), 270: (-1, 0)}
 
 
-def public_layout_arrays() -> dict[str, np.ndarray]:
+def public_layout_arrays(cells: list[tuple[int, int]] = GRID_CELLS, frame: tuple[int, int] = (300, 400)) -> dict[str, np.ndarray]:
     """A scene built by hand as the public dumps store it: graph with -1, spd with -1 and 1000."""
-    states = [(cell, r) for cell in GRID_CELLS for r in (0, 90, 180, 270)]
+    states = [(cell, r) for cell in cells for r in (0, 90, 180, 270)]
     index = {s: i for i, s in enumerate(states)}
     n = len(states)
     graph = -np.ones((n, 4), dtype=np.int64)
@@ -44,7 +44,7 @@ def public_layout_arrays() -> dict[str, np.ndarray]:
     spd[tuple(unreachable[::2].T)] = 1000  # some dumps use 1000 for "unreachable"
     rng = np.random.default_rng(0)
     return {
-        "observation": rng.integers(0, 256, size=(n, 300, 400, 3), dtype=np.uint8),
+        "observation": rng.integers(0, 256, size=(n, *frame, 3), dtype=np.uint8),
         "resnet_feature": rng.random((n, 10, 2048), dtype=np.float32),
         "location": np.array([(0.5 * x, 0.5 * z) for (x, z), _ in states], dtype=np.float64),
         "rotation": np.array([r for _, r in states], dtype=np.int64),

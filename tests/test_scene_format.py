@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from common.scenes.format import SceneFormatError, load_scene
-from tests.conftest import write_dump
+from tests.conftest import public_layout_arrays, write_dump
 
 
 def run_cli(*args: str) -> subprocess.CompletedProcess:
@@ -37,9 +37,11 @@ def test_two_dimensional_features_are_accepted(tmp_path, public_arrays):
 
 
 def test_reference_training_goals_are_known_for_real_scene_names(tmp_path, public_arrays):
-    scene = load_scene(write_dump(tmp_path / "bathroom_02.h5", public_arrays))
-    assert scene.training_goals == ()  # wrong state count: not the real bathroom_02
-    # A real bathroom_02 has 180 states; only then does the reference list apply.
+    assert load_scene(write_dump(tmp_path / "bathroom_02.h5", public_arrays)).training_goals == ()  # 48 states: not the real one
+    real_sized = public_layout_arrays(cells=[(x, z) for x in range(9) for z in range(5)], frame=(3, 4))  # 180 states
+    scene = load_scene(write_dump(tmp_path / "bathroom_02.h5", real_sized))
+    assert scene.num_states == 180
+    assert scene.training_goals == (26, 37, 43, 53, 69)
 
 
 def test_asymmetric_reachability_is_a_warning_not_an_error(tmp_path, public_arrays):

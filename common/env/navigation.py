@@ -31,7 +31,7 @@ class NavigationEnv(gym.Env):
     terminal, as in the reference trainer (no bootstrap), otherwise it is reported as truncation.
     """
 
-    metadata = {"render_modes": ["rgb_array"]}
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 4}
 
     def __init__(
         self,
@@ -67,9 +67,11 @@ class NavigationEnv(gym.Env):
         if len(self._starts) == 0:
             raise ValueError(f"goal {goal} of {scene_path} cannot be reached from any other state")
         shape = (history, self.scene.feature_dim)
+        # Every observation is a row of the scene's feature table, so its range bounds the space.
+        low, high = float(self._features.min()), float(self._features.max())
         self.observation_space = gym.spaces.Dict({
-            "state": gym.spaces.Box(-np.inf, np.inf, shape, np.float32),
-            "goal": gym.spaces.Box(-np.inf, np.inf, shape, np.float32),
+            "state": gym.spaces.Box(low, high, shape, np.float32),
+            "goal": gym.spaces.Box(low, high, shape, np.float32),
         })
         self.action_space = gym.spaces.Discrete(NUM_ACTIONS)
         self._goal_obs = np.repeat(self._features[self.goal][None], history, axis=0)
