@@ -15,7 +15,7 @@ import numpy as np
 from tqdm import tqdm
 
 from common.scenes.features import FeatureExtractor, make_extractor
-from common.scenes.format import load_scene
+from common.scenes.format import SceneFormatError, load_scene
 from common.scenes.layout import GRID, Layout, StateGraph, generate_layout, state_graph
 
 JITTER_SIGMA = 0.05  # metres: Zhu et al. sampled "a small Gaussian offset" for each extra feature
@@ -192,8 +192,6 @@ def rewrite_features(path: str | Path, extractor: str, weights: str | None = Non
     with h5py.File(path, "r") as f:
         obs = f["observation"] if "observation" in f else None
         if obs is None:
-            from common.scenes.format import SceneFormatError
-
             raise SceneFormatError(path, "observation", "(N, H, W, 3) uint8 frames to extract features from", "no such key")
         for i in tqdm(range(0, n, batch), desc=f"features {path.name}", unit="batch", disable=quiet):
             feats = fx(obs[i : i + batch])
