@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
+from common.agents.networks import AGENTS
 from common.scenes.features import DEFAULT_EXTRACTOR, EXTRACTORS, FeatureExtractorError
 from common.scenes.format import ROTATIONS, Scene, SceneFormatError, load_scene, scene_paths
 
@@ -146,6 +147,43 @@ def cmd_demo(args) -> int:
     return 0
 
 
+def _parse_goals(text: str, scenes: list[Scene]) -> list[tuple[int, int]]:
+    names = {s.name: i for i, s in enumerate(scenes)}
+    tasks = []
+    for item in text.split(","):
+        name, _, goal = item.strip().rpartition(":")
+        if name not in names or not goal.isdigit():
+            raise ValueError(f"--goals: expected SCENE:STATE items with SCENE in {sorted(names)}, got {item!r}")
+        tasks.append((names[name], int(goal)))
+    return tasks
+
+
+def cmd_train(args) -> int:
+    """Train an agent in this process with Hogwild worker threads."""
+    from common.training.config import load_config
+    from common.training.hogwild import HogwildTrainer
+
+    overrides = dict(item.split("=", 1) for item in args.set)
+    overrides["agent"] = args.agent
+    if args.frames:
+        overrides["frames"] = args.frames
+    if args.minutes:
+        overrides["minutes"] = args.minutes
+    config = load_config(args.config, overrides)
+    scenes = [load_scene(p) for p in scene_paths(args.scenes)]
+    tasks = _parse_goals(args.goals, scenes) if args.goals else [(i, g) for i, s in enumerate(scenes) for g in s.training_goals]
+    if not tasks:
+        raise ValueError("no training goals: the scenes store none, so pass --goals SCENE:STATE,...")
+    trainer = HogwildTrainer(config, scenes, tasks, args.out, resume=args.resume)
+    print(f"training {config.agent} on {len(tasks)} tasks in {len(scenes)} scenes with {config.workers} workers x {config.envs_per_worker} envs; run folder {args.out}")
+    summary = trainer.run(log=lambda line: print(line, flush=True))
+    print(f"done: {summary['frames']:,} frames in {summary['wall_seconds']:.0f} s ({summary['frames_per_second']:,.0f} frames/s), {summary['updates']:,} updates; checkpoint {summary['checkpoint']}")
+    for task in summary["tasks"]:
+        if task["episodes"]:
+            print(f"  {task['scene']}:{task['goal']}  mean length {task['mean_length_last_100']:.1f} over {task['episodes']} episodes, shortest {task['mean_shortest_last_100']:.1f}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     fmt = argparse.ArgumentDefaultsHelpFormatter
     parser = argparse.ArgumentParser(prog="usfnav", description="Distributed deep RL for target-driven visual navigation (Universal Successor Features agents).", formatter_class=fmt)
@@ -155,6 +193,19 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--out", default="runs/demo", help="folder for the generated scenes")
     demo.add_argument("--seed", type=int, default=0, help="scene and policy seed")
     demo.set_defaults(func=cmd_demo)
+
+    train = sub.add_parser("train", help="train an agent in one process (Hogwild worker threads)", description="Train an agent on scene dumps with Hogwild A3C workers in this process. Hyperparameters come from --config (TOML; see deploy/configs/) and --set overrides; the config, checkpoints (checkpoint.pt) and summary.json go to --out.", formatter_class=fmt)
+    train.add_argument("--agent", required=True, choices=AGENTS, help="which agent")
+    train.add_argument("--scenes", required=True, help="folder of scene dumps, or one file")
+    train.add_argument("--config", help="TOML file of hyperparameters")
+    budget = train.add_mutually_exclusive_group()
+    budget.add_argument("--frames", type=int, help="stop after this many environment frames")
+    budget.add_argument("--minutes", type=float, help="stop after this many minutes")
+    train.add_argument("--out", default="runs/train", help="run folder")
+    train.add_argument("--goals", help="SCENE:STATE,... training goals (default: those stored in the scene files)")
+    train.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override one config value, e.g. --set envs_per_worker=16")
+    train.add_argument("--resume", action="store_true", help="continue from RUN_DIR/checkpoint.pt")
+    train.set_defaults(func=cmd_train)
 
     scenes = sub.add_parser("scenes", help="inspect, generate and featurise scene dumps", description="Scene dumps in the AI2-THOR HDF5 layout (one row per grid location and heading).", formatter_class=fmt)
     scenes_sub = scenes.add_subparsers(dest="scenes_command", required=True, metavar="SUBCOMMAND")

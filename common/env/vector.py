@@ -7,8 +7,9 @@ stepping stays cheap and rollouts can travel by reference.
 
 Episodes reset in the same step they end: the returned ids, and ``info``'s state, distance, location
 and rotation, are the new episode's first frame, while ``info["final_state"]``,
-``info["episode_length"]`` and ``info["episode_return"]`` (present when any episode ended; -1 and 0
-elsewhere) describe the ended one. Start states are drawn from one generator per task, seeded ``seed + i`` like gymnasium's vector
+``info["final_ids"]``, ``info["episode_length"]`` and ``info["episode_return"]`` (present when any
+episode ended; -1 and 0 elsewhere, and ``final_ids`` is only meaningful on ended rows) describe the
+ended one. Start states are drawn from one generator per task, seeded ``seed + i`` like gymnasium's vector
 envs, with the same draw as :class:`~common.env.navigation.NavigationEnv`, so task i agrees step for
 step with a single env reset with ``seed + i``.
 """
@@ -35,8 +36,13 @@ class VectorNavigationEnv:
         max_episode_steps: int | None = MAX_EPISODE_STEPS,
         time_limit_terminal: bool = True,
         feature_sample: int = 0,
+        input_tables: Sequence[np.ndarray] | None = None,
     ):
-        """``tasks`` are (scene index, goal state id) pairs, one per environment."""
+        """``tasks`` are (scene index, goal state id) pairs, one per environment.
+
+        ``input_tables`` replaces each scene's ``resnet_feature`` sample as what :meth:`features`
+        returns (e.g. grey frames for CNN agents): one (N, D) array per scene.
+        """
         if not tasks:
             raise ValueError("a vector env needs at least one (scene, goal) task")
         self.scenes = list(scenes)
@@ -45,7 +51,8 @@ class VectorNavigationEnv:
         self.history = history
         self.max_episode_steps = max_episode_steps
         self.time_limit_terminal = time_limit_terminal
-        dims = {s.feature_dim for s in self.scenes}
+        tables = input_tables if input_tables is not None else [s.features[:, feature_sample, :] for s in self.scenes]
+        dims = {t.shape[-1] for t in tables}
         if len(dims) != 1:
             raise ValueError(f"all scenes must share one feature dimension, found {sorted(dims)}")
         sizes = [s.num_states for s in self.scenes]
@@ -55,7 +62,7 @@ class VectorNavigationEnv:
         for scene, off in zip(self.scenes, self.offsets):
             graphs.append(np.where(scene.graph >= 0, scene.graph + off, -1))
         self.graph = np.concatenate(graphs)  # (S, 4) global ids, -1 blocked
-        self.feature_table = np.concatenate([s.features[:, feature_sample, :] for s in self.scenes]).astype(np.float32)
+        self.feature_table = np.concatenate(tables).astype(np.float32)
         self.location = np.concatenate([s.location for s in self.scenes])
         self.rotation = np.concatenate([s.rotation for s in self.scenes])
         self.scene_of_state = np.repeat(np.arange(len(sizes)), sizes)
@@ -135,6 +142,7 @@ class VectorNavigationEnv:
         if done.any():
             ended = {
                 "final_state": np.where(done, nxt, -1),
+                "final_ids": self.history_ids.copy(),  # rows of ended episodes: their last history
                 "episode_length": np.where(done, self.episode_length, 0),
                 "episode_return": np.where(done, self.episode_return, 0.0),
             }

@@ -59,15 +59,15 @@ _renderers: dict[str, object] = {}
 
 
 def _render_chunk(args) -> tuple[np.ndarray, np.ndarray]:
-    xml, poses, size, samples, extractor_spec, jitter_seed = args
+    model, poses, size, samples, extractor_spec, jitter_seed = args
     from common.scenes.render import SceneRenderer
 
-    key = f"{hash(xml)}{size}"
+    key = f"{hash(model.xml)}{size}"
     if key not in _renderers:
         for old in _renderers.values():
             old.close()
         _renderers.clear()
-        _renderers[key] = SceneRenderer(xml, *size)
+        _renderers[key] = SceneRenderer(model, *size)
     renderer = _renderers[key]
     extractor = _extractor_for(extractor_spec)
     rng = np.random.default_rng(jitter_seed)
@@ -164,16 +164,16 @@ def build_preset(preset: str, out: str | Path, seed: int = 0, *, size: tuple[int
         graph = state_graph(layout)
         goals = spread_goals(graph, spec.goals, np.random.default_rng(goal_seed))
         plans.append((spec, layout, graph, goals, int(jitter_seed)))
-    from common.scenes.render import scene_xml
+    from common.scenes.render import scene_model
 
     total = sum(len(p[2].rotation) for p in plans)
     jobs = jobs or min(os.cpu_count() or 1, 4)
     paths = []
     with _pool(jobs) as pool, tqdm(total=total, unit="state", desc=f"rendering {preset}", disable=quiet) as progress:
         for spec, layout, graph, goals, jitter_seed in plans:
-            xml = scene_xml(layout)
+            model = scene_model(layout)
             poses = [(float(x), float(z), int(r)) for (x, z), r in zip(graph.location, graph.rotation)]
-            tasks = [(xml, poses[i : i + CHUNK], size, samples, extractor_spec, jitter_seed + i) for i in range(0, len(poses), CHUNK)]
+            tasks = [(model, poses[i : i + CHUNK], size, samples, extractor_spec, jitter_seed + i) for i in range(0, len(poses), CHUNK)]
             path = out / f"{spec.name}.h5"
             progress.set_postfix_str(spec.name)
             _write_scene(path, spec, layout, graph, goals, pool.map(_render_chunk, tasks), size, samples, extractor_name, seed, preset, progress)

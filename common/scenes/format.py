@@ -67,6 +67,17 @@ class Scene:
     def feature_extractor(self) -> str:
         return str(self.attrs.get("feature_extractor", "unknown"))
 
+    def grey_frames(self, side: int = 110) -> np.ndarray:
+        """(N, side*side) float32 grey frames in [0, 1]: the CNN agents' input, preprocessed like the reference."""
+        from PIL import Image
+
+        frames = self.observations()
+        out = np.empty((len(frames), side * side), dtype=np.float32)
+        for i, frame in enumerate(frames):
+            grey = Image.fromarray(frame).convert("L").resize((side, side), Image.Resampling.BILINEAR)
+            out[i] = np.asarray(grey, dtype=np.float32).ravel() / 255.0
+        return out
+
     def observations(self, ids: Iterable[int] | None = None) -> np.ndarray:
         """Read first-person RGB frames (all, or the given state ids) from the file."""
         with h5py.File(self.path, "r") as f:

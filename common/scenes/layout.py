@@ -537,6 +537,7 @@ def generate_layout(room_type: str, target_cells: int, rng: np.random.Generator,
         "walls": [tuple(float(c) for c in WALL_COLOURS[rng.integers(len(WALL_COLOURS))]) for _ in range(4)],
         "pictures": [tuple(float(c) for c in rng.uniform(0, 1, 6)) for _ in range(8)],
         "picture_patterns": [("checker", "gradient")[int(rng.integers(2))] for _ in range(8)],
+        "wall_texture_seed": int(rng.integers(2**31)),
     }
     # Pieces were placed with the room's corner at the origin; shifting by half a cell puts grid
     # locations on multiples of 0.5 m, like the public dumps (e.g. location [0.5, 3.5]).

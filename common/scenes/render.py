@@ -6,6 +6,8 @@ EGL driver on a machine with one) or ``osmesa`` (pure software, needs libosmesa)
 
 from __future__ import annotations
 
+import dataclasses
+import io
 import os
 from xml.sax.saxutils import quoteattr
 
@@ -39,12 +41,11 @@ def _materials(layout: Layout) -> list[str]:
         floor_tex = f'<texture name="floor" type="2d" builtin="flat" rgb1="{_c(floor)}" mark="random" random="0.25" markrgb="{_c(darker)}" width="512" height="512"/>'
         floor_mat = '<material name="floor" texture="floor" texrepeat="2 2" texuniform="true"/>'
     lines = [floor_tex, floor_mat]
-    for k, colour in enumerate(pal["walls"]):
-        # Panels of 0.7 m, off the 0.5 m grid, so that a bare stretch of wall looks different from
-        # each grid cell in front of it (a flat wall would make those states indistinguishable).
-        panel = [c * 0.86 for c in colour]
-        lines.append(f'<texture name="wall{k}" type="2d" builtin="checker" rgb1="{_c(colour)}" rgb2="{_c(panel)}" mark="random" random="0.03" markrgb="{_c(panel)}" width="256" height="256"/>')
-        lines.append(f'<material name="wall{k}" texture="wall{k}" texrepeat="0.714 0.714" texuniform="true"/>')
+    for k in range(len(pal["walls"])):
+        # Each wall carries its own non-repeating texture stretched over the whole wall, so a bare
+        # stretch of wall seen from 0.25 m still looks different from each grid cell in front of it.
+        lines.append(f'<texture name="wall{k}" type="2d" file="wall{k}.png"/>')
+        lines.append(f'<material name="wall{k}" texture="wall{k}" texrepeat="1 1" texuniform="false"/>')
     for k, (colours, pattern) in enumerate(zip(pal["pictures"], pal["picture_patterns"])):
         lines.append(f'<texture name="picture{k}" type="2d" builtin="{pattern}" rgb1="{_c(colours[:3])}" rgb2="{_c(colours[3:])}" width="64" height="64"/>')
         lines.append(f'<material name="picture{k}" texture="picture{k}" texrepeat="{1 + k % 3} {1 + k % 2}"/>')
@@ -52,7 +53,36 @@ def _materials(layout: Layout) -> list[str]:
     return lines
 
 
-def scene_xml(layout: Layout) -> str:
+@dataclasses.dataclass(frozen=True)
+class SceneModel:
+    """An MJCF model and the texture files it names (picklable, so render workers can build it)."""
+
+    xml: str
+    assets: dict[str, bytes]
+
+
+def wall_textures(layout: Layout, texels_per_metre: int = 64) -> dict[str, bytes]:
+    """PNG wallpapers: the wall colour modulated by smooth random blotches and faint vertical streaks."""
+    from PIL import Image
+
+    rng = np.random.default_rng(layout.palette["wall_texture_seed"])
+    x0, x1, z0, z1 = layout.bounds
+    lengths = (x1 - x0, x1 - x0, z1 - z0, z1 - z0)  # S, N, W, E walls
+    textures = {}
+    for k, (colour, length) in enumerate(zip(layout.palette["walls"], lengths)):
+        width, height = int(length * texels_per_metre), int(WALL_HEIGHT * texels_per_metre)
+        coarse = rng.normal(0.0, 1.0, size=(max(2, int(WALL_HEIGHT * 3)), max(2, int(length * 3))))
+        blotches = np.asarray(Image.fromarray(coarse.astype(np.float32)).resize((width, height), Image.Resampling.BICUBIC))
+        streaks = np.asarray(Image.fromarray(rng.normal(0.0, 1.0, size=(1, max(2, int(length * 12)))).astype(np.float32)).resize((width, height), Image.Resampling.BILINEAR))
+        shade = 1.0 + 0.09 * blotches + 0.03 * streaks + rng.normal(0.0, 0.015, size=(height, width))
+        rgb = np.clip(np.asarray(colour)[None, None, :] * shade[..., None], 0.0, 1.0)
+        buffer = io.BytesIO()
+        Image.fromarray((rgb * 255).astype(np.uint8)).save(buffer, format="PNG")
+        textures[f"wall{k}.png"] = buffer.getvalue()
+    return textures
+
+
+def scene_model(layout: Layout) -> SceneModel:
     """The MJCF model of a furnished room; a single fixed camera is moved to each state's pose."""
     x0, x1, z0, z1 = layout.bounds
     cx, cz = (x0 + x1) / 2, (z0 + z1) / 2
@@ -83,7 +113,7 @@ def scene_xml(layout: Layout) -> str:
         for fz in (0.25, 0.75):
             lx, lz = x0 + fx * (x1 - x0), z0 + fz * (z1 - z0)
             lights.append(f'<light pos="{lx:.3f} {lz:.3f} {WALL_HEIGHT - 0.2}" dir="0 0 -1" directional="false" diffuse="0.5 0.48 0.45" specular="0.05 0.05 0.05" attenuation="1 0.05 0.02" castshadow="false"/>')
-    return "\n".join([
+    xml = "\n".join([
         '<mujoco model="usfnav_room">',
         '<visual><headlight ambient="0.42 0.42 0.42" diffuse="0.15 0.15 0.15" specular="0 0 0"/><quality shadowsize="0"/><global offwidth="1280" offheight="1280"/></visual>',
         "<asset>", *_materials(layout), *glow_materials, "</asset>",
@@ -92,6 +122,7 @@ def scene_xml(layout: Layout) -> str:
         "</worldbody>",
         "</mujoco>",
     ])
+    return SceneModel(xml, wall_textures(layout))
 
 
 def camera_frame(x: float, z: float, rotation: int, height: float = CAMERA_HEIGHT) -> tuple[np.ndarray, np.ndarray]:
@@ -107,11 +138,10 @@ def camera_frame(x: float, z: float, rotation: int, height: float = CAMERA_HEIGH
 class SceneRenderer:
     """Renders first-person frames of one layout; keep one per process (EGL contexts are not fork-safe)."""
 
-    def __init__(self, xml: str, height: int = 300, width: int = 400):
+    def __init__(self, scene: SceneModel, height: int = 300, width: int = 400):
         import mujoco
 
-        self._mujoco = mujoco
-        self.model = mujoco.MjModel.from_xml_string(xml)
+        self.model = mujoco.MjModel.from_xml_string(scene.xml, scene.assets)
         self.data = mujoco.MjData(self.model)
         mujoco.mj_forward(self.model, self.data)
         self.renderer = mujoco.Renderer(self.model, height, width)

@@ -1,0 +1,81 @@
+"""A3C and successor-feature learning rules (SPEC section 4), over rollouts of T steps for B envs.
+
+Everything is summed over the rollout like the reference code, except the successor-feature term,
+which is a mean over steps, envs and feature dimensions.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import torch
+from torch.nn import functional as F
+
+from common.agents.networks import AgentOutput
+
+
+@dataclasses.dataclass(frozen=True)
+class LossWeights:
+    entropy: float = 0.01
+    value: float = 0.25  # 0.5 * l2_loss = 0.25 * sum of squares
+    successor: float = 0.0005  # 0.005 for sfdp
+    info_budget: float = 0.2  # I_c of the variational bottleneck
+
+
+def discounted_returns(rewards: torch.Tensor, done: torch.Tensor, bootstrap: torch.Tensor, gamma: float) -> torch.Tensor:
+    """n-step returns R_t = r_t + gamma R_{t+1}, cut where an episode ended; (T, B, ...) in, same out.
+
+    ``done[t]`` marks that the step from t ended the episode (goal or time-limit terminal), so nothing
+    after it is added; ``bootstrap`` (B, ...) is the value of the state after the last step.
+    """
+    returns = torch.empty_like(rewards)
+    running = bootstrap
+    keep = (~done).to(rewards.dtype)
+    for t in range(rewards.shape[0] - 1, -1, -1):
+        mask = keep[t].view(-1, *([1] * (rewards.dim() - 2)))
+        running = rewards[t] + gamma * mask * running
+        returns[t] = running
+    return returns
+
+
+def successor_returns(next_phi: torch.Tensor, done: torch.Tensor, bootstrap_psi: torch.Tensor, gamma: float) -> torch.Tensor:
+    """R_psi(t) = phi(s_{t+1}) + gamma R_psi(t+1): phi of the next state, the goal's included at a terminal."""
+    return discounted_returns(next_phi, done, bootstrap_psi, gamma)
+
+
+@dataclasses.dataclass
+class LossTerms:
+    total: torch.Tensor
+    policy: torch.Tensor
+    value: torch.Tensor
+    entropy: torch.Tensor
+    successor: torch.Tensor
+    kl: torch.Tensor | None
+
+    def scalars(self) -> dict[str, float]:
+        out = {"loss": self.total.item(), "policy_loss": self.policy.item(), "value_loss": self.value.item(), "entropy": self.entropy.item(), "sf_loss": self.successor.item()}
+        if self.kl is not None:
+            out["kl"] = self.kl.item()
+        return out
+
+
+def a3c_loss(out: AgentOutput, actions: torch.Tensor, returns: torch.Tensor, weights: LossWeights, sf_returns: torch.Tensor | None = None, beta: float = 0.0) -> LossTerms:
+    """The combined loss on flattened (T*B) samples: policy with entropy, value, SF regression, bottleneck."""
+    log_probs = F.log_softmax(out.logits, dim=1)
+    probs = log_probs.exp()
+    entropy = -(probs * log_probs).sum(dim=1)
+    advantage = returns - out.value.detach()
+    policy = -(log_probs.gather(1, actions[:, None]).squeeze(1) * advantage + weights.entropy * entropy).sum()
+    value = weights.value * (returns - out.value).pow(2).sum()
+    successor = torch.zeros((), device=returns.device)
+    if out.psi is not None and sf_returns is not None:
+        successor = weights.successor * (sf_returns - out.psi).pow(2).mean()
+    total = policy + value + successor
+    if out.kl is not None:
+        total = total + beta * (out.kl - weights.info_budget)
+    return LossTerms(total, policy, value, entropy.mean().detach(), successor, out.kl)
+
+
+def dual_ascent_beta(beta: float, kl: float, info_budget: float, step: float) -> float:
+    """beta <- max(0, beta + step * (KL - I_c)): the Lagrange multiplier of the bottleneck's constraint."""
+    return max(0.0, beta + step * (kl - info_budget))

@@ -1,0 +1,210 @@
+"""The agents' networks, each defined once; the trainer, actors, learner and evaluators all build them here.
+
+Every network maps a batch of (state history, goal history, scene index) to an :class:`AgentOutput`.
+Inputs are (B, history, D) rows of a scene's feature table; D and the history length come from the scene
+files and the config, never from constants. Layers shared by all scenes come first, then one branch of
+scene-specific layers per scene, as in the reference code.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+HIDDEN = 512
+NUM_ACTIONS = 4
+
+
+class AgentOutput(NamedTuple):
+    logits: torch.Tensor  # (B, 4)
+    value: torch.Tensor  # (B,)
+    psi: torch.Tensor | None = None  # (B, 512) successor features
+    phi: torch.Tensor | None = None  # (B, 512) state features the SF return accumulates
+    kl: torch.Tensor | None = None  # scalar: the variational bottleneck's mean KL
+
+
+def linear(fan_in: int, fan_out: int) -> nn.Linear:
+    """A dense layer with the reference's U(-1/sqrt(fan_in), +1/sqrt(fan_in)) init for weight and bias."""
+    layer = nn.Linear(fan_in, fan_out)
+    bound = 1.0 / math.sqrt(fan_in)
+    nn.init.uniform_(layer.weight, -bound, bound)
+    nn.init.uniform_(layer.bias, -bound, bound)
+    return layer
+
+
+def per_scene(branches: nn.ModuleList, scene: torch.Tensor, *inputs: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """Run each sample through its own scene's branch; a batch may mix scenes."""
+    scenes = torch.unique(scene)
+    if len(scenes) == 1:
+        return branches[int(scenes[0])](*inputs)
+    order, outputs = [], []
+    for s in scenes.tolist():
+        idx = torch.nonzero(scene == s, as_tuple=True)[0]
+        order.append(idx)
+        outputs.append(branches[s](*(x[idx] for x in inputs)))
+    inverse = torch.argsort(torch.cat(order))
+    return tuple(torch.cat(parts)[inverse] for parts in zip(*outputs))
+
+
+class ZhuBranch(nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.fc3, self.policy, self.value = linear(HIDDEN, HIDDEN), linear(HIDDEN, NUM_ACTIONS), linear(HIDDEN, 1)
+
+    def forward(self, fused):
+        h = F.relu(self.fc3(fused))
+        return self.policy(h), self.value(h).squeeze(-1)
+
+
+class Zhu(nn.Module):
+    """Zhu et al.'s deep siamese actor-critic: one encoder for state and goal, fused, then per-scene heads."""
+
+    def __init__(self, feature_dim: int, history: int, num_scenes: int):
+        super().__init__()
+        self.siamese = linear(feature_dim * history, HIDDEN)
+        self.fusion = linear(2 * HIDDEN, HIDDEN)
+        self.branches = nn.ModuleList(ZhuBranch() for _ in range(num_scenes))
+
+    def encode(self, x: torch.Tensor) -> torch.Tensor:
+        return F.relu(self.siamese(x.flatten(1)))
+
+    def forward(self, state, goal, scene) -> AgentOutput:
+        fused = F.relu(self.fusion(torch.cat([self.encode(state), self.encode(goal)], dim=1)))
+        logits, value = per_scene(self.branches, scene, fused)
+        return AgentOutput(logits, value)
+
+
+class ZhuCNN(Zhu):
+    """Zhu's head on a siamese CNN over stacked 110x110 grey frames (thesis ch. 4.2.1)."""
+
+    def __init__(self, feature_dim: int, history: int, num_scenes: int, side: int = 110):
+        super().__init__(1, 1, num_scenes)
+        if feature_dim != side * side:
+            raise ValueError(f"zhu-cnn reads {side}x{side} grey frames ({side * side} values), the input table has {feature_dim}")
+        self.side = side
+        self.conv = nn.Sequential(
+            nn.Conv2d(history, 32, 8, 4), nn.LeakyReLU(0.2),
+            nn.Conv2d(32, 64, 4, 2), nn.LeakyReLU(0.2),
+            nn.Conv2d(64, 128, 3, 2), nn.LeakyReLU(0.2),
+        )
+        for conv in self.conv:
+            if isinstance(conv, nn.Conv2d):
+                bound = 1.0 / math.sqrt(conv.in_channels * conv.kernel_size[0] * conv.kernel_size[1])
+                nn.init.uniform_(conv.weight, -bound, bound)
+                nn.init.uniform_(conv.bias, -bound, bound)
+        with torch.no_grad():
+            flat = self.conv(torch.zeros(1, history, side, side)).numel()
+        self.siamese = linear(flat, HIDDEN)
+
+    def encode(self, x: torch.Tensor) -> torch.Tensor:
+        frames = x.view(x.shape[0], x.shape[1], self.side, self.side)
+        return F.relu(self.siamese(self.conv(frames).flatten(1)))
+
+
+class SuccessorBranch(nn.Module):
+    """Per-scene fc3, successor features psi, and the policy (optionally fed psi with its gradient stopped)."""
+
+    def __init__(self, psi_dependent_policy: bool):
+        super().__init__()
+        self.fc3, self.psi = linear(HIDDEN, HIDDEN), linear(HIDDEN, HIDDEN)
+        self.psi_dependent_policy = psi_dependent_policy
+        if psi_dependent_policy:
+            self.policy_hidden = linear(2 * HIDDEN, HIDDEN)
+        self.policy = linear(HIDDEN, NUM_ACTIONS)
+
+    def forward(self, fused):
+        h = F.relu(self.fc3(fused))
+        psi = self.psi(h)
+        if self.psi_dependent_policy:  # SFDP: no policy gradient reaches the psi head
+            h = F.relu(self.policy_hidden(torch.cat([h, psi.detach()], dim=1)))
+        return self.policy(h), psi
+
+
+class UniversalSuccessor(nn.Module):
+    """USF-A3C (`usf`) and SFDP (`sfdp`): V = psi . omega, phi the siamese embedding of the state.
+
+    The siamese encoder (fc then a linear layer to phi) is shared by state and goal; omega is an MLP on
+    the goal embedding. V is trained by the A3C value loss, so both psi and omega learn from returns,
+    and psi also regresses its successor-feature return.
+    """
+
+    def __init__(self, feature_dim: int, history: int, num_scenes: int, psi_dependent_policy: bool):
+        super().__init__()
+        self.fc1 = linear(feature_dim * history, HIDDEN)
+        self.embed = linear(HIDDEN, self.embedding_width())
+        self.omega_hidden, self.omega_out = linear(HIDDEN, HIDDEN), linear(HIDDEN, HIDDEN)
+        self.fusion = linear(2 * HIDDEN, HIDDEN)
+        self.branches = nn.ModuleList(SuccessorBranch(psi_dependent_policy) for _ in range(num_scenes))
+
+    def embedding_width(self) -> int:
+        return HIDDEN
+
+    def encode(self, x: torch.Tensor) -> torch.Tensor:
+        return self.embed(F.relu(self.fc1(x.flatten(1))))
+
+    def omega(self, goal_code: torch.Tensor) -> torch.Tensor:
+        return self.omega_out(F.relu(self.omega_hidden(goal_code)))
+
+    def heads(self, phi_state, goal_fusion, goal_code, scene, kl=None) -> AgentOutput:
+        fused = F.relu(self.fusion(torch.cat([phi_state, goal_fusion], dim=1)))
+        logits, psi = per_scene(self.branches, scene, fused)
+        value = (psi * self.omega(goal_code)).sum(dim=1)
+        return AgentOutput(logits, value, psi, phi_state, kl)
+
+    def forward(self, state, goal, scene) -> AgentOutput:
+        phi_state, phi_goal = self.encode(state), self.encode(goal)
+        return self.heads(phi_state, phi_goal, phi_goal, scene)
+
+
+class VUSFA(UniversalSuccessor):
+    """SFDP with a variational siamese bottleneck (thesis ch. 8).
+
+    The encoder gives mu and sigma (softplus keeps sigma positive); fusion and phi use the means, omega
+    the reparameterised goal sample z = mu + eps * sigma (the mean when not training). ``kl`` is
+    0.5 * mean(mu^2 + sigma^2 - log sigma^2 - 1) over state and goal codes.
+    """
+
+    def __init__(self, feature_dim: int, history: int, num_scenes: int):
+        super().__init__(feature_dim, history, num_scenes, psi_dependent_policy=True)
+
+    def embedding_width(self) -> int:
+        return 2 * HIDDEN
+
+    def gaussian(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        mu, raw = self.encode(x).chunk(2, dim=1)
+        return mu, F.softplus(raw) + 1e-4
+
+    def forward(self, state, goal, scene) -> AgentOutput:
+        (mu_s, sigma_s), (mu_g, sigma_g) = self.gaussian(state), self.gaussian(goal)
+        z_goal = mu_g + torch.randn_like(sigma_g) * sigma_g if self.training else mu_g
+        mus, sigmas = torch.cat([mu_s, mu_g]), torch.cat([sigma_s, sigma_g])
+        kl = 0.5 * (mus.pow(2) + sigmas.pow(2) - torch.log(sigmas.pow(2)) - 1).mean()
+        return self.heads(mu_s, mu_g, z_goal, scene, kl)
+
+
+def build_network(agent: str, feature_dim: int, history: int, num_scenes: int) -> nn.Module:
+    """The network of an agent, by its name."""
+    if agent == "zhu":
+        return Zhu(feature_dim, history, num_scenes)
+    if agent == "zhu-cnn":
+        return ZhuCNN(feature_dim, history, num_scenes)
+    if agent == "usf":
+        return UniversalSuccessor(feature_dim, history, num_scenes, psi_dependent_policy=False)
+    if agent == "sfdp":
+        return UniversalSuccessor(feature_dim, history, num_scenes, psi_dependent_policy=True)
+    if agent == "vusfa":
+        return VUSFA(feature_dim, history, num_scenes)
+    raise ValueError(f"unknown agent {agent!r}; choose from {', '.join(AGENTS)}")
+
+
+AGENTS = ("zhu", "zhu-cnn", "usf", "sfdp", "vusfa")
+FRAME_INPUT_AGENTS = ("zhu-cnn",)  # these read 110x110 grey frames instead of resnet_feature
+
+
+def input_tables(agent: str, scenes) -> list | None:
+    """What each scene feeds the agent: None for its resnet_feature, else one (N, D) table per scene."""
+    return [scene.grey_frames() for scene in scenes] if agent in FRAME_INPUT_AGENTS else None

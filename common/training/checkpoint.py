@@ -1,0 +1,36 @@
+"""Checkpoints: weights, optimiser statistics, beta, counters and config, written atomically.
+
+They hold tensors and plain Python values only, so ``torch.load(path, weights_only=True)`` reads them.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import torch
+
+FORMAT = 1
+
+
+def save_checkpoint(path: str | Path, state: dict[str, Any]) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    partial = path.with_suffix(path.suffix + ".partial")
+    torch.save({"format": FORMAT, **state}, partial)
+    os.replace(partial, path)  # a crash mid-write leaves the previous checkpoint intact
+    return path
+
+
+def load_checkpoint(path: str | Path) -> dict[str, Any]:
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"no checkpoint at {path}")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:
+        raise ValueError(f"{path} is not a usfnav checkpoint ({exc.__class__.__name__}: {exc})") from None
+    if not isinstance(state, dict) or state.get("format") != FORMAT:
+        raise ValueError(f"{path} is not a usfnav checkpoint of format {FORMAT}")
+    return state

@@ -1,0 +1,106 @@
+"""Training hyperparameters: one dataclass, read from TOML, overridable from the command line."""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+from pathlib import Path
+from typing import Any
+
+from common.agents.networks import AGENTS
+
+
+@dataclasses.dataclass
+class TrainConfig:
+    agent: str = "zhu"
+    history: int = 4
+    gamma: float = 0.99
+    t_max: int = 5  # steps per rollout before a gradient
+    lr: float = 7.0016e-4  # the reference's log-uniform "sample" at rate 0.4226, a constant
+    lr_anneal_frames: int = 10_000_000  # lr decays linearly to 0 over this many frames
+    rmsprop_alpha: float = 0.99
+    rmsprop_eps: float = 0.1
+    grad_clip: float = 40.0  # per tensor
+    entropy: float = 0.01
+    value_coef: float = 0.25
+    sf_coef: float | None = None  # None: 0.005 for sfdp, else 0.0005
+    info_budget: float = 0.2  # I_c
+    beta_step: float = 1e-6  # alpha_beta of the dual ascent
+    workers: int = 2  # Hogwild threads
+    envs_per_worker: int = 1  # 1: the reference design (batch-1 acting); more: batched acting
+    tasks_per_worker: int = 0  # 0: every worker runs every task; 1: the reference's one task per worker
+    max_episode_steps: int = 5000
+    time_limit_terminal: bool = True
+    frames: int = 10_000_000  # budget; the run stops at frames or minutes, whichever comes first
+    minutes: float = 0.0  # 0: no time limit
+    target_ratio: float = 0.0  # >0: also stop once every task's mean length is within this factor of its shortest path
+    target_min_episodes: int = 100  # episodes per task the target_ratio check needs
+    seed: int = 0
+    status_seconds: float = 5.0
+    checkpoint_seconds: float = 120.0
+    device: str = "auto"
+
+    def __post_init__(self):
+        if self.agent not in AGENTS:
+            raise ValueError(f"unknown agent {self.agent!r}; choose from {', '.join(AGENTS)}")
+        for name in ("history", "t_max", "workers", "envs_per_worker", "frames", "max_episode_steps"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"config: {name} must be at least 1, got {getattr(self, name)}")
+
+    @property
+    def successor_coef(self) -> float:
+        if self.sf_coef is not None:
+            return self.sf_coef
+        return 0.005 if self.agent == "sfdp" else 0.0005
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def to_toml(self) -> str:
+        lines = []
+        for key, value in self.to_dict().items():
+            if value is None:
+                continue
+            if isinstance(value, bool):
+                text = "true" if value else "false"
+            elif isinstance(value, str):
+                text = f'"{value}"'
+            else:
+                text = repr(value)
+            lines.append(f"{key} = {text}")
+        return "\n".join(lines) + "\n"
+
+
+FIELDS = {f.name: f for f in dataclasses.fields(TrainConfig)}
+
+
+def _coerce(key: str, text: str) -> Any:
+    default = TrainConfig.__dataclass_fields__[key].default
+    if isinstance(default, bool):
+        if text.lower() not in ("true", "false"):
+            raise ValueError(f"--set {key}: expected true or false, got {text!r}")
+        return text.lower() == "true"
+    if isinstance(default, int):
+        return int(float(text))
+    if isinstance(default, float) or default is None:
+        return float(text)
+    return text
+
+
+def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> TrainConfig:
+    """Defaults, then the TOML file, then command-line overrides (strings are converted by field type)."""
+    values: dict[str, Any] = {}
+    if path is not None:
+        path = Path(path)
+        try:
+            values = tomllib.loads(path.read_text())
+        except FileNotFoundError:
+            raise ValueError(f"config file {path} does not exist") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise ValueError(f"config file {path}: {exc}") from None
+    for key, value in (overrides or {}).items():
+        values[key] = _coerce(key, value) if isinstance(value, str) and key in FIELDS and not isinstance(FIELDS[key].default, str) else value
+    unknown = sorted(set(values) - set(FIELDS))
+    if unknown:
+        raise ValueError(f"unknown config keys: {', '.join(unknown)} (known: {', '.join(FIELDS)})")
+    return TrainConfig(**values)

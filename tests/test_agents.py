@@ -1,0 +1,139 @@
+"""The agents' learning rules against values worked out by hand."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from common.agents.losses import LossWeights, a3c_loss, discounted_returns, dual_ascent_beta, successor_returns
+from common.agents.networks import AGENTS, build_network
+from common.agents.optim import SharedRMSProp, annealed_lr, clip_per_tensor
+from common.training.checkpoint import load_checkpoint, save_checkpoint
+
+GAMMA = 0.9
+
+
+def test_n_step_return_three_steps_with_bootstrap():
+    rewards = torch.tensor([[1.0], [0.0], [2.0]])
+    done = torch.zeros(3, 1, dtype=torch.bool)
+    returns = discounted_returns(rewards, done, torch.tensor([10.0]), GAMMA)
+    # R2 = 2 + .9*10 = 11 ; R1 = 0 + .9*11 = 9.9 ; R0 = 1 + .9*9.9 = 9.91
+    torch.testing.assert_close(returns[:, 0], torch.tensor([9.91, 9.9, 11.0]))
+
+
+def test_n_step_return_three_steps_ending_in_a_terminal():
+    rewards = torch.tensor([[-0.01], [-0.01], [1.0]])
+    done = torch.tensor([[False], [False], [True]])
+    returns = discounted_returns(rewards, done, torch.tensor([10.0]), GAMMA)  # bootstrap ignored
+    # R2 = 1 ; R1 = -.01 + .9 = .89 ; R0 = -.01 + .9*.89 = .791
+    torch.testing.assert_close(returns[:, 0], torch.tensor([0.791, 0.89, 1.0]))
+
+
+def test_episode_end_inside_a_rollout_cuts_the_return():
+    rewards = torch.tensor([[1.0], [5.0], [2.0]])
+    done = torch.tensor([[True], [False], [False]])
+    returns = discounted_returns(rewards, done, torch.tensor([10.0]), GAMMA)
+    torch.testing.assert_close(returns[:, 0], torch.tensor([1.0, 5.0 + 0.9 * 11.0, 11.0]))
+
+
+def test_successor_feature_return_three_steps():
+    next_phi = torch.tensor([[[1.0, 0.0]], [[0.0, 1.0]], [[1.0, 1.0]]])  # phi(s1), phi(s2), phi(s3)
+    psi_boot = torch.tensor([[2.0, 4.0]])
+    open_end = successor_returns(next_phi, torch.zeros(3, 1, dtype=torch.bool), psi_boot, GAMMA)
+    # R2 = [1,1] + .9*[2,4] = [2.8, 4.6] ; R1 = [0,1] + .9*R2 = [2.52, 5.14] ; R0 = [1,0] + .9*R1 = [3.268, 4.626]
+    torch.testing.assert_close(open_end[:, 0], torch.tensor([[3.268, 4.626], [2.52, 5.14], [2.8, 4.6]]))
+    terminal = successor_returns(next_phi, torch.tensor([[False], [False], [True]]), psi_boot, GAMMA)
+    # the goal's phi is still counted at the terminal step: R2 = [1,1] ; R1 = [.9,1.9] ; R0 = [1.81,1.71]
+    torch.testing.assert_close(terminal[:, 0], torch.tensor([[1.81, 1.71], [0.9, 1.9], [1.0, 1.0]]))
+
+
+@pytest.mark.parametrize("agent", ["usf", "sfdp", "vusfa"])
+def test_value_is_psi_dot_omega(agent):
+    torch.manual_seed(0)
+    net = build_network(agent, 16, 2, 2).eval()
+    state, goal, scene = torch.randn(3, 2, 16), torch.randn(3, 2, 16), torch.tensor([0, 1, 1])
+    out = net(state, goal, scene)
+    code = net.gaussian(goal)[0] if agent == "vusfa" else net.encode(goal)
+    torch.testing.assert_close(out.value, (out.psi * net.omega(code)).sum(dim=1))
+
+
+@pytest.mark.parametrize("agent", ["sfdp", "vusfa"])
+def test_no_policy_gradient_reaches_the_psi_head(agent):
+    torch.manual_seed(0)
+    net = build_network(agent, 16, 2, 1)
+    out = net(torch.randn(4, 2, 16), torch.randn(4, 2, 16), torch.zeros(4, dtype=torch.long))
+    policy_only = torch.log_softmax(out.logits, dim=1)[:, 0].sum()
+    policy_only.backward()
+    psi_head = net.branches[0].psi
+    assert psi_head.weight.grad is None or torch.count_nonzero(psi_head.weight.grad) == 0
+    assert net.branches[0].policy_hidden.weight.grad.abs().sum() > 0  # the policy itself did learn
+
+
+def test_usf_policy_is_not_psi_dependent():
+    net = build_network("usf", 16, 2, 1)
+    assert not net.branches[0].psi_dependent_policy
+
+
+def test_beta_dual_ascent_and_its_clamp():
+    assert dual_ascent_beta(0.5, kl=0.7, info_budget=0.2, step=0.1) == pytest.approx(0.55)
+    assert dual_ascent_beta(0.5, kl=0.1, info_budget=0.2, step=0.1) == pytest.approx(0.49)
+    assert dual_ascent_beta(0.001, kl=0.0, info_budget=0.2, step=0.1) == 0.0  # clamped at 0
+
+
+def test_beta_gets_no_gradient_but_weights_the_bottleneck():
+    net = build_network("vusfa", 16, 1, 1)
+    out = net(torch.randn(4, 1, 16), torch.randn(4, 1, 16), torch.zeros(4, dtype=torch.long))
+    args = (out, torch.zeros(4, dtype=torch.long), torch.zeros(4), LossWeights())
+    with_beta, without = a3c_loss(*args, beta=2.0), a3c_loss(*args, beta=0.0)
+    torch.testing.assert_close(with_beta.total - without.total, 2.0 * (out.kl - 0.2))
+    assert all(p is not None for p in net.parameters())  # beta is a float outside the parameters
+
+
+def test_shared_rmsprop_step_by_hand():
+    w = torch.nn.Parameter(torch.tensor([1.0, -2.0]))
+    opt = SharedRMSProp([w], alpha=0.99, eps=0.1)
+    opt.step([torch.tensor([2.0, 0.5])], lr=0.1)
+    # ms = .99*1 + .01*g^2 = [1.03, 0.9925] ; w -= .1*g/sqrt(ms+.1)
+    torch.testing.assert_close(opt.square_avg[0], torch.tensor([1.03, 0.9925]))
+    torch.testing.assert_close(w.detach(), torch.tensor([1.0 - 0.2 / 1.0630146, -2.0 - 0.05 / 1.0452272]))
+    opt.step([None], lr=0.1)  # a branch without gradient is left alone
+    torch.testing.assert_close(opt.square_avg[0], torch.tensor([1.03, 0.9925]))
+
+
+def test_per_tensor_clipping():
+    big, small = torch.tensor([30.0, 40.0]), torch.tensor([3.0, 4.0])  # norms 50 and 5
+    clipped = clip_per_tensor([big, small, None], max_norm=40.0)
+    torch.testing.assert_close(clipped[0], torch.tensor([24.0, 32.0]))
+    torch.testing.assert_close(clipped[1], small)  # not by global norm: the small one is untouched
+    assert clipped[2] is None
+
+
+def test_learning_rate_anneals_linearly_to_zero():
+    assert annealed_lr(7e-4, 0, 100) == pytest.approx(7e-4)
+    assert annealed_lr(7e-4, 25, 100) == pytest.approx(5.25e-4)
+    assert annealed_lr(7e-4, 150, 100) == 0.0
+
+
+@pytest.mark.parametrize("agent", AGENTS)
+def test_checkpoint_round_trip_gives_identical_outputs(agent, tmp_path):
+    dim = 110 * 110 if agent == "zhu-cnn" else 16
+    torch.manual_seed(0)
+    net = build_network(agent, dim, 2, 2).eval()
+    opt = SharedRMSProp(net.parameters())
+    state, goal, scene = torch.rand(3, 2, dim), torch.rand(3, 2, dim), torch.tensor([0, 1, 0])
+    out = net(state, goal, scene)
+    out.logits.sum().backward()
+    opt.step([p.grad for p in net.parameters()], lr=1e-3)
+    path = save_checkpoint(tmp_path / "ckpt.pt", {"model": net.state_dict(), "optimizer": opt.state_dict(), "beta": 0.25, "frames": 7})
+    loaded = load_checkpoint(path)
+    assert torch.load(path, weights_only=True)["frames"] == 7
+    twin = build_network(agent, dim, 2, 2).eval()
+    twin.load_state_dict(loaded["model"])
+    twin_opt = SharedRMSProp(twin.parameters())
+    twin_opt.load_state_dict(loaded["optimizer"])
+    for a, b in zip(net(state, goal, scene), twin(state, goal, scene)):
+        if a is not None:
+            torch.testing.assert_close(a, b, rtol=0, atol=0)
+    for a, b in zip(opt.square_avg, twin_opt.square_avg):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    assert loaded["beta"] == 0.25

@@ -1,0 +1,77 @@
+"""`usfnav train`: a real run writes its config, checkpoints and summary, resumes, and learns."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from common.scenes.format import load_scene
+from common.training.config import load_config
+from common.training.hogwild import HogwildTrainer
+
+FAST = ["--set", "history=1", "--set", "workers=2", "--set", "envs_per_worker=4", "--set", "status_seconds=0.5"]
+
+
+def usfnav(*args: str, timeout: int = 600) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "common.cli", *args], capture_output=True, text=True, timeout=timeout)
+
+
+def test_train_writes_config_checkpoint_and_summary_then_resumes(tiny_dir, tmp_path):
+    run = tmp_path / "run"
+    first = usfnav("train", "--agent", "vusfa", "--scenes", str(tiny_dir), "--frames", "1500", "--out", str(run), *FAST)
+    assert first.returncode == 0, first.stderr
+    assert "frames/s" in first.stdout and "beta" in first.stdout  # status lines, with vusfa's beta
+    config = load_config(run / "config.toml")
+    assert config.agent == "vusfa" and config.history == 1 and config.frames == 1500
+    checkpoint = torch.load(run / "checkpoint.pt", weights_only=True)
+    assert checkpoint["frames"] >= 1500 and checkpoint["updates"] > 0 and checkpoint["beta"] >= 0.0
+    assert "square_avg" in checkpoint["optimizer"] and checkpoint["config"]["agent"] == "vusfa"
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["agent"] == "vusfa" and summary["frames"] == checkpoint["frames"]
+    assert {"frames_per_second", "updates", "wall_seconds", "tasks"} <= set(summary)
+    goals = load_scene(next(tiny_dir.glob("*.h5"))).training_goals
+    assert [t["goal"] for t in summary["tasks"]] == list(goals)
+    assert all({"mean_length_last_100", "mean_shortest_last_100"} <= set(t) for t in summary["tasks"])
+
+    again = usfnav("train", "--agent", "vusfa", "--scenes", str(tiny_dir), "--frames", "3000", "--out", str(run), "--resume", *FAST)
+    assert again.returncode == 0, again.stderr
+    resumed = torch.load(run / "checkpoint.pt", weights_only=True)
+    assert resumed["frames"] >= 3000 and resumed["updates"] > checkpoint["updates"]
+    assert resumed["frames"] - checkpoint["frames"] < 3000  # continued, not restarted
+
+
+def test_goals_on_the_command_line_and_bad_input(tiny_dir, tmp_path):
+    bad = usfnav("train", "--agent", "zhu", "--scenes", str(tiny_dir), "--goals", "kitchen:3", "--out", str(tmp_path))
+    assert bad.returncode == 2 and "SCENE:STATE" in bad.stderr and "Traceback" not in bad.stderr
+    unknown = usfnav("train", "--agent", "zhu", "--scenes", str(tiny_dir), "--set", "learning_rate=1", "--out", str(tmp_path))
+    assert unknown.returncode == 2 and "unknown config keys: learning_rate" in unknown.stderr
+    ok = usfnav("train", "--agent", "zhu", "--scenes", str(tiny_dir), "--goals", "tiny_living_room:3", "--frames", "200", "--out", str(tmp_path / "one"), *FAST)
+    assert ok.returncode == 0, ok.stderr
+    assert [t["goal"] for t in json.loads((tmp_path / "one" / "summary.json").read_text())["tasks"]] == [3]
+
+
+def learns(agent: str, tiny_dir, out, minutes: float) -> dict:
+    """Train until the mean length over the last 100 episodes of every goal is within 1.5x optimal."""
+    scenes = [load_scene(p) for p in sorted(tiny_dir.glob("*.h5"))]
+    tasks = [(0, g) for g in scenes[0].training_goals]
+    config = load_config(None, {"agent": agent, "history": 1, "workers": 1, "envs_per_worker": 32, "lr": 0.002, "frames": 3_000_000, "minutes": minutes, "target_ratio": 1.5, "status_seconds": 30})
+    summary = HogwildTrainer(config, scenes, tasks, out).run(log=print)
+    for task in summary["tasks"]:
+        assert task["episodes"] >= 100
+        assert task["mean_length_last_100"] <= 1.5 * task["mean_shortest_last_100"], task
+    return summary
+
+
+@pytest.mark.parametrize("agent", ["zhu", "sfdp", "vusfa"])
+def test_agent_learns_the_tiny_scene(agent, tiny_dir, tmp_path):
+    assert learns(agent, tiny_dir, tmp_path, minutes=6)["reached_target"]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("agent", ["usf", "zhu-cnn"])
+def test_slow_agent_learns_the_tiny_scene(agent, tiny_dir, tmp_path):
+    assert learns(agent, tiny_dir, tmp_path, minutes=20)["reached_target"]
