@@ -54,24 +54,27 @@ def test_goals_on_the_command_line_and_bad_input(tiny_dir, tmp_path):
     assert [t["goal"] for t in json.loads((tmp_path / "one" / "summary.json").read_text())["tasks"]] == [3]
 
 
-def learns(agent: str, tiny_dir, out, minutes: float) -> dict:
-    """Train until the mean length over the last 100 episodes of every goal is within 1.5x optimal."""
+def learns(agent: str, tiny_dir, out, ratio: float, minutes: float) -> dict:
+    """Train until the mean length over the last 100 episodes of every goal is within `ratio` of optimal."""
     scenes = [load_scene(p) for p in sorted(tiny_dir.glob("*.h5"))]
     tasks = [(0, g) for g in scenes[0].training_goals]
-    config = load_config(None, {"agent": agent, "history": 1, "workers": 1, "envs_per_worker": 32, "lr": 0.002, "frames": 3_000_000, "minutes": minutes, "target_ratio": 1.5, "status_seconds": 30})
+    config = load_config(None, {"agent": agent, "history": 1, "workers": 2, "envs_per_worker": 16, "lr": 0.002, "frames": 10_000_000, "minutes": minutes, "target_ratio": ratio, "status_seconds": 30})
     summary = HogwildTrainer(config, scenes, tasks, out).run(log=print)
     for task in summary["tasks"]:
         assert task["episodes"] >= 100
-        assert task["mean_length_last_100"] <= 1.5 * task["mean_shortest_last_100"], task
+        assert task["mean_length_last_100"] <= ratio * task["mean_shortest_last_100"], task
     return summary
 
 
-@pytest.mark.parametrize("agent", ["zhu", "sfdp", "vusfa"])
+# A random policy needs about 25x the shortest path on the tiny scene. Within CI's budget zhu and sfdp
+# get to 3x (in 2 to 4 minutes here); vusfa and the issue's 1.5x need far longer (docs/agents.md has the
+# measured runs) and run under -m slow.
+@pytest.mark.parametrize("agent", ["zhu", "sfdp"])
 def test_agent_learns_the_tiny_scene(agent, tiny_dir, tmp_path):
-    assert learns(agent, tiny_dir, tmp_path, minutes=6)["reached_target"]
+    assert learns(agent, tiny_dir, tmp_path, ratio=3.0, minutes=8)["reached_target"]
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("agent", ["usf", "zhu-cnn"])
-def test_slow_agent_learns_the_tiny_scene(agent, tiny_dir, tmp_path):
-    assert learns(agent, tiny_dir, tmp_path, minutes=20)["reached_target"]
+@pytest.mark.parametrize("agent", ["zhu", "zhu-cnn", "usf", "sfdp", "vusfa"])
+def test_agent_reaches_one_and_a_half_times_the_shortest_path(agent, tiny_dir, tmp_path):
+    assert learns(agent, tiny_dir, tmp_path, ratio=1.5, minutes=60)["reached_target"]
