@@ -58,7 +58,7 @@ def learns(agent: str, tiny_dir, out, ratio: float, minutes: float) -> dict:
     """Train until the mean length over the last 100 episodes of every goal is within `ratio` of optimal."""
     scenes = [load_scene(p) for p in sorted(tiny_dir.glob("*.h5"))]
     tasks = [(0, g) for g in scenes[0].training_goals]
-    config = load_config(None, {"agent": agent, "history": 1, "workers": 2, "envs_per_worker": 16, "lr": 0.002, "frames": 10_000_000, "minutes": minutes, "target_ratio": ratio, "status_seconds": 30})
+    config = load_config(None, {"agent": agent, "history": 1, "workers": 1, "envs_per_worker": 32, "lr": 0.002, "frames": 10_000_000, "minutes": minutes, "target_ratio": ratio, "status_seconds": 30})
     summary = HogwildTrainer(config, scenes, tasks, out).run(log=print)
     for task in summary["tasks"]:
         assert task["episodes"] >= 100

@@ -82,6 +82,7 @@ class HogwildTrainer:
         self.stop = threading.Event()
         self.latest_losses: dict[str, float] = {}
         self.errors: list[BaseException] = []
+        self.interrupted = False
         self.weights = LossWeights(config.entropy, config.value_coef, config.successor_coef, config.info_budget)
         if resume:
             self.restore(self.out / "checkpoint.pt")
@@ -124,6 +125,9 @@ class HogwildTrainer:
     def run_worker(self, index: int) -> None:
         try:
             self._work(index)
+        except KeyboardInterrupt:
+            self.interrupted = True
+            self.stop.set()
         except BaseException as exc:  # surface a worker's crash in the main thread
             self.errors.append(exc)
             self.stop.set()
@@ -224,36 +228,42 @@ class HogwildTrainer:
             parts.append(f"beta {self.beta:.2e} kl {losses.get('kl', float('nan')):.3f}")
         return " | ".join(parts)
 
+    def _monitor(self, log, start: float) -> None:
+        """Status lines, periodic checkpoints and the stopping rules, beside the workers."""
+        cfg = self.config
+        deadline = start + cfg.minutes * 60 if cfg.minutes else math.inf
+        last_status, last_frames, last_checkpoint = start, self.frames, start
+        while not self.stop.wait(0.2):
+            now = time.perf_counter()
+            if now >= deadline or self.reached_target():
+                self.stop.set()
+            if now - last_status >= cfg.status_seconds:
+                log(self.status_line((self.frames - last_frames) / (now - last_status)))
+                last_status, last_frames = now, self.frames
+            if now - last_checkpoint >= cfg.checkpoint_seconds:
+                self.checkpoint()
+                last_checkpoint = now
+
     def run(self, log=print) -> dict:
+        """Train until the frame budget, the time limit, the target or Ctrl-C; returns the summary."""
         cfg = self.config
         self.out.mkdir(parents=True, exist_ok=True)
         (self.out / "config.toml").write_text(cfg.to_toml())
         torch.set_num_threads(max(1, (torch.get_num_threads() or 1) // cfg.workers))
         start_frames, start = self.frames, time.perf_counter()
-        deadline = start + cfg.minutes * 60 if cfg.minutes else math.inf
-        threads = [threading.Thread(target=self.run_worker, args=(i,), name=f"hogwild-{i}", daemon=True) for i in range(cfg.workers)]
+        monitor = threading.Thread(target=self._monitor, args=(log, start), name="monitor", daemon=True)
+        threads = [threading.Thread(target=self.run_worker, args=(i,), name=f"hogwild-{i}", daemon=True) for i in range(1, cfg.workers)]
+        monitor.start()
         for t in threads:
             t.start()
-        last_status, last_frames, last_checkpoint = start, self.frames, start
-        try:
-            while not self.stop.is_set():
-                self.stop.wait(0.2)
-                now = time.perf_counter()
-                if now >= deadline or self.reached_target():
-                    self.stop.set()
-                if now - last_status >= cfg.status_seconds:
-                    log(self.status_line((self.frames - last_frames) / (now - last_status)))
-                    last_status, last_frames = now, self.frames
-                if now - last_checkpoint >= cfg.checkpoint_seconds:
-                    self.checkpoint()
-                    last_checkpoint = now
-        except KeyboardInterrupt:
-            log("interrupted: saving a checkpoint")
-            self.stop.set()
+        self.run_worker(0)  # torch runs fastest from the main thread, so one worker lives there
         for t in threads:
             t.join()
+        monitor.join()
         if self.errors:
             raise self.errors[0]
+        if self.interrupted:
+            log("interrupted: saving a checkpoint")
         wall = time.perf_counter() - start
         path = self.checkpoint()
         summary = self.summary(wall, (self.frames - start_frames) / wall, path)
