@@ -49,7 +49,8 @@ def test_goals_on_the_command_line_and_bad_input(tiny_dir, tmp_path):
     assert bad.returncode == 2 and "SCENE:STATE" in bad.stderr and "Traceback" not in bad.stderr
     unknown = usfnav("train", "--agent", "zhu", "--scenes", str(tiny_dir), "--set", "learning_rate=1", "--out", str(tmp_path))
     assert unknown.returncode == 2 and "unknown config keys: learning_rate" in unknown.stderr
-    ok = usfnav("train", "--agent", "zhu", "--scenes", str(tiny_dir), "--goals", "tiny_living_room:3", "--frames", "200", "--out", str(tmp_path / "one"), *FAST)
+    # short episodes cut by truncation exercise the bootstrap from the state an episode stopped in
+    ok = usfnav("train", "--agent", "sfdp", "--scenes", str(tiny_dir), "--goals", "tiny_living_room:3", "--frames", "600", "--out", str(tmp_path / "one"), "--set", "max_episode_steps=8", "--set", "time_limit_terminal=false", *FAST)
     assert ok.returncode == 0, ok.stderr
     assert [t["goal"] for t in json.loads((tmp_path / "one" / "summary.json").read_text())["tasks"]] == [3]
 

@@ -179,10 +179,11 @@ class HogwildTrainer:
             steps = len(states)
             rewards_t = torch.stack(rewards).to(device)
             done_t = torch.stack(dones).to(device)
+            cut = torch.from_numpy(np.stack([t for _, t in next_ids])).to(device)
             with torch.no_grad():
                 boot = local(features(ids), goal, scene)
-                nxt = local(features(np.concatenate([n for n, _ in next_ids])), goal.repeat(steps, 1, 1), scene.repeat(steps))
-            cut = torch.from_numpy(np.stack([t for _, t in next_ids])).to(device)
+                if successor or cut.any():  # phi of every next state, or values where an episode was cut
+                    nxt = local(features(np.concatenate([n for n, _ in next_ids])), goal.repeat(steps, 1, 1), scene.repeat(steps))
             if cut.any():  # a time-limit truncation is not a terminal: bootstrap from the state it stopped in
                 rewards_t = rewards_t + cfg.gamma * cut * nxt.value.view(steps, -1)
             returns = discounted_returns(rewards_t, done_t | cut, boot.value, cfg.gamma)
