@@ -184,6 +184,25 @@ def cmd_train(args) -> int:
     return 0
 
 
+def cmd_pretrain(args) -> int:
+    """Algorithm 11: pre-train phi (autoencoder with dynamics losses) and omega on expert rollouts."""
+    from common.agents.pretrain import pretrain
+    from common.training.checkpoint import save_checkpoint
+
+    scenes = [load_scene(p) for p in scene_paths(args.scenes)]
+    tasks = _parse_goals(args.goals, scenes) if args.goals else [(i, g) for i, s in enumerate(scenes) for g in s.training_goals]
+    if not tasks:
+        raise ValueError("no training goals: the scenes store none, so pass --goals SCENE:STATE,...")
+    tables = [scene.grey_frames() for scene in scenes]
+    result = pretrain(scenes, tasks, tables, args.history, args.steps, args.batch, args.lr, args.seed)
+    result["scenes"] = [{"name": s.name, "content_hash": s.content_hash} for s in scenes]
+    save_checkpoint(args.out, result)
+    print(f"pre-trained on {result['transitions']} expert transitions for {args.steps} steps; wrote {args.out}")
+    for key in result["final_losses"]:
+        print(f"  {key:<17} {result['first_losses'][key]:.4f} -> {result['final_losses'][key]:.4f}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     fmt = argparse.ArgumentDefaultsHelpFormatter
     parser = argparse.ArgumentParser(prog="usfnav", description="Distributed deep RL for target-driven visual navigation (Universal Successor Features agents).", formatter_class=fmt)
@@ -206,6 +225,17 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override one config value, e.g. --set envs_per_worker=16")
     train.add_argument("--resume", action="store_true", help="continue from RUN_DIR/checkpoint.pt")
     train.set_defaults(func=cmd_train)
+
+    pre = sub.add_parser("pretrain", help="pre-train phi and omega for usf-ma and usf-hybrid (Algorithm 11)", description="Collect every shortest path from every start to each training goal, then train the convolutional autoencoder (reconstruction + forward- + inverse-dynamics losses, Eq. 6.4) and the omega network (reward regression, Eq. 6.6) on them with Adam. usf-ma and usf-hybrid load the file: usfnav train --agent usf-ma --set pretrained=FILE.", formatter_class=fmt)
+    pre.add_argument("--scenes", required=True, help="folder of scene dumps with observations, or one file")
+    pre.add_argument("--out", required=True, help="file to write (e.g. runs/pretrained.pt)")
+    pre.add_argument("--goals", help="SCENE:STATE,... goals (default: the scene files' training goals)")
+    pre.add_argument("--history", type=int, default=4, help="stacked frames; must match the agent's history")
+    pre.add_argument("--steps", type=int, default=2000, help="gradient steps")
+    pre.add_argument("--batch", type=int, default=64, help="transitions per step")
+    pre.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate")
+    pre.add_argument("--seed", type=int, default=0)
+    pre.set_defaults(func=cmd_pretrain)
 
     scenes = sub.add_parser("scenes", help="inspect, generate and featurise scene dumps", description="Scene dumps in the AI2-THOR HDF5 layout (one row per grid location and heading).", formatter_class=fmt)
     scenes_sub = scenes.add_subparsers(dest="scenes_command", required=True, metavar="SUBCOMMAND")

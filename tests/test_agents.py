@@ -6,7 +6,8 @@ import pytest
 import torch
 
 from common.agents.losses import LossWeights, a3c_loss, discounted_returns, dual_ascent_beta, successor_returns
-from common.agents.networks import AGENTS, build_network
+from common.agents.networks import AGENTS, FRAME_INPUT_AGENTS, PRETRAINED_AGENTS, build_network
+from common.agents.pretrain import OmegaNetwork, StateAutoencoder
 from common.agents.optim import SharedRMSProp, annealed_lr, clip_per_tensor
 from common.training.checkpoint import load_checkpoint, save_checkpoint
 
@@ -114,11 +115,16 @@ def test_learning_rate_anneals_linearly_to_zero():
     assert annealed_lr(7e-4, 150, 100) == 0.0
 
 
+def random_pretrained(history: int) -> dict:
+    return {"history": history, "autoencoder": StateAutoencoder(history).state_dict(), "omega": OmegaNetwork(history).state_dict()}
+
+
 @pytest.mark.parametrize("agent", AGENTS)
 def test_checkpoint_round_trip_gives_identical_outputs(agent, tmp_path):
-    dim = 110 * 110 if agent == "zhu-cnn" else 16
+    dim = 110 * 110 if agent in FRAME_INPUT_AGENTS else 16
     torch.manual_seed(0)
-    net = build_network(agent, dim, 2, 2).eval()
+    pretrained = random_pretrained(2) if agent in PRETRAINED_AGENTS else None
+    net = build_network(agent, dim, 2, 2, pretrained).eval()
     opt = SharedRMSProp(net.parameters())
     state, goal, scene = torch.rand(3, 2, dim), torch.rand(3, 2, dim), torch.tensor([0, 1, 0])
     out = net(state, goal, scene)
@@ -127,7 +133,7 @@ def test_checkpoint_round_trip_gives_identical_outputs(agent, tmp_path):
     path = save_checkpoint(tmp_path / "ckpt.pt", {"model": net.state_dict(), "optimizer": opt.state_dict(), "beta": 0.25, "frames": 7})
     loaded = load_checkpoint(path)
     assert torch.load(path, weights_only=True)["frames"] == 7
-    twin = build_network(agent, dim, 2, 2).eval()
+    twin = build_network(agent, dim, 2, 2, random_pretrained(2) if pretrained else None).eval()
     twin.load_state_dict(loaded["model"])
     twin_opt = SharedRMSProp(twin.parameters())
     twin_opt.load_state_dict(loaded["optimizer"])
@@ -137,3 +143,20 @@ def test_checkpoint_round_trip_gives_identical_outputs(agent, tmp_path):
     for a, b in zip(opt.square_avg, twin_opt.square_avg):
         torch.testing.assert_close(a, b, rtol=0, atol=0)
     assert loaded["beta"] == 0.25
+
+
+def test_usf_ma_advantage_is_the_successor_td_error_through_omega():
+    from common.agents.losses import pretrained_successor_loss
+    from common.agents.networks import AgentOutput
+
+    omega = torch.tensor([[1.0, 2.0]])
+    out = AgentOutput(torch.zeros(1, 4, requires_grad=True), torch.tensor([0.5]), torch.tensor([[1.0, 1.0]]), None, None, omega)
+    next_phi, next_psi = torch.tensor([[0.5, 0.0]]), torch.tensor([[2.0, 1.0]])
+    args = (out, torch.tensor([0]), torch.tensor([0.0]), next_phi, next_psi, torch.tensor([False]), torch.tensor([3.0]), torch.tensor([[0.0, 0.0]]), LossWeights(entropy=0.0, value=0.5, successor=0.1))
+    # A_psi = ([0.5, 0] + 0.9 [2, 1] - [1, 1]) . [1, 2] = 1.3 - 0.2 = 1.1; log pi(a) = log 1/4
+    ma = pretrained_successor_loss(*args, gamma=0.9, hybrid_lambda=None)
+    torch.testing.assert_close(ma.policy, -torch.log(torch.tensor(0.25)) * 1.1)
+    # hybrid: lambda A_psi + (R - V) = 0.5 * 1.1 + 2.5 ; value loss 0.5 * (3 - 0.5)^2
+    hybrid = pretrained_successor_loss(*args, gamma=0.9, hybrid_lambda=0.5)
+    torch.testing.assert_close(hybrid.policy, -torch.log(torch.tensor(0.25)) * (0.55 + 2.5))
+    torch.testing.assert_close(hybrid.value, torch.tensor(0.5 * 2.5**2))

@@ -9,6 +9,7 @@ import sys
 import pytest
 import torch
 
+from common.agents.networks import AGENTS, PRETRAINED_AGENTS
 from common.scenes.format import load_scene
 from common.training.config import load_config
 from common.training.hogwild import HogwildTrainer
@@ -59,7 +60,11 @@ def learns(agent: str, tiny_dir, out, ratio: float, minutes: float) -> dict:
     """Train until the mean length over the last 100 episodes of every goal is within `ratio` of optimal."""
     scenes = [load_scene(p) for p in sorted(tiny_dir.glob("*.h5"))]
     tasks = [(0, g) for g in scenes[0].training_goals]
-    config = load_config(None, {"agent": agent, "history": 1, "workers": 1, "envs_per_worker": 32, "lr": 0.002, "frames": 10_000_000, "minutes": minutes, "target_ratio": ratio, "status_seconds": 30})
+    settings = {"agent": agent, "history": 1, "workers": 1, "envs_per_worker": 32, "lr": 0.002, "frames": 10_000_000, "minutes": minutes, "target_ratio": ratio, "status_seconds": 30}
+    if agent in PRETRAINED_AGENTS:
+        settings["pretrained"] = str(out / "pretrained.pt")
+        assert usfnav("pretrain", "--scenes", str(tiny_dir), "--out", settings["pretrained"], "--history", "1", timeout=3600).returncode == 0
+    config = load_config(None, settings)
     summary = HogwildTrainer(config, scenes, tasks, out).run(log=print)
     for task in summary["tasks"]:
         assert task["episodes"] >= 100
@@ -76,6 +81,28 @@ def test_agent_learns_the_tiny_scene(agent, tiny_dir, tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("agent", ["zhu", "zhu-cnn", "usf", "sfdp", "vusfa"])
+@pytest.mark.parametrize("agent", AGENTS)
 def test_agent_reaches_one_and_a_half_times_the_shortest_path(agent, tiny_dir, tmp_path):
     assert learns(agent, tiny_dir, tmp_path, ratio=1.5, minutes=60)["reached_target"]
+
+
+def test_pretraining_feeds_usf_ma_and_usf_hybrid(tiny_dir, tmp_path):
+    pretrained = tmp_path / "pretrained.pt"
+    result = usfnav("pretrain", "--scenes", str(tiny_dir), "--out", str(pretrained), "--history", "1", "--steps", "40", "--batch", "16")
+    assert result.returncode == 0, result.stderr
+    assert "pretraining phi and omega" in result.stderr  # progress bar
+    saved = torch.load(pretrained, weights_only=True)
+    assert saved["transitions"] > 0 and saved["history"] == 1
+    for key in ("reconstruction", "inverse_dynamics", "reward"):
+        assert saved["final_losses"][key] < saved["first_losses"][key], key  # it learned something
+    for agent in ("usf-ma", "usf-hybrid"):
+        run = tmp_path / agent
+        trained = usfnav("train", "--agent", agent, "--scenes", str(tiny_dir), "--frames", "200", "--out", str(run), "--set", f"pretrained={pretrained}", *FAST)
+        assert trained.returncode == 0, trained.stderr
+        state = torch.load(run / "checkpoint.pt", weights_only=True)
+        # phi is frozen: the autoencoder's weights are exactly the pre-trained ones
+        for key, value in saved["autoencoder"].items():
+            torch.testing.assert_close(state["model"][f"autoencoder.{key}"], value, rtol=0, atol=0)
+        assert any(not torch.equal(state["model"][f"omega_net.{k}"], v) for k, v in saved["omega"].items())  # omega keeps learning
+    missing = usfnav("train", "--agent", "usf-ma", "--scenes", str(tiny_dir), "--frames", "100", "--out", str(tmp_path / "x"), *FAST)
+    assert missing.returncode == 2 and "usfnav pretrain" in missing.stderr

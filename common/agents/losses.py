@@ -79,3 +79,27 @@ def a3c_loss(out: AgentOutput, actions: torch.Tensor, returns: torch.Tensor, wei
 def dual_ascent_beta(beta: float, kl: float, info_budget: float, step: float) -> float:
     """beta <- max(0, beta + step * (KL - I_c)): the Lagrange multiplier of the bottleneck's constraint."""
     return max(0.0, beta + step * (kl - info_budget))
+
+
+def pretrained_successor_loss(out: AgentOutput, actions: torch.Tensor, rewards: torch.Tensor, next_phi: torch.Tensor, next_psi: torch.Tensor, done: torch.Tensor, returns: torch.Tensor, sf_returns: torch.Tensor, weights: LossWeights, gamma: float, hybrid_lambda: float | None) -> LossTerms:
+    """usf-ma (Algorithm 12) and, with ``hybrid_lambda``, usf-hybrid (Algorithm 13), on flattened samples.
+
+    A_psi = [phi(s_{t+1}) + gamma psi(s_{t+1}) - psi(s_t)] . omega, the successor-feature TD error seen
+    through the reward vector; the hybrid uses lambda A_psi + (R - V). psi regresses its return
+    (weight `successor`, 0.1 here), the hybrid's value head the n-step return (weight `value`), and omega
+    keeps regressing rewards on phi (Eq. 6.6).
+    """
+    keep = (~done).to(next_psi.dtype)[:, None]
+    psi, omega = out.psi.detach(), out.omega.detach()
+    advantage = ((next_phi + gamma * keep * next_psi - psi) * omega).sum(dim=1)
+    value = torch.zeros((), device=returns.device)
+    if hybrid_lambda is not None:
+        advantage = hybrid_lambda * advantage + (returns - out.value.detach())
+        value = weights.value * (returns - out.value).pow(2).sum()
+    log_probs = F.log_softmax(out.logits, dim=1)
+    entropy = -(log_probs.exp() * log_probs).sum(dim=1)
+    policy = -(log_probs.gather(1, actions[:, None]).squeeze(1) * advantage + weights.entropy * entropy).sum()
+    successor = weights.successor * (sf_returns - out.psi).pow(2).mean()
+    reward_regression = ((next_phi * out.omega).sum(dim=1) - rewards).pow(2).mean()
+    total = policy + value + successor + reward_regression
+    return LossTerms(total, policy, value, entropy.mean().detach(), successor, None)

@@ -25,6 +25,7 @@ class AgentOutput(NamedTuple):
     psi: torch.Tensor | None = None  # (B, 512) successor features
     phi: torch.Tensor | None = None  # (B, 512) state features the SF return accumulates
     kl: torch.Tensor | None = None  # scalar: the variational bottleneck's mean KL
+    omega: torch.Tensor | None = None  # (B, 512) reward vector, for agents that regress rewards on phi
 
 
 def linear(fan_in: int, fan_out: int) -> nn.Linear:
@@ -186,8 +187,54 @@ class VUSFA(UniversalSuccessor):
         return self.heads(mu_s, mu_g, z_goal, scene, kl)
 
 
-def build_network(agent: str, feature_dim: int, history: int, num_scenes: int) -> nn.Module:
-    """The network of an agent, by its name."""
+class PretrainedBranch(nn.Module):
+    def __init__(self, value_head: bool):
+        super().__init__()
+        self.fc3, self.psi, self.policy = linear(HIDDEN, HIDDEN), linear(HIDDEN, HIDDEN), linear(HIDDEN, NUM_ACTIONS)
+        self.value = linear(HIDDEN, 1) if value_head else None
+
+    def forward(self, fused):
+        h = F.relu(self.fc3(fused))
+        value = self.value(h).squeeze(-1) if self.value is not None else torch.zeros(h.shape[0], device=h.device)
+        return self.policy(h), self.psi(h), value
+
+
+class PretrainedSuccessor(nn.Module):
+    """USF-A3C of Ma et al. (`usf-ma`) and the hybrid (`usf-hybrid`) on a pre-trained, frozen phi.
+
+    phi comes from the autoencoder of `usfnav pretrain` and never changes; omega starts from its
+    pre-trained reward regression and keeps learning. The advantage is the successor-feature TD error
+    projected on omega (and, for the hybrid, plus the usual A3C advantage of its value head).
+    """
+
+    def __init__(self, feature_dim: int, history: int, num_scenes: int, pretrained: dict | None, value_head: bool):
+        super().__init__()
+        from common.agents.pretrain import OmegaNetwork, StateAutoencoder
+
+        if pretrained is None:
+            raise ValueError("usf-ma and usf-hybrid need a pre-trained phi and omega: run `usfnav pretrain` and pass --set pretrained=FILE")
+        if pretrained["history"] != history:
+            raise ValueError(f"the pre-trained representation stacks {pretrained['history']} frames, the config asks for history {history}")
+        self.autoencoder = StateAutoencoder(history, int(math.isqrt(feature_dim)))
+        self.autoencoder.load_state_dict(pretrained["autoencoder"])
+        self.autoencoder.requires_grad_(False)
+        self.omega_net = OmegaNetwork(history)
+        self.omega_net.load_state_dict(pretrained["omega"])
+        self.fusion = linear(2 * HIDDEN, HIDDEN)
+        self.branches = nn.ModuleList(PretrainedBranch(value_head) for _ in range(num_scenes))
+        self.hybrid = value_head
+
+    def forward(self, state, goal, scene) -> AgentOutput:
+        phi_state, phi_goal = self.autoencoder.phi(state), self.autoencoder.phi(goal)
+        fused = F.relu(self.fusion(torch.cat([phi_state, phi_goal], dim=1)))
+        logits, psi, head_value = per_scene(self.branches, scene, fused)
+        omega = self.omega_net(goal)
+        value = head_value if self.hybrid else (psi * omega).sum(dim=1)
+        return AgentOutput(logits, value, psi, phi_state, None, omega)
+
+
+def build_network(agent: str, feature_dim: int, history: int, num_scenes: int, pretrained: dict | None = None) -> nn.Module:
+    """The network of an agent, by its name; `pretrained` is what `usfnav pretrain` saved."""
     if agent == "zhu":
         return Zhu(feature_dim, history, num_scenes)
     if agent == "zhu-cnn":
@@ -198,11 +245,14 @@ def build_network(agent: str, feature_dim: int, history: int, num_scenes: int) -
         return UniversalSuccessor(feature_dim, history, num_scenes, psi_dependent_policy=True)
     if agent == "vusfa":
         return VUSFA(feature_dim, history, num_scenes)
+    if agent in ("usf-ma", "usf-hybrid"):
+        return PretrainedSuccessor(feature_dim, history, num_scenes, pretrained, value_head=agent == "usf-hybrid")
     raise ValueError(f"unknown agent {agent!r}; choose from {', '.join(AGENTS)}")
 
 
-AGENTS = ("zhu", "zhu-cnn", "usf", "sfdp", "vusfa")
-FRAME_INPUT_AGENTS = ("zhu-cnn",)  # these read 110x110 grey frames instead of resnet_feature
+AGENTS = ("zhu", "zhu-cnn", "usf-ma", "usf-hybrid", "usf", "sfdp", "vusfa")
+FRAME_INPUT_AGENTS = ("zhu-cnn", "usf-ma", "usf-hybrid")  # these read 110x110 grey frames instead of resnet_feature
+PRETRAINED_AGENTS = ("usf-ma", "usf-hybrid")
 
 
 def input_tables(agent: str, scenes) -> list | None:

@@ -22,8 +22,10 @@ class TrainConfig:
     rmsprop_eps: float = 0.1
     grad_clip: float = 40.0  # per tensor
     entropy: float = 0.01
-    value_coef: float = 0.25
-    sf_coef: float | None = None  # None: 0.005 for sfdp, else 0.0005
+    value_coef: float | None = None  # None: 0.5 for usf-hybrid (Algorithm 13), else 0.25
+    sf_coef: float | None = None  # None: 0.005 for sfdp, 0.1 for usf-ma and usf-hybrid, else 0.0005
+    hybrid_lambda: float = 1e-8  # usf-hybrid's weight of A_psi in its advantage
+    pretrained: str = ""  # usf-ma, usf-hybrid: the file `usfnav pretrain` wrote
     info_budget: float = 0.2  # I_c
     beta_step: float = 1e-6  # alpha_beta of the dual ascent
     workers: int = 2  # Hogwild threads
@@ -51,7 +53,13 @@ class TrainConfig:
     def successor_coef(self) -> float:
         if self.sf_coef is not None:
             return self.sf_coef
-        return 0.005 if self.agent == "sfdp" else 0.0005
+        return {"sfdp": 0.005, "usf-ma": 0.1, "usf-hybrid": 0.1}.get(self.agent, 0.0005)
+
+    @property
+    def value_weight(self) -> float:
+        if self.value_coef is not None:
+            return self.value_coef
+        return 0.5 if self.agent == "usf-hybrid" else 0.25
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

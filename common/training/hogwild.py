@@ -20,8 +20,8 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from common.agents.losses import LossWeights, a3c_loss, discounted_returns, dual_ascent_beta, successor_returns
-from common.agents.networks import UniversalSuccessor, build_network, input_tables
+from common.agents.losses import LossWeights, a3c_loss, discounted_returns, dual_ascent_beta, pretrained_successor_loss, successor_returns
+from common.agents.networks import PRETRAINED_AGENTS, PretrainedSuccessor, UniversalSuccessor, build_network, input_tables
 from common.agents.optim import SharedRMSProp, annealed_lr, clip_per_tensor
 from common.env.vector import VectorNavigationEnv
 from common.scenes.format import Scene
@@ -72,7 +72,8 @@ class HogwildTrainer:
         self.device = pick_device(config.device)
         self.input_tables = input_tables(config.agent, self.scenes)
         feature_dim = self.input_tables[0].shape[1] if self.input_tables else self.scenes[0].feature_dim
-        self.net = build_network(config.agent, feature_dim, config.history, len(self.scenes)).to(self.device)
+        pretrained = load_checkpoint(config.pretrained) if config.agent in PRETRAINED_AGENTS and config.pretrained else None
+        self.net = build_network(config.agent, feature_dim, config.history, len(self.scenes), pretrained).to(self.device)
         self.optimizer = SharedRMSProp(self.net.parameters(), config.rmsprop_alpha, config.rmsprop_eps)
         self.beta = 0.0  # the bottleneck's Lagrange multiplier: shared and saved, but never differentiated
         self.frames = 0
@@ -83,7 +84,7 @@ class HogwildTrainer:
         self.latest_losses: dict[str, float] = {}
         self.errors: list[BaseException] = []
         self.interrupted = False
-        self.weights = LossWeights(config.entropy, config.value_coef, config.successor_coef, config.info_budget)
+        self.weights = LossWeights(config.entropy, config.value_weight, config.successor_coef, config.info_budget)
         if resume:
             self.restore(self.out / "checkpoint.pt")
 
@@ -144,7 +145,7 @@ class HogwildTrainer:
         start_distance = info["distance"].copy()
         max_value = np.full(env.num_envs, -np.inf)
         features = lambda ids_: torch.from_numpy(env.features(ids_)).to(device)  # noqa: E731
-        successor = isinstance(local, UniversalSuccessor)
+        successor = isinstance(local, (UniversalSuccessor, PretrainedSuccessor))
 
         while not self.stop.is_set():
             with torch.no_grad():  # sync the local copy with the shared parameters
@@ -194,7 +195,12 @@ class HogwildTrainer:
                 sf_returns = successor_returns(next_phi, done_t | cut, boot.psi, cfg.gamma).flatten(0, 1)
 
             out = local(torch.cat(states), goal.repeat(steps, 1, 1), scene.repeat(steps))
-            loss = a3c_loss(out, torch.cat(actions).to(device), returns.flatten(), self.weights, sf_returns, self.beta)
+            taken = torch.cat(actions).to(device)
+            if isinstance(local, PretrainedSuccessor):
+                hybrid = cfg.hybrid_lambda if local.hybrid else None
+                loss = pretrained_successor_loss(out, taken, rewards_t.flatten(), nxt.phi, nxt.psi, done_t.flatten(), returns.flatten(), sf_returns, self.weights, cfg.gamma, hybrid)
+            else:
+                loss = a3c_loss(out, taken, returns.flatten(), self.weights, sf_returns, self.beta)
             local.zero_grad(set_to_none=True)
             loss.total.backward()
             grads = clip_per_tensor([p.grad for p in local.parameters()], cfg.grad_clip)
