@@ -36,7 +36,7 @@ def test_train_writes_config_checkpoint_and_summary_then_resumes(tiny_dir, tmp_p
     assert {"frames_per_second", "updates", "wall_seconds", "tasks"} <= set(summary)
     goals = load_scene(next(tiny_dir.glob("*.h5"))).training_goals
     assert [t["goal"] for t in summary["tasks"]] == list(goals)
-    assert all({"mean_length_last_100", "mean_shortest_last_100"} <= set(t) for t in summary["tasks"])
+    assert all({"mean_length_last_100", "mean_shortest_last_100", "mean_reward_last_100", "mean_max_value_last_100"} <= set(t) for t in summary["tasks"])
 
     again = usfnav("train", "--agent", "vusfa", "--scenes", str(tiny_dir), "--frames", "3000", "--out", str(run), "--resume", *FAST)
     assert again.returncode == 0, again.stderr

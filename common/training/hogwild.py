@@ -50,10 +50,11 @@ class EpisodeLog:
             self.by_task[(scene, goal)].append((length, shortest, reward, max_value))
             self.count += 1
 
-    def per_task(self) -> dict[tuple[str, int], tuple[int, float, float]]:
-        """(scene, goal) -> (episodes in window, mean length, mean shortest path from the same starts)."""
+    def per_task(self) -> dict[tuple[str, int], tuple[int, float, float, float, float]]:
+        """(scene, goal) -> (episodes in window, mean length, mean shortest path from the same starts,
+        mean episode reward, mean of each episode's max value)."""
         with self.lock:
-            return {k: (len(v), float(np.mean([e[0] for e in v])), float(np.mean([e[1] for e in v]))) for k, v in self.by_task.items() if v}
+            return {k: (len(v), *(float(np.mean([e[i] for e in v])) for i in range(4))) for k, v in self.by_task.items() if v}
 
     def per_scene(self) -> dict[str, tuple[float, float]]:
         with self.lock:
@@ -293,5 +294,5 @@ class HogwildTrainer:
 
     @staticmethod
     def _task_summary(scene: str, goal: int, per_task: dict) -> dict:
-        episodes, length, shortest = per_task.get((scene, goal), (0, None, None))
-        return {"scene": scene, "goal": goal, "episodes": episodes, "mean_length_last_100": length, "mean_shortest_last_100": shortest}
+        episodes, length, shortest, reward, max_value = per_task.get((scene, goal), (0, None, None, None, None))
+        return {"scene": scene, "goal": goal, "episodes": episodes, "mean_length_last_100": length, "mean_shortest_last_100": shortest, "mean_reward_last_100": reward, "mean_max_value_last_100": max_value}
