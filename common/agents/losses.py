@@ -59,13 +59,16 @@ class LossTerms:
         return out
 
 
+def policy_loss(logits: torch.Tensor, actions: torch.Tensor, advantage: torch.Tensor, entropy_weight: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """-sum[log pi(a) * advantage + entropy_weight * H(pi)], and the per-sample entropy."""
+    log_probs = F.log_softmax(logits, dim=1)
+    entropy = -(log_probs.exp() * log_probs).sum(dim=1)
+    return -(log_probs.gather(1, actions[:, None]).squeeze(1) * advantage + entropy_weight * entropy).sum(), entropy
+
+
 def a3c_loss(out: AgentOutput, actions: torch.Tensor, returns: torch.Tensor, weights: LossWeights, sf_returns: torch.Tensor | None = None, beta: float = 0.0) -> LossTerms:
     """The combined loss on flattened (T*B) samples: policy with entropy, value, SF regression, bottleneck."""
-    log_probs = F.log_softmax(out.logits, dim=1)
-    probs = log_probs.exp()
-    entropy = -(probs * log_probs).sum(dim=1)
-    advantage = returns - out.value.detach()
-    policy = -(log_probs.gather(1, actions[:, None]).squeeze(1) * advantage + weights.entropy * entropy).sum()
+    policy, entropy = policy_loss(out.logits, actions, returns - out.value.detach(), weights.entropy)
     value = weights.value * (returns - out.value).pow(2).sum()
     successor = torch.zeros((), device=returns.device)
     if out.psi is not None and sf_returns is not None:
@@ -96,9 +99,7 @@ def pretrained_successor_loss(out: AgentOutput, actions: torch.Tensor, rewards: 
     if hybrid_lambda is not None:
         advantage = hybrid_lambda * advantage + (returns - out.value.detach())
         value = weights.value * (returns - out.value).pow(2).sum()
-    log_probs = F.log_softmax(out.logits, dim=1)
-    entropy = -(log_probs.exp() * log_probs).sum(dim=1)
-    policy = -(log_probs.gather(1, actions[:, None]).squeeze(1) * advantage + weights.entropy * entropy).sum()
+    policy, entropy = policy_loss(out.logits, actions, advantage, weights.entropy)
     successor = weights.successor * (sf_returns - out.psi).pow(2).mean()
     reward_regression = ((next_phi * out.omega).sum(dim=1) - rewards).pow(2).mean()
     total = policy + value + successor + reward_regression

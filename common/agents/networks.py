@@ -79,6 +79,30 @@ class Zhu(nn.Module):
         return AgentOutput(logits, value)
 
 
+def init_uniform(module: nn.Module) -> nn.Module:
+    """The reference's U(+-1/sqrt(fan_in)) init for every dense and (transposed) convolutional layer."""
+    for layer in module.modules():
+        if isinstance(layer, (nn.Linear, nn.Conv2d, nn.ConvTranspose2d)):
+            if isinstance(layer, nn.ConvTranspose2d):  # weight is (in, out, kh, kw)
+                fan_in = layer.weight.shape[0] * layer.kernel_size[0] * layer.kernel_size[1]
+            else:
+                fan_in = layer.weight[0].numel()
+            bound = 1.0 / math.sqrt(fan_in)
+            nn.init.uniform_(layer.weight, -bound, bound)
+            nn.init.uniform_(layer.bias, -bound, bound)
+    return module
+
+
+def conv_tower(channels: int) -> nn.Sequential:
+    """Stacked 110x110 frames -> 3200 values: the CNN agents' convolutions (8x8/4 32, 4x4/2 64, 3x3/2 128)."""
+    return init_uniform(nn.Sequential(
+        nn.Conv2d(channels, 32, 8, 4), nn.LeakyReLU(0.2),
+        nn.Conv2d(32, 64, 4, 2), nn.LeakyReLU(0.2),
+        nn.Conv2d(64, 128, 3, 2), nn.LeakyReLU(0.2),
+        nn.Flatten(),
+    ))
+
+
 class ZhuCNN(Zhu):
     """Zhu's head on a siamese CNN over stacked 110x110 grey frames (thesis ch. 4.2.1)."""
 
@@ -87,23 +111,14 @@ class ZhuCNN(Zhu):
         if feature_dim != side * side:
             raise ValueError(f"zhu-cnn reads {side}x{side} grey frames ({side * side} values), the input table has {feature_dim}")
         self.side = side
-        self.conv = nn.Sequential(
-            nn.Conv2d(history, 32, 8, 4), nn.LeakyReLU(0.2),
-            nn.Conv2d(32, 64, 4, 2), nn.LeakyReLU(0.2),
-            nn.Conv2d(64, 128, 3, 2), nn.LeakyReLU(0.2),
-        )
-        for conv in self.conv:
-            if isinstance(conv, nn.Conv2d):
-                bound = 1.0 / math.sqrt(conv.in_channels * conv.kernel_size[0] * conv.kernel_size[1])
-                nn.init.uniform_(conv.weight, -bound, bound)
-                nn.init.uniform_(conv.bias, -bound, bound)
+        self.conv = conv_tower(history)
         with torch.no_grad():
-            flat = self.conv(torch.zeros(1, history, side, side)).numel()
+            flat = self.conv(torch.zeros(1, history, side, side)).shape[1]
         self.siamese = linear(flat, HIDDEN)
 
     def encode(self, x: torch.Tensor) -> torch.Tensor:
         frames = x.view(x.shape[0], x.shape[1], self.side, self.side)
-        return F.relu(self.siamese(self.conv(frames).flatten(1)))
+        return F.relu(self.siamese(self.conv(frames)))
 
 
 class SuccessorBranch(nn.Module):

@@ -9,41 +9,16 @@ load the result: phi stays fixed, omega keeps training with the agent.
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import torch
 from torch import nn
 from torch.nn import functional as F
 from tqdm import tqdm
 
+from common.agents.networks import HIDDEN, conv_tower, init_uniform
 from common.env.expert import ShortestPathExpert
 from common.env.rules import REWARD_SCHEMES
 from common.scenes.format import Scene
-
-HIDDEN = 512
-
-
-def _init(module: nn.Module) -> nn.Module:
-    """The reference's U(+-1/sqrt(fan_in)) init for every weight and bias of a module."""
-    for layer in module.modules():
-        if isinstance(layer, (nn.Linear, nn.Conv2d, nn.ConvTranspose2d)):
-            fan_in = layer.weight[0].numel() if not isinstance(layer, nn.ConvTranspose2d) else layer.weight.shape[0] * layer.kernel_size[0] * layer.kernel_size[1]
-            bound = 1.0 / math.sqrt(fan_in)
-            nn.init.uniform_(layer.weight, -bound, bound)
-            nn.init.uniform_(layer.bias, -bound, bound)
-    return module
-
-
-def conv_tower(channels: int) -> nn.Sequential:
-    """110x110 -> 128x5x5: the CNN agents' convolutions (8x8/4 32, 4x4/2 64, 3x3/2 128)."""
-    return nn.Sequential(
-        nn.Conv2d(channels, 32, 8, 4), nn.LeakyReLU(0.2),
-        nn.Conv2d(32, 64, 4, 2), nn.LeakyReLU(0.2),
-        nn.Conv2d(64, 128, 3, 2), nn.LeakyReLU(0.2),
-        nn.Flatten(),
-    )
-
 
 class StateAutoencoder(nn.Module):
     def __init__(self, history: int, side: int = 110):
@@ -51,15 +26,15 @@ class StateAutoencoder(nn.Module):
         if side != 110:
             raise ValueError("the autoencoder is laid out for 110x110 frames")
         self.history, self.side = history, side
-        self.encoder = _init(nn.Sequential(conv_tower(history), nn.Linear(3200, HIDDEN)))
-        self.decoder = _init(nn.Sequential(
+        self.encoder = init_uniform(nn.Sequential(conv_tower(history), nn.Linear(3200, HIDDEN)))
+        self.decoder = init_uniform(nn.Sequential(
             nn.Linear(HIDDEN, 3200), nn.LeakyReLU(0.2), nn.Unflatten(1, (128, 5, 5)),
             nn.ConvTranspose2d(128, 64, 3, 2, output_padding=1), nn.LeakyReLU(0.2),
             nn.ConvTranspose2d(64, 32, 4, 2), nn.LeakyReLU(0.2),
             nn.ConvTranspose2d(32, history, 8, 4, output_padding=2),
         ))
-        self.forward_model = _init(nn.Sequential(nn.Linear(HIDDEN + 4, HIDDEN), nn.ReLU(), nn.Linear(HIDDEN, HIDDEN)))
-        self.inverse_model = _init(nn.Sequential(nn.Linear(2 * HIDDEN, HIDDEN), nn.ReLU(), nn.Linear(HIDDEN, 4)))
+        self.forward_model = init_uniform(nn.Sequential(nn.Linear(HIDDEN + 4, HIDDEN), nn.ReLU(), nn.Linear(HIDDEN, HIDDEN)))
+        self.inverse_model = init_uniform(nn.Sequential(nn.Linear(2 * HIDDEN, HIDDEN), nn.ReLU(), nn.Linear(HIDDEN, 4)))
 
     def phi(self, frames: torch.Tensor) -> torch.Tensor:
         """(B, history, side*side) -> (B, 512)."""
@@ -84,7 +59,7 @@ class OmegaNetwork(nn.Module):
     def __init__(self, history: int, side: int = 110):
         super().__init__()
         self.history, self.side = history, side
-        self.net = _init(nn.Sequential(conv_tower(history), nn.Linear(3200, HIDDEN), nn.ReLU(), nn.Linear(HIDDEN, HIDDEN)))
+        self.net = init_uniform(nn.Sequential(conv_tower(history), nn.Linear(3200, HIDDEN), nn.ReLU(), nn.Linear(HIDDEN, HIDDEN)))
 
     def forward(self, goal_frames: torch.Tensor) -> torch.Tensor:
         return self.net(goal_frames.view(goal_frames.shape[0], self.history, self.side, self.side))
