@@ -158,6 +158,14 @@ def _parse_goals(text: str, scenes: list[Scene]) -> list[tuple[int, int]]:
     return tasks
 
 
+def _training_tasks(goals: str | None, scenes: list[Scene]) -> list[tuple[int, int]]:
+    """--goals when given, else every training goal the scene files store."""
+    tasks = _parse_goals(goals, scenes) if goals else [(i, g) for i, s in enumerate(scenes) for g in s.training_goals]
+    if not tasks:
+        raise ValueError("no training goals: the scenes store none, so pass --goals SCENE:STATE,...")
+    return tasks
+
+
 def cmd_train(args) -> int:
     """Train an agent in this process with Hogwild worker threads."""
     from common.training.config import load_config
@@ -171,9 +179,7 @@ def cmd_train(args) -> int:
         overrides["minutes"] = args.minutes
     config = load_config(args.config, overrides)
     scenes = [load_scene(p) for p in scene_paths(args.scenes)]
-    tasks = _parse_goals(args.goals, scenes) if args.goals else [(i, g) for i, s in enumerate(scenes) for g in s.training_goals]
-    if not tasks:
-        raise ValueError("no training goals: the scenes store none, so pass --goals SCENE:STATE,...")
+    tasks = _training_tasks(args.goals, scenes)
     trainer = HogwildTrainer(config, scenes, tasks, args.out, resume=args.resume)
     print(f"training {config.agent} on {len(tasks)} tasks in {len(scenes)} scenes with {config.workers} workers x {config.envs_per_worker} envs; run folder {args.out}")
     summary = trainer.run(log=lambda line: print(line, flush=True))
@@ -190,9 +196,7 @@ def cmd_pretrain(args) -> int:
     from common.training.checkpoint import save_checkpoint
 
     scenes = [load_scene(p) for p in scene_paths(args.scenes)]
-    tasks = _parse_goals(args.goals, scenes) if args.goals else [(i, g) for i, s in enumerate(scenes) for g in s.training_goals]
-    if not tasks:
-        raise ValueError("no training goals: the scenes store none, so pass --goals SCENE:STATE,...")
+    tasks = _training_tasks(args.goals, scenes)
     tables = [scene.grey_frames() for scene in scenes]
     result = pretrain(scenes, tasks, tables, args.history, args.steps, args.batch, args.lr, args.seed)
     result["scenes"] = [{"name": s.name, "content_hash": s.content_hash} for s in scenes]
