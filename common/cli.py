@@ -12,6 +12,7 @@ import numpy as np
 from common.agents.networks import AGENTS
 from common.scenes.features import DEFAULT_EXTRACTOR, EXTRACTORS, FeatureExtractorError
 from common.scenes.format import ROTATIONS, Scene, SceneFormatError, load_scene, scene_paths
+from common.wire.session import DEFAULT_ENDPOINT
 
 USER_ERRORS = (SceneFormatError, FeatureExtractorError, ValueError, FileNotFoundError)
 
@@ -147,46 +148,75 @@ def cmd_demo(args) -> int:
     return 0
 
 
-def _parse_goals(text: str, scenes: list[Scene]) -> list[tuple[int, int]]:
-    names = {s.name: i for i, s in enumerate(scenes)}
-    tasks = []
-    for item in text.split(","):
-        name, _, goal = item.strip().rpartition(":")
-        if name not in names or not goal.isdigit():
-            raise ValueError(f"--goals: expected SCENE:STATE items with SCENE in {sorted(names)}, got {item!r}")
-        tasks.append((names[name], int(goal)))
-    return tasks
+def _run_config(args):
+    """--config (or, with --resume and no --config, the run folder's config.toml), then the flags."""
+    from common.training.config import load_config
+
+    overrides = {}
+    for item in args.set:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise ValueError(f"--set {item!r}: expected KEY=VALUE")
+        overrides[key.strip()] = value.strip()
+    for key in ("agent", "frames", "minutes", "mode"):
+        if getattr(args, key, None):
+            overrides[key] = getattr(args, key)
+    if getattr(args, "envs", None):
+        overrides["actor_envs"] = args.envs
+    saved = Path(args.out) / "config.toml"
+    path = args.config or (saved if args.resume and saved.is_file() else None)
+    return load_config(path, overrides)
 
 
-def _training_tasks(goals: str | None, scenes: list[Scene]) -> list[tuple[int, int]]:
-    """--goals when given, else every training goal the scene files store."""
-    tasks = _parse_goals(goals, scenes) if goals else [(i, g) for i, s in enumerate(scenes) for g in s.training_goals]
-    if not tasks:
-        raise ValueError("no training goals: the scenes store none, so pass --goals SCENE:STATE,...")
-    return tasks
+def _print_summary(summary: dict) -> None:
+    print(f"done: {summary['frames']:,} frames in {summary['wall_seconds']:.0f} s ({summary['frames_per_second']:,.0f} frames/s), {summary['updates']:,} updates; checkpoint {summary['checkpoint']}")
+    if "policy_lag" in summary and summary["policy_lag"]["mean"] is not None:
+        lag, latency = summary["policy_lag"], summary["weight_latency_ms"]
+        print(f"  policy lag min/mean/max {lag['min']:.0f}/{lag['mean']:.1f}/{lag['max']:.0f} versions; dropped {sum(summary['dropped'].values())}, rejected {sum(summary['rejected'].values())}; "
+              f"{summary['bytes_per_frame']:,.0f} bytes/frame received" + (f"; weights reach actors in {latency['p50']:.0f} ms (p50), {latency['p99']:.0f} ms (p99)" if latency else ""))
+    for task in summary["tasks"]:
+        if task["episodes"]:
+            print(f"  {task['scene']}:{task['goal']}  mean length {task['mean_length_last_100']:.1f} over {task['episodes']} episodes, shortest {task['mean_shortest_last_100']:.1f}")
 
 
 def cmd_train(args) -> int:
     """Train an agent in this process with Hogwild worker threads."""
-    from common.training.config import load_config
+    from common.training.config import training_tasks
     from common.training.hogwild import HogwildTrainer
 
-    overrides = dict(item.split("=", 1) for item in args.set)
-    overrides["agent"] = args.agent
-    if args.frames:
-        overrides["frames"] = args.frames
-    if args.minutes:
-        overrides["minutes"] = args.minutes
-    config = load_config(args.config, overrides)
+    config = _run_config(args)
     scenes = [load_scene(p) for p in scene_paths(args.scenes)]
-    tasks = _training_tasks(args.goals, scenes)
+    tasks = training_tasks(args.goals, scenes)
     trainer = HogwildTrainer(config, scenes, tasks, args.out, resume=args.resume)
     print(f"training {config.agent} on {len(tasks)} tasks in {len(scenes)} scenes with {config.workers} workers x {config.envs_per_worker} envs; run folder {args.out}")
-    summary = trainer.run(log=lambda line: print(line, flush=True))
-    print(f"done: {summary['frames']:,} frames in {summary['wall_seconds']:.0f} s ({summary['frames_per_second']:,.0f} frames/s), {summary['updates']:,} updates; checkpoint {summary['checkpoint']}")
-    for task in summary["tasks"]:
-        if task["episodes"]:
-            print(f"  {task['scene']}:{task['goal']}  mean length {task['mean_length_last_100']:.1f} over {task['episodes']} episodes, shortest {task['mean_shortest_last_100']:.1f}")
+    _print_summary(trainer.run(log=lambda line: print(line, flush=True)))
+    return 0
+
+
+def cmd_learner(args) -> int:
+    """The parameter-server learner: a Zenoh router that applies actors' updates and publishes weights."""
+    from learner.parameter_server import run_learner
+
+    summary = run_learner(_run_config(args), args.scenes, args.out, args.goals, args.run, args.listen or [DEFAULT_ENDPOINT], args.resume, args.zenoh_config, log=lambda line: print(line, flush=True))
+    _print_summary(summary)
+    return 0
+
+
+def cmd_actor(args) -> int:
+    """One actor: N tasks in the vector env, pushing gradients or rollouts to the learner."""
+    from actor.worker import run_actor
+
+    run_actor(args.connect, args.envs, args.mode, args.run, args.name, args.scenes, args.by_value, args.zenoh_config, args.threads, log=lambda line: print(line, flush=True))
+    return 0
+
+
+def cmd_launch(args) -> int:
+    """A learner and N actors on this machine."""
+    from deploy.launch import launch
+
+    config = _run_config(args)
+    summary = launch(config, args.scenes, args.out, args.actors, args.goals, args.listen, args.run, args.resume, args.zenoh_config, log=lambda line: print(line, flush=True))
+    _print_summary(summary)
     return 0
 
 
@@ -194,9 +224,10 @@ def cmd_pretrain(args) -> int:
     """Algorithm 11: pre-train phi (autoencoder with dynamics losses) and omega on expert rollouts."""
     from common.agents.pretrain import pretrain
     from common.training.checkpoint import save_checkpoint
+    from common.training.config import training_tasks
 
     scenes = [load_scene(p) for p in scene_paths(args.scenes)]
-    tasks = _training_tasks(args.goals, scenes)
+    tasks = training_tasks(args.goals, scenes)
     tables = [scene.grey_frames() for scene in scenes]
     result = pretrain(scenes, tasks, tables, args.history, args.steps, args.batch, args.lr, args.seed)
     result["scenes"] = [{"name": s.name, "content_hash": s.content_hash} for s in scenes]
@@ -205,6 +236,25 @@ def cmd_pretrain(args) -> int:
     for key in result["final_losses"]:
         print(f"  {key:<17} {result['first_losses'][key]:.4f} -> {result['final_losses'][key]:.4f}")
     return 0
+
+
+def _add_run_options(parser: argparse.ArgumentParser, out: str, agent_required: bool) -> None:
+    parser.add_argument("--agent", required=agent_required, choices=AGENTS, help="which agent" + ("" if agent_required else " (default: the config's, else zhu)"))
+    parser.add_argument("--scenes", required=True, help="folder of scene dumps, or one file")
+    parser.add_argument("--config", help="TOML file of hyperparameters (see deploy/configs/)")
+    budget = parser.add_mutually_exclusive_group()
+    budget.add_argument("--frames", type=int, help="stop after this many environment frames")
+    budget.add_argument("--minutes", type=float, help="stop after this many minutes")
+    parser.add_argument("--out", default=out, help="run folder")
+    parser.add_argument("--goals", help="SCENE:STATE,... training goals (default: those stored in the scene files)")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override one config value, e.g. --set envs_per_worker=16")
+    parser.add_argument("--resume", action="store_true", help="continue from RUN_DIR/checkpoint.pt (and its config.toml when no --config is given)")
+
+
+def _add_service_options(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--listen", action="append", metavar="ENDPOINT", help=f"where the learner listens (repeatable; default {DEFAULT_ENDPOINT}, launch picks a free loopback port)")
+    parser.add_argument("--run", help="run name, the key namespace (default: the run folder's name)")
+    parser.add_argument("--zenoh-config", help="a Zenoh json5 config to start from (see deploy/zenoh/)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -218,17 +268,33 @@ def build_parser() -> argparse.ArgumentParser:
     demo.set_defaults(func=cmd_demo)
 
     train = sub.add_parser("train", help="train an agent in one process (Hogwild worker threads)", description="Train an agent on scene dumps with Hogwild A3C workers in this process. Hyperparameters come from --config (TOML; see deploy/configs/) and --set overrides; the config, checkpoints (checkpoint.pt) and summary.json go to --out.", formatter_class=fmt)
-    train.add_argument("--agent", required=True, choices=AGENTS, help="which agent")
-    train.add_argument("--scenes", required=True, help="folder of scene dumps, or one file")
-    train.add_argument("--config", help="TOML file of hyperparameters")
-    budget = train.add_mutually_exclusive_group()
-    budget.add_argument("--frames", type=int, help="stop after this many environment frames")
-    budget.add_argument("--minutes", type=float, help="stop after this many minutes")
-    train.add_argument("--out", default="runs/train", help="run folder")
-    train.add_argument("--goals", help="SCENE:STATE,... training goals (default: those stored in the scene files)")
-    train.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override one config value, e.g. --set envs_per_worker=16")
-    train.add_argument("--resume", action="store_true", help="continue from RUN_DIR/checkpoint.pt")
+    _add_run_options(train, "runs/train", agent_required=True)
     train.set_defaults(func=cmd_train)
+
+    learner = sub.add_parser("learner", help="the parameter-server learner of a distributed run (a Zenoh router)", description="Serve a distributed run: a Zenoh router listening on --listen that registers actors, applies their gradients (or learns from their rollouts) Hogwild-style with the shared RMSProp, and publishes versioned weights. Writes config.toml, learner.json (endpoint, run name), periodic checkpoints and summary.json to --out. See docs/protocol.md and deploy/README.md.", formatter_class=fmt)
+    _add_run_options(learner, "runs/learner", agent_required=False)
+    _add_service_options(learner)
+    learner.set_defaults(func=cmd_learner)
+
+    actor = sub.add_parser("actor", help="an actor of a distributed run: acts in the env, pushes updates", description="Connect to a learner (retrying while it is away), register, fetch weights, and act in N tasks with batched inference, pushing gradients (distributed A3C) or rollouts. Survives learner restarts. The agent, scenes and tasks come from the learner; scene files are found by content at the learner's paths or in --scenes.", formatter_class=fmt)
+    actor.add_argument("--connect", action="append", required=True, metavar="ENDPOINT", help=f"the learner's endpoint, e.g. {DEFAULT_ENDPOINT} (repeatable)")
+    actor.add_argument("--envs", type=int, help="tasks stepped at once (default: the run's actor_envs)")
+    actor.add_argument("--mode", choices=["gradients", "rollouts"], help="what to push (default: the run's mode)")
+    actor.add_argument("--run", help="run name (default: the only run on the router)")
+    actor.add_argument("--name", help="actor name (default: HOST-PID)")
+    actor.add_argument("--scenes", action="append", default=[], metavar="DIR", help="folder that holds the learner's scene files, when they are elsewhere on this host")
+    actor.add_argument("--by-value", action="store_true", help="rollouts carry feature vectors instead of state ids")
+    actor.add_argument("--threads", type=int, default=1, help="torch threads")
+    actor.add_argument("--zenoh-config", help="a Zenoh json5 config to start from (see deploy/zenoh/)")
+    actor.set_defaults(func=cmd_actor)
+
+    launch = sub.add_parser("launch", help="the main job: a learner and N actor processes on this machine", description="Start a learner and N actors (spawned processes) on this machine and train until --frames, --minutes or the config's target; Ctrl-C stops everything cleanly. Prints and writes the same summary.json as usfnav train.", formatter_class=fmt)
+    _add_run_options(launch, "runs/launch", agent_required=False)
+    _add_service_options(launch)
+    launch.add_argument("--actors", type=int, default=2, help="actor processes")
+    launch.add_argument("--envs", type=int, help="tasks per actor (config key actor_envs)")
+    launch.add_argument("--mode", choices=["gradients", "rollouts"], help="what actors push (config key mode)")
+    launch.set_defaults(func=cmd_launch)
 
     pre = sub.add_parser("pretrain", help="pre-train phi and omega for usf-ma and usf-hybrid (Algorithm 11)", description="Collect every shortest path from every start to each training goal, then train the convolutional autoencoder (reconstruction + forward- + inverse-dynamics losses, Eq. 6.4) and the omega network (reward regression, Eq. 6.6) on them with Adam. usf-ma and usf-hybrid load the file: usfnav train --agent usf-ma --set pretrained=FILE.", formatter_class=fmt)
     pre.add_argument("--scenes", required=True, help="folder of scene dumps with observations, or one file")
@@ -281,6 +347,9 @@ def main(argv: list[str] | None = None) -> int:
     except USER_ERRORS as exc:
         print(f"usfnav: error: {exc}", file=sys.stderr)
         return 2
+    except RuntimeError as exc:  # a child process of launch failed; it printed its own error
+        print(f"usfnav: error: {exc}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print("usfnav: interrupted", file=sys.stderr)
         return 130

@@ -43,6 +43,25 @@ def successor_returns(next_phi: torch.Tensor, done: torch.Tensor, bootstrap_psi:
     return discounted_returns(next_phi, done, bootstrap_psi, gamma)
 
 
+def vtrace_targets(behaviour_logits: torch.Tensor, target_logits: torch.Tensor, actions: torch.Tensor, rewards: torch.Tensor, discounts: torch.Tensor, values: torch.Tensor, bootstrap: torch.Tensor, rho_bar: float = 1.0, c_bar: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
+    """V-trace (Espeholt et al. 2018, Eq. 1) for (T, B) rollouts: the value targets v_s and the policy
+    advantages rho_s (r_s + gamma v_{s+1} - V(x_s)). ``discounts`` is gamma where the episode goes on and 0
+    where it ended. On-policy (equal logits) both reduce to the n-step return and R - V."""
+    log_rho = F.log_softmax(target_logits, -1).gather(-1, actions[..., None]).squeeze(-1) - F.log_softmax(behaviour_logits, -1).gather(-1, actions[..., None]).squeeze(-1)
+    rho = log_rho.exp()
+    clipped_rho, c = rho.clamp(max=rho_bar), rho.clamp(max=c_bar)
+    next_values = torch.cat([values[1:], bootstrap[None]], dim=0)
+    deltas = clipped_rho * (rewards + discounts * next_values - values)
+    corrections = torch.empty_like(values)
+    running = torch.zeros_like(bootstrap)
+    for t in range(values.shape[0] - 1, -1, -1):
+        running = deltas[t] + discounts[t] * c[t] * running
+        corrections[t] = running
+    vs = values + corrections
+    next_vs = torch.cat([vs[1:], bootstrap[None]], dim=0)
+    return vs, clipped_rho * (rewards + discounts * next_vs - values)
+
+
 @dataclasses.dataclass
 class LossTerms:
     total: torch.Tensor
@@ -66,9 +85,13 @@ def policy_loss(logits: torch.Tensor, actions: torch.Tensor, advantage: torch.Te
     return -(log_probs.gather(1, actions[:, None]).squeeze(1) * advantage + entropy_weight * entropy).sum(), entropy
 
 
-def a3c_loss(out: AgentOutput, actions: torch.Tensor, returns: torch.Tensor, weights: LossWeights, sf_returns: torch.Tensor | None = None, beta: float = 0.0) -> LossTerms:
-    """The combined loss on flattened (T*B) samples: policy with entropy, value, SF regression, bottleneck."""
-    policy, entropy = policy_loss(out.logits, actions, returns - out.value.detach(), weights.entropy)
+def a3c_loss(out: AgentOutput, actions: torch.Tensor, returns: torch.Tensor, weights: LossWeights, sf_returns: torch.Tensor | None = None, beta: float = 0.0, advantage: torch.Tensor | None = None) -> LossTerms:
+    """The combined loss on flattened (T*B) samples: policy with entropy, value, SF regression, bottleneck.
+
+    The policy's advantage is R - V unless one is given (V-trace's importance-weighted one)."""
+    if advantage is None:
+        advantage = returns - out.value.detach()
+    policy, entropy = policy_loss(out.logits, actions, advantage, weights.entropy)
     value = weights.value * (returns - out.value).pow(2).sum()
     successor = torch.zeros((), device=returns.device)
     if out.psi is not None and sf_returns is not None:

@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from common.agents.networks import AGENTS
+from common.scenes.format import Scene
 
 
 @dataclasses.dataclass
@@ -41,11 +42,22 @@ class TrainConfig:
     status_seconds: float = 5.0
     checkpoint_seconds: float = 120.0
     device: str = "auto"
+    # --- the distributed service: usfnav learner, actor and launch --------------------------------
+    mode: str = "gradients"  # what actors push: "gradients" (distributed A3C) or "rollouts" (the learner computes the gradients)
+    vtrace: bool = False  # rollouts: V-trace off-policy correction of the learner's returns (rho_bar = c_bar = 1)
+    actor_envs: int = 16  # tasks each actor steps at once in its vector env (batched inference)
+    max_policy_lag: int = 100  # updates computed from weights more than this many versions old are dropped
+    weights_seconds: float = 0.5  # how often the learner publishes new weights
+    appliers: int = 2  # learner threads that apply updates Hogwild-style
+    learner_batch: int = 4  # rollouts: rollouts the learner joins into one gradient
+    queue_size: int = 64  # bounded hand-off between Zenoh callbacks and the appliers; a full queue drops and counts
 
     def __post_init__(self):
         if self.agent not in AGENTS:
             raise ValueError(f"unknown agent {self.agent!r}; choose from {', '.join(AGENTS)}")
-        for name in ("history", "t_max", "workers", "envs_per_worker", "frames", "max_episode_steps"):
+        if self.mode not in ("gradients", "rollouts"):
+            raise ValueError(f"config: mode must be gradients or rollouts, got {self.mode!r}")
+        for name in ("history", "t_max", "workers", "envs_per_worker", "frames", "max_episode_steps", "actor_envs", "appliers", "learner_batch", "queue_size"):
             if getattr(self, name) < 1:
                 raise ValueError(f"config: {name} must be at least 1, got {getattr(self, name)}")
 
@@ -112,3 +124,22 @@ def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None
     if unknown:
         raise ValueError(f"unknown config keys: {', '.join(unknown)} (known: {', '.join(FIELDS)})")
     return TrainConfig(**values)
+
+
+def parse_goals(text: str, scenes: list[Scene]) -> list[tuple[int, int]]:
+    names = {s.name: i for i, s in enumerate(scenes)}
+    tasks = []
+    for item in text.split(","):
+        name, _, goal = item.strip().rpartition(":")
+        if name not in names or not goal.isdigit():
+            raise ValueError(f"--goals: expected SCENE:STATE items with SCENE in {sorted(names)}, got {item!r}")
+        tasks.append((names[name], int(goal)))
+    return tasks
+
+
+def training_tasks(goals: str | None, scenes: list[Scene]) -> list[tuple[int, int]]:
+    """--goals when given, else every training goal the scene files store."""
+    tasks = parse_goals(goals, scenes) if goals else [(i, g) for i, s in enumerate(scenes) for g in s.training_goals]
+    if not tasks:
+        raise ValueError("no training goals: the scenes store none, so pass --goals SCENE:STATE,...")
+    return tasks

@@ -1,0 +1,175 @@
+"""Rollouts: acting in the vector env, and the loss and gradients of one rollout.
+
+One definition serves every trainer. The in-process Hogwild workers collect and learn in the same thread.
+A distributed actor in gradient mode collects and computes gradients, then pushes them. In rollout mode
+it pushes the rollout itself and the learner computes the gradients with these same functions.
+
+A rollout holds state *ids* (indices into the feature table built from the scene files), so it can travel
+by reference: the learner loads the same scenes and looks the features up itself. A rollout that carries
+feature vectors instead (by value) is accepted everywhere too.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable
+
+import numpy as np
+import torch
+
+from common.agents.losses import LossTerms, LossWeights, a3c_loss, discounted_returns, pretrained_successor_loss, successor_returns, vtrace_targets
+from common.agents.networks import PretrainedSuccessor, UniversalSuccessor
+from common.agents.optim import clip_per_tensor
+from common.env.vector import VectorNavigationEnv
+from common.training.config import TrainConfig
+
+# (scene index, goal state, episode length, shortest path from its start, episode reward, max value)
+EpisodeCallback = Callable[[int, int, int, int, float, float], None]
+
+
+@dataclasses.dataclass
+class Rollout:
+    """T steps of B envs. The four observation fields hold int64 ids (..., history) or float32
+    features (..., history, D); everything else is the same either way."""
+
+    states: np.ndarray  # (T, B, H) the observation each action was chosen from
+    next_states: np.ndarray  # (T, B, H) the observation after each step; an ended episode's final one
+    last_states: np.ndarray  # (B, H) the observation to bootstrap from
+    goals: np.ndarray  # (B, H)
+    scene_index: np.ndarray  # (B,) int64
+    actions: np.ndarray  # (T, B) int64
+    rewards: np.ndarray  # (T, B) float32
+    terminated: np.ndarray  # (T, B) bool: the goal was reached, or a time-limit terminal
+    truncated: np.ndarray  # (T, B) bool: cut by the time limit; bootstraps from next_states
+    behaviour_logits: np.ndarray  # (T, B, 4) float32: the acting policy, for off-policy correction
+    version: int = 0  # the policy version that acted
+
+    @property
+    def frames(self) -> int:
+        return int(self.actions.size)
+
+    @property
+    def by_reference(self) -> bool:
+        return np.issubdtype(self.states.dtype, np.integer)
+
+    def by_value(self, feature_table: np.ndarray) -> "Rollout":
+        """The same rollout with feature vectors in place of ids."""
+        if not self.by_reference:
+            return self
+        look = lambda ids: feature_table[ids]  # noqa: E731
+        return dataclasses.replace(self, states=look(self.states), next_states=look(self.next_states), last_states=look(self.last_states), goals=look(self.goals))
+
+    @staticmethod
+    def concatenate(rollouts: list["Rollout"]) -> "Rollout":
+        """Several rollouts of equal length as one wider batch (axis B)."""
+        first = rollouts[0]
+        if len(rollouts) == 1:
+            return first
+        time_major = ("states", "next_states", "actions", "rewards", "terminated", "truncated", "behaviour_logits")
+        fields = {f: np.concatenate([getattr(r, f) for r in rollouts], axis=1) for f in time_major}
+        fields.update({f: np.concatenate([getattr(r, f) for r in rollouts], axis=0) for f in ("last_states", "goals", "scene_index")})
+        return Rollout(**fields, version=min(r.version for r in rollouts))
+
+
+class RolloutCollector:
+    """Acts with `net` in `env` for t_max steps at a time; reports every finished episode."""
+
+    def __init__(self, env: VectorNavigationEnv, net: torch.nn.Module, config: TrainConfig, device: torch.device, seed: int, on_episode: EpisodeCallback):
+        self.env, self.net, self.config, self.device = env, net, config, device
+        self.on_episode = on_episode
+        self.rng = torch.Generator().manual_seed(seed)
+        self.ids, info = env.reset(seed=seed)
+        self.goal_ids = env.goal_ids()
+        self.goal = torch.from_numpy(env.features(self.goal_ids)).to(device)
+        self.scene = torch.from_numpy(env.scene_index).to(device)
+        self.start_distance = info["distance"].copy()
+        self.max_value = np.full(env.num_envs, -np.inf)
+        self.last_observation = self.ids
+
+    def collect(self, version: int = 0) -> Rollout:
+        env = self.env
+        states, actions, rewards, terminated, truncated, next_states, logits = [], [], [], [], [], [], []
+        for _ in range(self.config.t_max):
+            with torch.no_grad():
+                out = self.net(torch.from_numpy(env.features(self.ids)).to(self.device), self.goal, self.scene)
+            step_logits = out.logits.float().cpu()
+            action = torch.multinomial(torch.softmax(step_logits, dim=1), 1, generator=self.rng).squeeze(1).numpy()
+            self.max_value = np.maximum(self.max_value, out.value.cpu().numpy())
+            new_ids, reward, term, trunc, info = env.step(action)
+            done = term | trunc
+            after = new_ids.copy()
+            if done.any():
+                after[done] = info["final_ids"][done]
+                for i in np.flatnonzero(done):
+                    scene, goal = env.tasks[i]
+                    self.on_episode(scene, goal, int(info["episode_length"][i]), int(self.start_distance[i]), float(info["episode_return"][i]), float(self.max_value[i]))
+                self.start_distance[done] = info["distance"][done]
+                self.max_value[done] = -np.inf
+            states.append(self.ids)
+            actions.append(action)
+            rewards.append(reward.astype(np.float32))
+            terminated.append(term.copy())
+            truncated.append(trunc.copy())
+            next_states.append(after)
+            logits.append(step_logits.numpy())
+            self.ids = new_ids
+            if env.num_envs == 1 and done[0]:
+                break  # the reference design ends a rollout at a terminal
+        return Rollout(
+            states=np.stack(states), next_states=np.stack(next_states), last_states=self.ids.copy(), goals=self.goal_ids.copy(), scene_index=env.scene_index.copy(),
+            actions=np.stack(actions).astype(np.int64), rewards=np.stack(rewards), terminated=np.stack(terminated), truncated=np.stack(truncated), behaviour_logits=np.stack(logits), version=version,
+        )
+
+
+def _observations(array: np.ndarray, feature_table: np.ndarray | None, device: torch.device) -> torch.Tensor:
+    if np.issubdtype(array.dtype, np.integer):
+        array = feature_table[array]
+    return torch.as_tensor(array, device=device)
+
+
+def rollout_loss(net: torch.nn.Module, rollout: Rollout, feature_table: np.ndarray | None, config: TrainConfig, weights: LossWeights, beta: float = 0.0, vtrace: bool = False) -> LossTerms:
+    """The agent's loss on one rollout (SPEC section 4): n-step or V-trace returns, SF returns, and the
+    time-limit bootstrap from the state an episode was cut in."""
+    device = next(net.parameters()).device
+    steps, envs = rollout.actions.shape
+    gamma = config.gamma
+    goal = _observations(rollout.goals, feature_table, device)
+    scene = torch.as_tensor(rollout.scene_index, device=device)
+    goals, scenes = goal.repeat(steps, 1, 1), scene.repeat(steps)
+    rewards = torch.as_tensor(rollout.rewards, device=device)
+    done = torch.as_tensor(rollout.terminated, device=device)
+    cut = torch.as_tensor(rollout.truncated, device=device)
+    successor = isinstance(net, (UniversalSuccessor, PretrainedSuccessor))
+    with torch.no_grad():
+        boot = net(_observations(rollout.last_states, feature_table, device), goal, scene)
+        if successor or cut.any():  # phi of every next state, or values where an episode was cut
+            nxt = net(_observations(rollout.next_states, feature_table, device).flatten(0, 1), goals, scenes)
+    if cut.any():  # a time-limit truncation is not a terminal: bootstrap from the state it stopped in
+        rewards = rewards + gamma * cut * nxt.value.view(steps, envs)
+    out = net(_observations(rollout.states, feature_table, device).flatten(0, 1), goals, scenes)
+    ended = done | cut
+    advantage = None
+    if vtrace and not isinstance(net, PretrainedSuccessor):
+        behaviour = torch.as_tensor(rollout.behaviour_logits, device=device)
+        returns, advantage = vtrace_targets(behaviour, out.logits.detach().view(steps, envs, -1), torch.as_tensor(rollout.actions, device=device), rewards, gamma * (~ended).to(rewards.dtype), out.value.detach().view(steps, envs), boot.value)
+        advantage = advantage.flatten()
+    else:
+        returns = discounted_returns(rewards, ended, boot.value, gamma)
+    sf_returns = None
+    if successor:
+        next_phi = nxt.phi.view(steps, envs, -1) + gamma * cut[..., None] * nxt.psi.view(steps, envs, -1)
+        sf_returns = successor_returns(next_phi, ended, boot.psi, gamma).flatten(0, 1)
+    taken = torch.as_tensor(rollout.actions, device=device).flatten()
+    if isinstance(net, PretrainedSuccessor):
+        hybrid = config.hybrid_lambda if net.hybrid else None
+        return pretrained_successor_loss(out, taken, rewards.flatten(), nxt.phi, nxt.psi, done.flatten(), returns.flatten(), sf_returns, weights, gamma, hybrid)
+    return a3c_loss(out, taken, returns.flatten(), weights, sf_returns, beta, advantage)
+
+
+def rollout_gradients(net: torch.nn.Module, rollout: Rollout, feature_table: np.ndarray | None, config: TrainConfig, weights: LossWeights, beta: float = 0.0, vtrace: bool = False) -> tuple[list[torch.Tensor | None], LossTerms]:
+    """Per-tensor clipped gradients of `rollout_loss` with respect to `net`'s parameters (None where a
+    parameter took no part, such as another scene's branch)."""
+    loss = rollout_loss(net, rollout, feature_table, config, weights, beta, vtrace)
+    net.zero_grad(set_to_none=True)
+    loss.total.backward()
+    return clip_per_tensor([p.grad for p in net.parameters()], config.grad_clip), loss

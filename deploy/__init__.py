@@ -1,0 +1,1 @@
+"""Launch and multi-machine deployment: `usfnav launch`, Zenoh configs, recipes."""

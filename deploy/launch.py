@@ -1,0 +1,82 @@
+"""`usfnav launch`: a learner and N actor processes on this machine, started with spawn.
+
+Zenoh sessions do not survive a fork, so children are spawned. Ctrl-C reaches every child of the
+terminal's process group; each of them finishes cleanly (the learner writes its checkpoint and
+summary.json), and the launcher reaps every child it started, escalating to SIGTERM and SIGKILL only
+for one that does not exit in time.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing
+import socket
+import time
+from pathlib import Path
+from typing import Callable
+
+from common.training.config import TrainConfig, load_config
+
+REAP_SECONDS = 30.0
+
+
+def free_loopback_endpoint() -> str:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{probe.getsockname()[1]}"
+
+
+def _learner_process(config: dict, scene_dir: str, out: str, goals: str | None, run: str | None, listen: list[str], resume: bool, zenoh_base: str | None) -> None:
+    from learner.parameter_server import run_learner
+
+    run_learner(load_config(None, config), scene_dir, out, goals, run, listen, resume, zenoh_base, log=lambda line: print(line, flush=True))
+
+
+def _actor_process(connect: list[str], envs: int, mode: str, run: str | None, name: str, zenoh_base: str | None) -> None:
+    from actor.worker import run_actor
+
+    run_actor(connect, envs, mode, run, name, zenoh_base=zenoh_base, log=lambda line: print(line, flush=True))
+
+
+def reap(process: multiprocessing.Process, seconds: float) -> None:
+    process.join(seconds)
+    if process.is_alive():
+        process.terminate()
+        process.join(5)
+    if process.is_alive():
+        process.kill()
+        process.join()
+
+
+def launch(config: TrainConfig, scene_dir: str, out: str | Path, actors: int, goals: str | None = None, listen: str | None = None, run: str | None = None,
+           resume: bool = False, zenoh_base: str | None = None, log: Callable[[str], None] = print) -> dict:
+    """Run the learner and `actors` actors until the learner ends the run; returns its summary."""
+    from learner.parameter_server import default_run_name
+
+    if actors < 1:
+        raise ValueError(f"--actors must be at least 1, got {actors}")
+    out = Path(out)
+    endpoint = listen or free_loopback_endpoint()
+    run = run or default_run_name(out)
+    (out / "summary.json").unlink(missing_ok=True)
+    context = multiprocessing.get_context("spawn")
+    learner = context.Process(target=_learner_process, args=(config.to_dict(), scene_dir, str(out), goals, run, [endpoint], resume, zenoh_base), name="learner")
+    fleet = [context.Process(target=_actor_process, args=([endpoint], config.actor_envs, config.mode, run, f"actor-{i}", zenoh_base), name=f"actor-{i}") for i in range(actors)]
+    log(f"launch: learner on {endpoint}, run {run}, {actors} actors x {config.actor_envs} envs in {config.mode} mode; run folder {out}")
+    started = time.perf_counter()
+    learner.start()
+    for process in fleet:
+        process.start()
+    try:
+        try:
+            learner.join()
+        except KeyboardInterrupt:
+            log("launch: interrupted; waiting for the learner to save its checkpoint and summary")
+            learner.join(REAP_SECONDS)
+    finally:
+        for process in (learner, *fleet):
+            reap(process, REAP_SECONDS)
+    summary_path = out / "summary.json"
+    if learner.exitcode != 0 or not summary_path.is_file():
+        raise RuntimeError(f"the learner exited with code {learner.exitcode} after {time.perf_counter() - started:.0f} s; see its messages above")
+    return json.loads(summary_path.read_text())
