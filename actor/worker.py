@@ -33,6 +33,7 @@ from common.wire.messages import ACTOR_MODES, ModelSpec, ProtocolError, decode_w
 from common.wire.session import check_endpoint, zenoh_config
 
 STATS_SECONDS = 1.0
+MAX_WAIT_FOR_WEIGHTS_SECONDS = 2.0
 BACKOFF_SECONDS = (0.2, 0.5, 1.0, 2.0, 5.0)
 
 
@@ -58,6 +59,8 @@ class Actor:
         self.incarnation = ""
         self.beta = 0.0
         self.weights_published = 0.0
+        self.pushed = 0  # updates sent to the current learner incarnation
+        self.consumed = 0  # of those, how many the learner has taken off its queue (from the weights)
         self.welcome: dict | None = None
 
     # --- connection ----------------------------------------------------------------------------
@@ -160,9 +163,13 @@ class Actor:
             return False
         if weights["incarnation"] != self.welcome["incarnation"]:
             return False  # from a learner that has since been replaced
-        if weights["incarnation"] == self.incarnation and weights["version"] <= self.version:
+        if weights["incarnation"] != self.incarnation:
+            self.pushed = 0
+        elif weights["version"] <= self.version:
+            self.consumed = weights["consumed"].get(self.name, 0)  # nothing new to load, but credit returned
             return False
         self.net.load_state_dict(weights["state"])
+        self.consumed = weights["consumed"].get(self.name, 0)
         self.version, self.incarnation, self.beta, self.weights_published = weights["version"], weights["incarnation"], weights["beta"], weights["published"]
         return True
 
@@ -183,13 +190,20 @@ class Actor:
         publisher = session.declare_publisher(update_key, congestion_control=zenoh.CongestionControl.BLOCK)
         stats_publisher = session.declare_publisher(keys.stats(self.name))
         last_stats, last_frames = time.perf_counter(), self.frames
+        waiting_since = 0.0
         try:
             while not self.stop.is_set():
                 if not self.learner_present.is_set():
                     raise LearnerGone
-                sample = weights_sub.try_recv()
-                if sample is not None and self.load_weights(sample.payload.to_bytes(), keys):
-                    self.pending_latencies.append(time.time() - self.weights_published)
+                in_flight = self.pushed - self.consumed
+                self.take_new_weights(weights_sub, keys, wait=in_flight >= self.config.max_updates_in_flight)
+                if self.pushed - self.consumed >= self.config.max_updates_in_flight:
+                    # credit-based flow control: the learner is behind, so wait rather than grow the policy
+                    # lag, but never forever (a broadcast can be dropped, and an idle learner publishes nothing)
+                    waiting_since = waiting_since or time.perf_counter()
+                    if time.perf_counter() - waiting_since < MAX_WAIT_FOR_WEIGHTS_SECONDS:
+                        continue
+                waiting_since = 0.0
                 rollout = self.collector.collect(self.version)
                 if self.mode == "gradients":
                     grads, loss = rollout_gradients(self.net, rollout, self.env.feature_table, self.config, self.loss_weights, self.beta)
@@ -201,6 +215,7 @@ class Actor:
                         rollout = rollout.by_value(self.env.feature_table)
                     payload = encode_rollout(rollout, keys.run, self.name, self.incarnation)
                 publisher.put(payload)
+                self.pushed += 1
                 self.bytes_sent += len(payload)
                 self.frames += rollout.frames
                 now = time.perf_counter()
@@ -210,6 +225,17 @@ class Actor:
         finally:
             publisher.undeclare()
             stats_publisher.undeclare()
+
+    def take_new_weights(self, weights_sub: zenoh.Subscriber, keys: Keys, wait: bool) -> None:
+        """Apply the newest broadcast weights, if any; with `wait`, block up to 0.1 s for them."""
+        sample = weights_sub.try_recv()
+        if sample is None and wait:
+            deadline = time.perf_counter() + 0.1
+            while sample is None and time.perf_counter() < deadline and not self.stop.is_set():
+                time.sleep(0.002)
+                sample = weights_sub.try_recv()
+        if sample is not None and self.load_weights(sample.payload.to_bytes(), keys):
+            self.pending_latencies.append(time.time() - self.weights_published)
 
     def send_stats(self, publisher: zenoh.Publisher, keys: Keys, fps: float) -> None:
         episodes, self.pending_episodes = self.pending_episodes, []

@@ -91,6 +91,7 @@ class ParameterServer(TrainingState):
         self.dropped = collections.Counter()  # stale, previous incarnation, queue full
         self.frames_dropped = 0
         self.bytes_received = collections.Counter()
+        self.consumed = collections.Counter()  # per actor: updates taken off the queue, the actors' flow-control credit
         self.weight_latencies: collections.deque[float] = collections.deque(maxlen=10_000)
         self.weights_blob = b""
         self.weights_version = -1
@@ -199,6 +200,7 @@ class ParameterServer(TrainingState):
                         break
             rollouts = []
             for kind, key, payload in batch:
+                self.consumed[Keys.last_chunk(key)] += 1
                 try:
                     if kind == "gradients":
                         self._apply_gradient(decode_gradient(payload, self.keys.run, self.spec))
@@ -238,11 +240,13 @@ class ParameterServer(TrainingState):
         version = self.updates
         state = {k: v.detach().float().cpu() for k, v in self.net.state_dict().items()}
         self.weights_version = version
-        return pack("weights", self.keys.run, incarnation=self.incarnation, version=version, beta=float(self.beta), published=time.time(), state=state)
+        return pack("weights", self.keys.run, incarnation=self.incarnation, version=version, beta=float(self.beta), published=time.time(), consumed=dict(self.consumed), state=state)
 
     def _publisher(self, publisher: zenoh.Publisher) -> None:
+        consumed = 0
         while not self.stop.wait(self.config.weights_seconds):
-            if self.updates != self.weights_version:
+            if self.updates != self.weights_version or sum(self.consumed.values()) != consumed:  # new weights, or credit to return
+                consumed = sum(self.consumed.values())
                 self.weights_blob = self.encode_weights()
                 publisher.put(self.weights_blob)
 

@@ -44,10 +44,11 @@ class TrainConfig:
     device: str = "auto"
     # --- the distributed service: usfnav learner, actor and launch --------------------------------
     mode: str = "gradients"  # what actors push: "gradients" (distributed A3C) or "rollouts" (the learner computes the gradients)
-    vtrace: bool = False  # rollouts: V-trace off-policy correction of the learner's returns (rho_bar = c_bar = 1)
+    vtrace: bool = True  # rollouts: V-trace off-policy correction of the learner's returns (rho_bar = c_bar = 1)
     actor_envs: int = 16  # tasks each actor steps at once in its vector env (batched inference)
     max_policy_lag: int = 100  # updates computed from weights more than this many versions old are dropped
-    weights_seconds: float = 0.5  # how often the learner publishes new weights
+    weights_seconds: float = 0.05  # how often the learner publishes new weights (when they changed)
+    max_updates_in_flight: int = 2  # an actor waits while this many of its updates are not yet consumed by the learner
     appliers: int = 2  # learner threads that apply updates Hogwild-style
     learner_batch: int = 4  # rollouts: rollouts the learner joins into one gradient
     queue_size: int = 64  # bounded hand-off between Zenoh callbacks and the appliers; a full queue drops and counts
@@ -57,7 +58,7 @@ class TrainConfig:
             raise ValueError(f"unknown agent {self.agent!r}; choose from {', '.join(AGENTS)}")
         if self.mode not in ("gradients", "rollouts"):
             raise ValueError(f"config: mode must be gradients or rollouts, got {self.mode!r}")
-        for name in ("history", "t_max", "workers", "envs_per_worker", "frames", "max_episode_steps", "actor_envs", "appliers", "learner_batch", "queue_size"):
+        for name in ("history", "t_max", "workers", "envs_per_worker", "frames", "max_episode_steps", "actor_envs", "max_updates_in_flight", "appliers", "learner_batch", "queue_size"):
             if getattr(self, name) < 1:
                 raise ValueError(f"config: {name} must be at least 1, got {getattr(self, name)}")
 

@@ -148,7 +148,8 @@ def decode_weights(payload: bytes, run: str, spec: ModelSpec) -> dict:
     beta = field(message, "beta", float)
     if beta < 0:
         raise ProtocolError(f"field 'beta': negative ({beta})")
-    return {"incarnation": field(message, "incarnation", str), "version": count(message, "version"), "beta": beta, "published": field(message, "published", float), "state": state}
+    consumed = {k: v for k, v in field(message, "consumed", dict).items() if isinstance(k, str) and isinstance(v, int)}
+    return {"incarnation": field(message, "incarnation", str), "version": count(message, "version"), "beta": beta, "published": field(message, "published", float), "consumed": consumed, "state": state}
 
 
 def encode_rollout(rollout: Rollout, run: str, actor: str, incarnation: str) -> bytes:

@@ -1,0 +1,100 @@
+"""Helpers for tests that run the learner and actors as real processes on loopback.
+
+Every process is started in its own session and killed by PID when the test ends, pass or fail.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import zenoh
+
+from common.wire.keys import Keys
+from common.wire.messages import unpack
+from common.wire.session import zenoh_config
+
+
+def free_endpoint(host: str = "127.0.0.1") -> str:
+    with socket.socket() as probe:
+        probe.bind((host, 0))
+        return f"tcp/{host}:{probe.getsockname()[1]}"
+
+
+class Processes:
+    """Starts `usfnav` commands, logging each to a file; `close()` kills whatever is still running."""
+
+    def __init__(self, folder: Path):
+        self.folder = folder
+        self.running: list[subprocess.Popen] = []
+
+    def start(self, name: str, *args: str, prefix: tuple[str, ...] = ()) -> subprocess.Popen:
+        log = open(self.folder / f"{name}.log", "a")
+        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+        process = subprocess.Popen([*prefix, sys.executable, "-m", "common.cli", *args], stdout=log, stderr=subprocess.STDOUT, start_new_session=True, env=env)
+        process.log_path = self.folder / f"{name}.log"
+        self.running.append(process)
+        return process
+
+    def close(self) -> None:
+        for process in self.running:
+            if process.poll() is None:
+                process.send_signal(signal.SIGKILL)
+            process.wait(timeout=30)
+
+
+def output(process: subprocess.Popen) -> str:
+    return Path(process.log_path).read_text()
+
+
+def wait_for(condition, timeout: float, what: str, interval: float = 0.25):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = condition()
+        if value:
+            return value
+        time.sleep(interval)
+    raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}")
+
+
+class Observer:
+    """A Zenoh client of the run, as a user's script would be: queries the learner's status and weights."""
+
+    def __init__(self, endpoint: str, run: str):
+        self.keys = Keys(run)
+        self.session = zenoh.open(zenoh_config("client", connect=[endpoint]))
+
+    def query(self, key: str, kind: str, timeout: float = 3.0) -> dict | None:
+        for reply in self.session.get(key, timeout=timeout):
+            if reply.ok is not None:
+                return unpack(reply.ok.payload.to_bytes(), kind, self.keys.run, 1 << 30)
+        return None
+
+    def status(self) -> dict | None:
+        return self.query(self.keys.status, "status")
+
+    def close(self) -> None:
+        self.session.close()
+
+
+def connect_observer(endpoint: str, run: str, timeout: float = 60.0) -> Observer:
+    def attempt():
+        try:
+            return Observer(endpoint, run)
+        except zenoh.ZError:
+            return None
+
+    return wait_for(attempt, timeout, f"a learner at {endpoint}")
+
+
+def read_json(path: Path) -> dict | None:
+    try:
+        return json.loads(path.read_text())
+    except (FileNotFoundError, json.JSONDecodeError):
+        return None

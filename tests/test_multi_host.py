@@ -1,0 +1,82 @@
+"""A learner and actors on two "hosts": separate network namespaces joined by a veth pair, so real TCP
+runs between them, with the multi-host Zenoh config of deploy/. Skipped where `ip netns` is not allowed."""
+
+from __future__ import annotations
+
+import json
+import os
+import secrets
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+
+from tests.service import Processes, output, wait_for
+
+REPO = Path(__file__).resolve().parent.parent
+LEARNER_ADDRESS, ACTOR_ADDRESS = "10.231.7.1", "10.231.7.2"
+
+
+def ip(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(["ip", *args], capture_output=True, text=True, timeout=20)
+
+
+@pytest.fixture
+def two_hosts():
+    """Two namespaces, learner side and actor side, with one veth link between them; removed afterwards."""
+    if shutil.which("ip") is None:
+        pytest.skip("the ip command (iproute2) is not installed")
+    tag = secrets.token_hex(3)
+    learner_ns, actor_ns = f"usfnav-l-{tag}", f"usfnav-a-{tag}"
+    made = ip("netns", "add", learner_ns)
+    if made.returncode != 0:
+        pytest.skip(f"ip netns is not permitted here: {made.stderr.strip()}")
+    try:
+        steps = [
+            ("netns", "add", actor_ns),
+            ("link", "add", f"veth-l-{tag}", "type", "veth", "peer", "name", f"veth-a-{tag}"),
+            ("link", "set", f"veth-l-{tag}", "netns", learner_ns),
+            ("link", "set", f"veth-a-{tag}", "netns", actor_ns),
+            ("-n", learner_ns, "addr", "add", f"{LEARNER_ADDRESS}/30", "dev", f"veth-l-{tag}"),
+            ("-n", actor_ns, "addr", "add", f"{ACTOR_ADDRESS}/30", "dev", f"veth-a-{tag}"),
+            ("-n", learner_ns, "link", "set", f"veth-l-{tag}", "up"),
+            ("-n", actor_ns, "link", "set", f"veth-a-{tag}", "up"),
+            ("-n", learner_ns, "link", "set", "lo", "up"),
+            ("-n", actor_ns, "link", "set", "lo", "up"),
+        ]
+        for step in steps:
+            done = ip(*step)
+            if done.returncode != 0:
+                pytest.skip(f"could not build the namespaces (ip {' '.join(step)}): {done.stderr.strip()}")
+        yield learner_ns, actor_ns, f"veth-l-{tag}"
+    finally:
+        for ns in (learner_ns, actor_ns):
+            ip("netns", "del", ns)  # deleting a namespace removes its end of the veth pair, and so the pair
+
+
+def test_learner_and_actors_in_separate_network_namespaces(two_hosts, tiny_dir, tmp_path):
+    learner_ns, actor_ns, learner_link = two_hosts
+    config = str(REPO / "deploy" / "zenoh" / "multi-host.json5")
+    processes = Processes(tmp_path)
+    run = tmp_path / "run"
+    try:
+        learner = processes.start(
+            "learner", "learner", "--scenes", str(tiny_dir), "--out", str(run), "--listen", f"tcp/{LEARNER_ADDRESS}:7447", "--zenoh-config", config,
+            "--frames", "4000", "--set", "history=1", "--set", "status_seconds=1", prefix=("ip", "netns", "exec", learner_ns),
+        )
+        actors = [
+            processes.start(f"a{i}", "actor", "--connect", f"tcp/{LEARNER_ADDRESS}:7447", "--zenoh-config", config, "--name", f"remote-{i}", "--envs", "8", prefix=("ip", "netns", "exec", actor_ns))
+            for i in range(2)
+        ]
+        assert learner.wait(timeout=240) == 0, output(learner)[-3000:]
+        for actor in actors:
+            assert actor.wait(timeout=60) == 0, output(actor)[-2000:]
+        summary = json.loads((run / "summary.json").read_text())
+        assert summary["frames"] >= 4000 and set(summary["actors"]) == {"remote-0", "remote-1"}
+        received = int(subprocess.run(["ip", "netns", "exec", learner_ns, "cat", f"/sys/class/net/{learner_link}/statistics/rx_bytes"], capture_output=True, text=True, timeout=20).stdout)
+        assert received >= summary["bytes_received"]["gradients"] > 0  # the gradients crossed the veth link
+        assert all(a["host"] == os.uname().nodename for a in summary["actors"].values())
+        wait_for(lambda: all("the learner ended the run" in output(a) for a in actors), 10, "actors to log the end")
+    finally:
+        processes.close()

@@ -1,0 +1,156 @@
+"""The wire protocol: round trips, strict rejection of bad input, and V-trace against a numpy reference."""
+
+from __future__ import annotations
+
+import msgpack
+import numpy as np
+import pytest
+import torch
+
+from common.agents.losses import discounted_returns, vtrace_targets
+from common.agents.networks import build_network
+from common.training.rollout import Rollout
+from common.wire.keys import Keys
+from common.wire.messages import ModelSpec, ProtocolError, decode_gradient, decode_hello, decode_rollout, decode_stats, decode_weights, encode_rollout, pack
+
+RUN = "test-run"
+
+
+def small_net():
+    return build_network("zhu", feature_dim=8, history=2, num_scenes=2)
+
+
+def gradient_message(net, **changes) -> dict:
+    fields = {"actor": "a0", "incarnation": "i0", "version": 3, "frames": 80, "kl": None, "losses": {"loss": 1.0}, "grads": {n: torch.full_like(p, 0.5) for n, p in net.named_parameters()}}
+    fields.update(changes)
+    return fields
+
+
+def rollout(steps=5, envs=3, history=2) -> Rollout:
+    rng = np.random.default_rng(0)
+    ids = lambda *shape: rng.integers(0, 40, (*shape, history))  # noqa: E731
+    return Rollout(
+        states=ids(steps, envs), next_states=ids(steps, envs), last_states=ids(envs), goals=ids(envs), scene_index=np.array([0, 1, 1][:envs]),
+        actions=rng.integers(0, 4, (steps, envs)), rewards=rng.normal(size=(steps, envs)).astype(np.float32), terminated=rng.random((steps, envs)) < 0.2,
+        truncated=np.zeros((steps, envs), bool), behaviour_logits=rng.normal(size=(steps, envs, 4)).astype(np.float32), version=7,
+    )
+
+
+def test_gradient_round_trip_and_rejections():
+    net = small_net()
+    spec = ModelSpec(net)
+    decoded = decode_gradient(pack("gradient", RUN, **gradient_message(net)), RUN, spec)
+    assert decoded["version"] == 3 and decoded["frames"] == 80
+    for name, p in net.named_parameters():
+        assert torch.equal(decoded["grads"][name], torch.full_like(p, 0.5))
+
+    name, param = next(iter(net.named_parameters()))
+    nan = gradient_message(net)
+    nan["grads"][name] = torch.full_like(param, float("nan"))
+    cases = {
+        "not msgpack": b"\xc1\xff\x00garbage",
+        "incomplete": pack("gradient", RUN, **gradient_message(net))[:-100],
+        "oversized": pack("gradient", RUN, **gradient_message(net), padding=b"x" * (spec.parameter_bytes + 2 * 1024 * 1024)),
+        "shape": pack("gradient", RUN, **gradient_message(net, grads={name: torch.zeros(3, 3)})),
+        "NaN": pack("gradient", RUN, **nan),
+        "dtype": pack("gradient", RUN, **gradient_message(net, grads={name: param.detach().double()})),
+        "unknown tensors": pack("gradient", RUN, **gradient_message(net, grads={"nope.weight": torch.zeros(2)})),
+        "run": pack("gradient", "another-run", **gradient_message(net)),
+        "a 'rollout' message": pack("rollout", RUN, **gradient_message(net)),
+        "field 'version'": pack("gradient", RUN, **gradient_message(net, version=-1)),
+    }
+    for expected, payload in cases.items():
+        with pytest.raises(ProtocolError, match=expected):
+            decode_gradient(payload, RUN, spec)
+    future = msgpack.packb({"v": 99, "type": "gradient", "run": RUN})
+    with pytest.raises(ProtocolError, match="protocol version 99"):
+        decode_gradient(future, RUN, spec)
+
+
+def test_rollout_by_reference_and_by_value():
+    original = rollout()
+    payload = encode_rollout(original, RUN, "a0", "i0")
+    assert len(payload) / original.frames < 1024  # by reference: well under 1 KB per frame
+    back = decode_rollout(payload, RUN, num_states=40, num_scenes=2, history=2, feature_dim=8)["rollout"]
+    for field in ("states", "next_states", "last_states", "goals", "scene_index", "actions", "rewards", "terminated", "truncated", "behaviour_logits"):
+        np.testing.assert_array_equal(getattr(back, field), getattr(original, field))
+    assert back.version == 7 and back.by_reference
+
+    table = np.random.default_rng(1).normal(size=(40, 8)).astype(np.float32)
+    by_value = decode_rollout(encode_rollout(original.by_value(table), RUN, "a0", "i0"), RUN, 40, 2, 2, 8)["rollout"]
+    np.testing.assert_array_equal(by_value.states, table[original.states])
+    assert not by_value.by_reference
+
+    with pytest.raises(ProtocolError, match="state ids outside"):
+        decode_rollout(payload, RUN, num_states=10, num_scenes=2, history=2, feature_dim=8)
+    with pytest.raises(ProtocolError, match="shape"):
+        decode_rollout(payload, RUN, num_states=40, num_scenes=2, history=4, feature_dim=8)
+    with pytest.raises(ProtocolError, match="scene_index"):
+        decode_rollout(payload, RUN, num_states=40, num_scenes=1, history=2, feature_dim=8)
+
+
+def test_weights_stats_and_hello_are_checked():
+    net = small_net()
+    spec = ModelSpec(net)
+    state = net.state_dict()
+    weights = decode_weights(pack("weights", RUN, incarnation="i0", version=5, beta=0.0, published=1.0, consumed={"a0": 2}, state=state), RUN, spec)
+    assert weights["consumed"] == {"a0": 2} and all(torch.equal(weights["state"][k], v) for k, v in state.items())
+    partial = dict(list(state.items())[:2])
+    with pytest.raises(ProtocolError, match="of the model's"):
+        decode_weights(pack("weights", RUN, incarnation="i0", version=5, beta=0.0, published=1.0, consumed={}, state=partial), RUN, spec)
+
+    stats = pack("stats", RUN, actor="a0", frames=10, frames_per_second=5.0, bytes_sent=100, version=1, episodes=[[0, 3, 7, 4, 9.3, 1.5]], weight_latencies=[0.01])
+    assert decode_stats(stats, RUN, num_scenes=1)["episodes"] == [(0, 3, 7, 4, 9.3, 1.5)]
+    with pytest.raises(ProtocolError, match="episodes"):
+        decode_stats(stats, RUN, num_scenes=0)
+    with pytest.raises(ProtocolError, match="mode"):
+        decode_hello(pack("hello", RUN, actor="a0", mode="telepathy", envs=4, host="h", pid=1), RUN)
+
+
+def test_run_and_actor_names_are_key_safe():
+    assert Keys("demo").gradients("a0") == "usfnav/demo/gradients/a0"
+    for bad in ("a/b", "x*", "", "a b"):
+        with pytest.raises(ValueError, match="run name"):
+            Keys(bad)
+
+
+def numpy_vtrace(behaviour, target, actions, rewards, discounts, values, bootstrap):
+    """IMPALA's recursion, written out step by step."""
+    def log_softmax(x):
+        return x - np.log(np.exp(x - x.max(-1, keepdims=True)).sum(-1, keepdims=True)) - x.max(-1, keepdims=True)
+
+    steps = rewards.shape[0]
+    pick = lambda lp: np.take_along_axis(lp, actions[..., None], -1)[..., 0]  # noqa: E731
+    rho = np.exp(pick(log_softmax(target)) - pick(log_softmax(behaviour)))
+    rho_clipped, c = np.minimum(rho, 1.0), np.minimum(rho, 1.0)
+    vs = np.zeros_like(values)
+    for t in range(steps):
+        total = np.zeros_like(bootstrap)
+        for s in range(t, steps):
+            weight = np.prod([discounts[k] * c[k] for k in range(t, s)], axis=0) if s > t else 1.0
+            next_value = values[s + 1] if s + 1 < steps else bootstrap
+            total += weight * rho_clipped[s] * (rewards[s] + discounts[s] * next_value - values[s])
+        vs[t] = values[t] + total
+    next_vs = np.concatenate([vs[1:], bootstrap[None]])
+    return vs, rho_clipped * (rewards + discounts * next_vs - values)
+
+
+def test_vtrace_matches_the_reference_and_reduces_to_n_step_returns_on_policy():
+    rng = np.random.default_rng(3)
+    steps, envs = 6, 4
+    behaviour, target = rng.normal(size=(2, steps, envs, 4)).astype(np.float32)
+    actions = rng.integers(0, 4, (steps, envs))
+    rewards = rng.normal(size=(steps, envs)).astype(np.float32)
+    done = rng.random((steps, envs)) < 0.25
+    discounts = (0.99 * ~done).astype(np.float32)
+    values, bootstrap = rng.normal(size=(steps, envs)).astype(np.float32), rng.normal(size=envs).astype(np.float32)
+    t = torch.from_numpy
+    vs, advantage = vtrace_targets(t(behaviour), t(target), t(actions), t(rewards), t(discounts), t(values), t(bootstrap))
+    want_vs, want_advantage = numpy_vtrace(behaviour, target, actions, rewards, discounts, values, bootstrap)
+    np.testing.assert_allclose(vs.numpy(), want_vs, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(advantage.numpy(), want_advantage, rtol=1e-5, atol=1e-5)
+
+    on_vs, on_advantage = vtrace_targets(t(target), t(target), t(actions), t(rewards), t(discounts), t(values), t(bootstrap))
+    returns = discounted_returns(t(rewards), t(done), t(bootstrap), 0.99)
+    torch.testing.assert_close(on_vs, returns)
+    torch.testing.assert_close(on_advantage, returns - t(values))
