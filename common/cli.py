@@ -118,33 +118,19 @@ def cmd_scenes_preview(args) -> int:
 
 
 def cmd_demo(args) -> int:
-    """Until the distributed service lands: build the tiny preset, summarise it, and drive the env."""
-    from common.env.vector import VectorNavigationEnv
+    """The main job on the embedded default: build the tiny preset, then train zhu on it with a local
+    learner and two actor processes (usfnav launch) for a bounded time."""
     from common.scenes.build import build_preset
+    from common.training.config import load_config
+    from deploy.launch import launch
 
-    scene_dir = Path(args.out) / "scenes"
-    paths = build_preset("tiny", scene_dir, args.seed)
-    scenes = [load_scene(p) for p in paths]
-    for scene in scenes:
-        print("\n".join(describe(scene)))
-    tasks = [(i, g) for i, s in enumerate(scenes) for g in s.training_goals]
-    for policy in ("expert", "random"):
-        env = VectorNavigationEnv(scenes, tasks, max_episode_steps=500)
-        _, info = env.reset(seed=args.seed)
-        optimal = info["distance"].astype(float)
-        rng = np.random.default_rng(args.seed)
-        lengths, shortest = [], []
-        pending = optimal.copy()
-        for _ in range(20_000):
-            actions = env.expert_actions() if policy == "expert" else rng.integers(0, 4, env.num_envs)
-            _, _, terminated, truncated, info = env.step(actions)
-            for i in np.flatnonzero(terminated | truncated):
-                lengths.append(info["episode_length"][i])
-                shortest.append(pending[i])
-                pending[i] = info["distance"][i]
-            if len(lengths) >= 200:
-                break
-        print(f"{policy:>6} policy: {len(lengths)} episodes, mean length {np.mean(lengths):.1f} steps, mean shortest path {np.mean(shortest):.1f} steps")
+    out = Path(args.out)
+    paths = build_preset("tiny", out / "scenes", args.seed)
+    for path in paths:
+        print("\n".join(describe(load_scene(path))))
+    # the tiny scene learns quickly at a higher rate and without frame stacking (docs/agents.md)
+    config = load_config(None, {"agent": "zhu", "history": 1, "lr": 0.002, "minutes": args.minutes, "target_ratio": 1.5, "seed": args.seed, "status_seconds": 10})
+    _print_summary(launch(config, str(out / "scenes"), out / "run", args.actors, log=lambda line: print(line, flush=True)))
     return 0
 
 
@@ -262,9 +248,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="usfnav", description="Distributed deep RL for target-driven visual navigation (Universal Successor Features agents).", formatter_class=fmt)
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    demo = sub.add_parser("demo", help="the main job for now: build the tiny preset, summarise it, run the expert and a random policy", description=cmd_demo.__doc__, formatter_class=fmt)
-    demo.add_argument("--out", default="runs/demo", help="folder for the generated scenes")
-    demo.add_argument("--seed", type=int, default=0, help="scene and policy seed")
+    demo = sub.add_parser("demo", help="the main job: build the tiny preset and train on it with a local learner and actors", description=cmd_demo.__doc__, formatter_class=fmt)
+    demo.add_argument("--out", default="runs/demo", help="folder for the scenes (OUT/scenes) and the run (OUT/run)")
+    demo.add_argument("--seed", type=int, default=0, help="scene and training seed")
+    demo.add_argument("--minutes", type=float, default=3.0, help="training time (it stops earlier once every goal is within 1.5x of its shortest path)")
+    demo.add_argument("--actors", type=int, default=2, help="actor processes")
     demo.set_defaults(func=cmd_demo)
 
     train = sub.add_parser("train", help="train an agent in one process (Hogwild worker threads)", description="Train an agent on scene dumps with Hogwild A3C workers in this process. Hyperparameters come from --config (TOML; see deploy/configs/) and --set overrides; the config, checkpoints (checkpoint.pt) and summary.json go to --out.", formatter_class=fmt)

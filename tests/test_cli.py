@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import shutil
 import subprocess
 import sys
@@ -13,7 +14,7 @@ from PIL import Image
 
 from common.scenes.format import load_scene
 
-COMMANDS = [[], ["demo"], ["scenes"], ["scenes", "info"], ["scenes", "build"], ["scenes", "features"], ["scenes", "preview"]]
+COMMANDS = [[], ["demo"], ["train"], ["pretrain"], ["learner"], ["actor"], ["launch"], ["scenes"], ["scenes", "info"], ["scenes", "build"], ["scenes", "features"], ["scenes", "preview"]]
 
 
 def usfnav(*args: str, timeout: int = 300) -> subprocess.CompletedProcess:
@@ -73,15 +74,13 @@ def test_features_command_rewrites_and_names_the_extractor(tiny_path, tmp_path):
     np.testing.assert_allclose(rewritten.features, original.features)
 
 
-def test_main_job_builds_and_summarises(tmp_path):
-    result = usfnav("demo", "--out", str(tmp_path))
+def test_main_job_trains_with_a_local_learner_and_actors(tmp_path):
+    result = usfnav("demo", "--out", str(tmp_path), "--minutes", "0.3")
     assert result.returncode == 0, result.stderr
-    assert "tiny_living_room" in result.stdout
-    lines = {line.split()[0]: line for line in result.stdout.splitlines() if "policy:" in line}
-    expert = lines["expert"].split("mean length ")[1].split(" steps, mean shortest path ")
-    assert float(expert[0]) == pytest.approx(float(expert[1].split()[0]))  # the expert walks shortest paths
-    random_length = float(lines["random"].split("mean length ")[1].split()[0])
-    assert random_length > float(expert[0])
+    assert "tiny_living_room" in result.stdout and "learner: actor actor-1 joined" in result.stdout
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["updates"] > 0 and set(summary["actors"]) == {"actor-0", "actor-1"}
+    assert "policy lag min/mean/max" in result.stdout and f"checkpoint {summary['checkpoint']}" in result.stdout
 
 
 def test_bad_input_gets_a_message_not_a_traceback(tmp_path):

@@ -17,9 +17,15 @@ from common.wire.messages import ModelSpec, decode_weights, pack
 from tests.service import Processes, connect_observer, free_endpoint, output, read_json, wait_for
 
 FAST = ["--set", "history=1", "--set", "status_seconds=1", "--set", "actor_envs=8"]
-# The learning runs use the CI settings of the agents issue's learning tests (history 1, lr 0.002, the
-# 3x target on every training goal), spread over two actors of 16 envs each.
-LEARNING = ["--set", "history=1", "--set", "lr=0.002", "--set", "target_ratio=3", "--set", "status_seconds=10", "--envs", "16"]
+# The agents issue's CI learning threshold (every training goal within 3x of its shortest path over its
+# last 100 episodes, history 1), with two actors of 16 envs each. Gradient mode runs at lr 0.001: at the
+# in-process tests' 0.002, a policy lag of about 3 versions (two actors) kept it from learning in 8
+# minutes. Rollout mode keeps 0.002 with V-trace, one applier and two rollouts per learner gradient.
+# Measured: both reach the target in about 3.5 minutes on the 2-core machine (docs/benchmarks.md).
+LEARNING = {
+    "gradients": ["--set", "lr=0.001"],
+    "rollouts": ["--set", "lr=0.002", "--set", "appliers=1", "--set", "learner_batch=2"],
+}
 
 
 @pytest.fixture
@@ -42,7 +48,7 @@ def alive(pid: int) -> bool:
 @pytest.mark.parametrize("mode", ["gradients", "rollouts"])
 def test_launch_learns_the_tiny_scene_through_the_distributed_path(mode, tiny_dir, tmp_path, processes):
     run = tmp_path / "run"
-    launch = processes.start("launch", "launch", "--scenes", str(tiny_dir), "--out", str(run), "--actors", "2", "--mode", mode, "--minutes", "7", *LEARNING)
+    launch = processes.start("launch", "launch", "--scenes", str(tiny_dir), "--out", str(run), "--actors", "2", "--mode", mode, "--minutes", "7", "--envs", "16", "--set", "history=1", "--set", "target_ratio=3", "--set", "status_seconds=10", *LEARNING[mode])
     assert launch.wait(timeout=600) == 0, output(launch)[-3000:]
     summary = json.loads((run / "summary.json").read_text())
     print(output(launch)[-1500:])
@@ -175,12 +181,15 @@ def test_ctrl_c_stops_launch_cleanly_and_reaps_every_child(tiny_dir, tmp_path, p
 
 def test_actor_waits_for_a_learner_that_is_not_there_yet(tiny_dir, tmp_path, processes):
     endpoint = free_endpoint()
-    actor = processes.start("a0", "actor", "--connect", endpoint, "--name", "early")
+    # this actor also sends its rollouts by value (feature vectors), the path for envs the learner cannot look up
+    actor = processes.start("a0", "actor", "--connect", endpoint, "--name", "early", "--mode", "rollouts", "--by-value")
     wait_for(lambda: "no learner at" in output(actor), 30, "the actor to report it is waiting")
     start_learner(processes, tiny_dir, tmp_path / "run", endpoint, "--frames", "3000")
     wait_for(lambda: actor.poll() is not None, 120, "the actor to train and exit with the run")
-    assert actor.returncode == 0 and "the learner ended the run" in output(actor)
-    assert json.loads((tmp_path / "run" / "summary.json").read_text())["frames"] >= 3000
+    assert actor.returncode == 0 and "the learner ended the run" in output(actor) and "observations by value" in output(actor)
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["frames"] >= 3000 and summary["rejected"] == {}
+    assert summary["bytes_per_frame"] > 4 * 2304  # feature vectors, not ids, crossed the wire
 
 
 def test_bad_command_lines_fail_with_one_line(tiny_dir, tmp_path):

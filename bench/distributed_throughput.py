@@ -1,0 +1,65 @@
+"""The distributed service against the in-process reference design, side by side in one run.
+
+    python bench/distributed_throughput.py --scenes scenes/thesis [--agent zhu] [--seconds 60] [--actors 2]
+
+Three configurations, one after the other on this machine:
+- the in-process reference design (one task per Hogwild worker thread, batch-1 acting, 5-step gradients),
+  as in bench/train_throughput.py;
+- `usfnav launch` in gradient mode: a learner and N actor processes, actors push A3C gradients;
+- `usfnav launch` in rollout mode: actors push rollouts by reference, the learner computes the gradients.
+For each it prints frames/s (frames the learner applied, per second of the learner's run), the ratio to
+the reference design, bytes on the wire per frame, learner updates/s, weight-broadcast latency p50/p99
+(from publishing to an actor acting with the new version) and policy lag.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from train_throughput import measure  # noqa: E402
+
+from common.scenes.format import load_scene, scene_paths  # noqa: E402
+from common.training.config import load_config  # noqa: E402
+from deploy.launch import launch  # noqa: E402
+
+
+def distributed(agent: str, scene_dir: str, seconds: float, actors: int, mode: str, envs: int) -> dict:
+    config = load_config(None, {"agent": agent, "mode": mode, "actor_envs": envs, "minutes": seconds / 60, "status_seconds": 1e9, "checkpoint_seconds": 1e9})
+    with tempfile.TemporaryDirectory() as out:
+        return launch(config, scene_dir, Path(out) / "run", actors, log=lambda line: None)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--scenes", required=True, help="folder of scene dumps (the thesis preset for docs/benchmarks.md)")
+    parser.add_argument("--agent", default="zhu")
+    parser.add_argument("--seconds", type=float, default=60.0, help="training time per configuration")
+    parser.add_argument("--actors", type=int, default=2, help="actor processes of the distributed runs")
+    parser.add_argument("--envs", type=int, default=16, help="envs per actor")
+    args = parser.parse_args()
+    scenes = [load_scene(p, check_consistency=False) for p in scene_paths(args.scenes)]
+    tasks = [(i, g) for i, s in enumerate(scenes) for g in s.training_goals]
+    runs = {"in-process reference design": measure(args.agent, scenes, tasks, args.seconds, workers=len(tasks), envs_per_worker=1, tasks_per_worker=1)}
+    for mode in ("gradients", "rollouts"):
+        runs[f"launch, {mode} mode"] = distributed(args.agent, args.scenes, args.seconds, args.actors, mode, args.envs)
+    print(f"agent {args.agent}, {len(tasks)} tasks in {len(scenes)} scenes, {args.seconds:.0f} s each; distributed: {args.actors} actors x {args.envs} envs")
+    print(f"{'configuration':<30} {'frames/s':>9} {'ratio':>7} {'bytes/frame':>12} {'updates/s':>10} {'weights p50/p99 ms':>19} {'lag min/mean/max':>17}")
+    base = runs["in-process reference design"]["frames_per_second"]
+    for name, s in runs.items():
+        fps = s["frames_per_second"]
+        updates = s.get("updates_per_second", s["updates"] / s["wall_seconds"])
+        latency = s.get("weight_latency_ms")
+        lag = s.get("policy_lag")
+        latency_text = f"{latency['p50']:.0f} / {latency['p99']:.0f}" if latency else "-"
+        lag_text = f"{lag['min']:.0f}/{lag['mean']:.1f}/{lag['max']:.0f}" if lag and lag["mean"] is not None else "-"
+        wire = f"{s['bytes_per_frame']:,.0f}" if "bytes_per_frame" in s else "-"
+        print(f"{name:<30} {fps:>9,.0f} {fps / base:>6.2f}x {wire:>12} {updates:>10,.1f} {latency_text:>19} {lag_text:>17}")
+
+
+if __name__ == "__main__":
+    main()
