@@ -176,8 +176,9 @@ class ParameterServer(TrainingState):
             raise ProtocolError(f"version {update['version']} is ahead of the learner's {self.updates}")
         with self.lock:
             record = self.actors.get(update["actor"])
-            if record is not None:
-                record.lags.append(lag)
+            if record is None:
+                raise ProtocolError(f"actor {update['actor']!r} never registered with this learner")
+            record.lags.append(lag)
         if lag > self.config.max_policy_lag:
             self.dropped["stale"] += 1
             self.frames_dropped += update["frames"]

@@ -119,7 +119,7 @@ def test_learner_killed_with_sigkill_then_resumed_while_actors_keep_running(tiny
 
 def test_bad_messages_are_rejected_counted_and_never_applied(tiny_dir, tmp_path, processes):
     endpoint = free_endpoint()
-    learner = start_learner(processes, tiny_dir, tmp_path / "run", endpoint, "--minutes", "5")
+    learner = start_learner(processes, tiny_dir, tmp_path / "run", endpoint, "--minutes", "5", "--set", "max_policy_lag=0")
     observer = connect_observer(endpoint, "faults")
     try:
         weights_payload = wait_for(lambda: observer.session and next((r.ok.payload.to_bytes() for r in observer.session.get(observer.keys.weights_query, timeout=3) if r.ok is not None), None), 30, "weights")
@@ -145,7 +145,7 @@ def test_bad_messages_are_rejected_counted_and_never_applied(tiny_dir, tmp_path,
             for payload in payloads:
                 observer.session.put(key, payload)
         hello_rejected = [r.err for r in observer.session.get(observer.keys.hello, payload=b"\xc1", timeout=3) if r.err is not None]
-        expected = {"gradients": 5, "rollouts": 5, "stats": 5, "hello": 1}
+        expected = {"gradients": 5, "rollouts": 5, "stats": 5, "hello": 1}  # each of the five kinds of damage, on every key
         status = wait_for(lambda: (s := observer.status()) and s["rejected"] == expected and s, 30, f"rejections {expected}")
         assert hello_rejected and status["updates"] == 0 and status["version"] == weights["version"]
         reasons = " ".join(r["reason"] for r in status["rejections"])
@@ -155,8 +155,17 @@ def test_bad_messages_are_rejected_counted_and_never_applied(tiny_dir, tmp_path,
         assert all(torch.equal(after["state"][k], v) for k, v in weights["state"].items())  # bit for bit
         assert learner.poll() is None and "rejected a gradients message from evil" in output(learner)
 
-        observer.session.put(observer.keys.gradients("evil"), good)  # the learner still applies good updates
+        observer.session.put(observer.keys.gradients("evil"), good)
+        wait_for(lambda: "never registered" in " ".join(r["reason"] for r in observer.status()["rejections"]), 20, "an unregistered sender to be refused")
+        hello = pack("hello", "faults", actor="evil", mode="gradients", envs=1, host="test", pid=os.getpid())
+        assert any(r.ok is not None for r in observer.session.get(observer.keys.hello, payload=hello, timeout=5))
+        observer.session.put(observer.keys.gradients("evil"), good)  # registered, the learner applies good updates
         wait_for(lambda: observer.status()["updates"] == 1, 20, "the good gradient to be applied")
+        # the same gradient is now one version behind, beyond max_policy_lag=0; one from a previous learner too
+        observer.session.put(observer.keys.gradients("evil"), good)
+        observer.session.put(observer.keys.gradients("evil"), pack("gradient", "faults", actor="evil", incarnation="gone", version=0, frames=10, kl=None, losses={}, grads={name: torch.zeros_like(param)}))
+        status = wait_for(lambda: (s := observer.status())["dropped"] == {"stale": 1, "previous learner": 1} and s, 20, "the stale updates to be dropped")
+        assert status["updates"] == 1 and status["frames_dropped"] == 10 and status["policy_lag"]["max"] == 1
     finally:
         observer.close()
 
