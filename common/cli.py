@@ -206,6 +206,32 @@ def cmd_launch(args) -> int:
     return 0
 
 
+def cmd_eval_zero_shot(args) -> int:
+    """Zero-shot success of a checkpoint on every (or a sample of) goal state, from random starts."""
+    from common.evaluation.zero_shot import episode_plan, load_policy, markdown_table, run_episodes, summarise, write_outputs
+
+    scenes = [load_scene(p) for p in scene_paths(args.scenes)]
+    policy, state, tables = load_policy(args.checkpoint, scenes, args.greedy, args.seed)
+    rng = np.random.default_rng(args.seed)
+    goals = []
+    for index, scene in enumerate(scenes):
+        states = np.arange(scene.num_states)
+        if args.goals_per_scene and args.goals_per_scene < scene.num_states:
+            states = np.sort(rng.choice(states, args.goals_per_scene, replace=False))
+        goals += [(index, int(g)) for g in states]
+    plan = episode_plan(scenes, goals, args.episodes, args.seed)
+    training = {tuple(t) for t in state["tasks"]}
+    start = time.perf_counter()
+    episodes = run_episodes(scenes, policy, plan, training, state["config"]["history"], args.max_steps, args.batch, tables)
+    wall = time.perf_counter() - start
+    summary = summarise(episodes)
+    title = f"Zero-shot, {state['agent']} ({args.checkpoint}), {'greedy' if args.greedy else 'sampled'} actions, {args.max_steps}-step cap"
+    write_outputs(episodes, summary, Path(args.out), title)
+    print(markdown_table(summary, title))
+    print(f"{len(episodes):,} episodes in {wall:.0f} s; wrote episodes.csv, goals.csv, table.md and summary.json to {args.out}")
+    return 0
+
+
 def cmd_pretrain(args) -> int:
     """Algorithm 11: pre-train phi (autoencoder with dynamics losses) and omega on expert rollouts."""
     from common.agents.pretrain import pretrain
@@ -294,6 +320,20 @@ def build_parser() -> argparse.ArgumentParser:
     pre.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate")
     pre.add_argument("--seed", type=int, default=0)
     pre.set_defaults(func=cmd_pretrain)
+
+    evaluate = sub.add_parser("eval", help="evaluate a checkpoint with the thesis's protocols", description="Evaluations of trained checkpoints (SPEC section 6).", formatter_class=fmt)
+    eval_sub = evaluate.add_subparsers(dest="eval_command", required=True, metavar="PROTOCOL")
+    zero = eval_sub.add_parser("zero-shot", help="success rate, length, SPL and collisions on every goal state", description="Every state of every scene as a goal (or --goals-per-scene of them), --episodes random starts each (the same for every checkpoint at the same --seed), at most --max-steps steps, sampled actions unless --greedy. Batched: one forward pass acts for up to --batch episodes. Writes episodes.csv, goals.csv, table.md (laid out like the thesis's Table 7.1) and summary.json, with training goals reported apart from unseen ones.", formatter_class=fmt)
+    zero.add_argument("--checkpoint", required=True, help="checkpoint.pt of a run")
+    zero.add_argument("--scenes", required=True, help="the scene dumps it was trained on (same content and order)")
+    zero.add_argument("--out", default="runs/eval/zero-shot", help="output folder")
+    zero.add_argument("--goals-per-scene", type=int, default=0, help="evaluate a random sample of this many goal states per scene (0: all)")
+    zero.add_argument("--episodes", type=int, default=10, help="random starts per goal")
+    zero.add_argument("--max-steps", type=int, default=500, help="step cap; reaching the goal within it is a success")
+    zero.add_argument("--greedy", action="store_true", help="argmax actions instead of sampling")
+    zero.add_argument("--batch", type=int, default=1024, help="episodes per vector env (one forward pass)")
+    zero.add_argument("--seed", type=int, default=0, help="starts, goal sample and action sampling")
+    zero.set_defaults(func=cmd_eval_zero_shot)
 
     scenes = sub.add_parser("scenes", help="inspect, generate and featurise scene dumps", description="Scene dumps in the AI2-THOR HDF5 layout (one row per grid location and heading).", formatter_class=fmt)
     scenes_sub = scenes.add_subparsers(dest="scenes_command", required=True, metavar="SUBCOMMAND")

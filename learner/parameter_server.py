@@ -265,13 +265,16 @@ class ParameterServer(TrainingState):
                 except ProtocolError as exc:
                     self.reject("stats", key, exc)
                     continue
-                for episode in stats["episodes"]:
-                    self.record_episode(*episode)
-                self.weight_latencies.extend(stats["weight_latencies"])
                 with self.lock:
                     record = self.actors.get(stats["actor"])
                     if record is not None:
                         record.frames, record.frames_per_second, record.last_seen = stats["frames"], stats["frames_per_second"], time.time()
+                if record is None:
+                    self.reject("stats", key, ProtocolError(f"actor {stats['actor']!r} never registered with this learner"))
+                    continue
+                for episode in stats["episodes"]:
+                    self.record_episode(*episode)
+                self.weight_latencies.extend(stats["weight_latencies"])
             else:
                 with self.lock:
                     record = self.actors.get(name)

@@ -108,6 +108,17 @@ class VectorNavigationEnv:
         self._restart(self._env_index)
         return self.history_ids.copy(), self._info(np.zeros(self.num_envs, dtype=bool))
 
+    def reset_to(self, states: np.ndarray) -> tuple[np.ndarray, dict]:
+        """Start every env at the given global state ids, as evaluations with fixed starts need."""
+        states = np.asarray(states, dtype=np.int64)
+        if states.shape != (self.num_envs,) or (self.goal_distance[self.task_row, states] <= 0).any():
+            raise ValueError("reset_to needs one start per env, each able to reach its goal and not on it")
+        self.state = states.copy()
+        self.history_ids[:] = states[:, None]
+        self.episode_length[:] = 0
+        self.episode_return[:] = 0.0
+        return self.history_ids.copy(), self._info(np.zeros(self.num_envs, dtype=bool))
+
     def _info(self, collided: np.ndarray) -> dict:
         state = self.state
         return {

@@ -1,0 +1,202 @@
+"""Zero-shot evaluation (SPEC section 6; thesis Tables 4.3, 7.1, 8.1): how often an agent reaches goals,
+trained on or never seen, from random starts within a step cap.
+
+Episodes run batched: one vector env holds up to `batch` episodes, each with its own (scene, goal) and a
+fixed start, and one forward pass acts for every episode still running. An episode counts once, from its
+start to the goal or the cap; the env's automatic reset after that is ignored.
+"""
+
+from __future__ import annotations
+
+import collections
+import csv
+import dataclasses
+import json
+from pathlib import Path
+from typing import Callable, Iterable, Sequence
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from common.env.rules import valid_starts
+from common.env.vector import VectorNavigationEnv
+from common.scenes.format import Scene
+from common.training.checkpoint import load_checkpoint
+from common.training.config import load_config
+from common.training.state import build_agent, pick_device
+
+# acts for the running episodes: (env, observation ids (B, H), running mask (B,)) -> actions (B,)
+Policy = Callable[[VectorNavigationEnv, np.ndarray, np.ndarray], np.ndarray]
+
+
+@dataclasses.dataclass
+class Episode:
+    scene: str
+    goal: int
+    training_goal: bool
+    start: int
+    shortest: int
+    success: bool
+    length: int
+    collisions: int
+
+    @property
+    def spl(self) -> float:
+        """Success weighted by (shortest path / max(taken, shortest)), Anderson et al. 2018."""
+        return float(self.success) * self.shortest / max(self.length, self.shortest)
+
+
+class NetworkPolicy:
+    """A trained agent acting with sampled (the protocol's default) or greedy actions."""
+
+    def __init__(self, net: torch.nn.Module, device: torch.device, greedy: bool = False, seed: int = 0):
+        self.net, self.device, self.greedy = net.eval(), device, greedy
+        self.generator = torch.Generator().manual_seed(seed)
+        self._env: VectorNavigationEnv | None = None
+
+    def __call__(self, env: VectorNavigationEnv, ids: np.ndarray, running: np.ndarray) -> np.ndarray:
+        if env is not self._env:  # a new batch: its goals and scenes
+            self._env = env
+            self.goal = torch.from_numpy(env.features(env.goal_ids())).to(self.device)
+            self.scene = torch.from_numpy(env.scene_index).to(self.device)
+        actions = np.zeros(env.num_envs, dtype=np.int64)
+        rows = np.flatnonzero(running)
+        with torch.no_grad():
+            logits = self.net(torch.from_numpy(env.features(ids[rows])).to(self.device), self.goal[rows], self.scene[rows]).logits.float().cpu()
+        if self.greedy:
+            actions[rows] = logits.argmax(dim=1).numpy()
+        else:
+            actions[rows] = torch.multinomial(torch.softmax(logits, dim=1), 1, generator=self.generator).squeeze(1).numpy()
+        return actions
+
+
+def expert_policy(env: VectorNavigationEnv, ids: np.ndarray, running: np.ndarray) -> np.ndarray:
+    return np.maximum(env.expert_actions(), 0)  # -1 only at the goal, where nothing runs
+
+
+def random_policy(seed: int = 0) -> Policy:
+    rng = np.random.default_rng(seed)
+    return lambda env, ids, running: rng.integers(0, 4, env.num_envs)
+
+
+def episode_plan(scenes: Sequence[Scene], goals: Iterable[tuple[int, int]], episodes_per_goal: int, seed: int) -> list[tuple[int, int, int]]:
+    """(scene, goal, start) triples: `episodes_per_goal` uniform starts per goal, fixed by `seed`, so every
+    agent is evaluated from the same starts. Goals nobody can reach are left out."""
+    rng = np.random.default_rng(seed)
+    plan = []
+    for s, g in goals:
+        starts = valid_starts(scenes[s].distance[:, g])
+        if len(starts):
+            plan += [(s, g, int(start)) for start in rng.choice(starts, episodes_per_goal)]
+    return plan
+
+
+def run_episodes(scenes: Sequence[Scene], policy: Policy, plan: Sequence[tuple[int, int, int]], training_goals: set[tuple[int, int]], history: int,
+                 max_steps: int = 500, batch: int = 1024, input_tables: Sequence[np.ndarray] | None = None, progress: bool = True) -> list[Episode]:
+    episodes: list[Episode] = []
+    bar = tqdm(total=len(plan), desc="zero-shot episodes", unit="ep", disable=not progress, mininterval=1.0)
+    for first in range(0, len(plan), batch):
+        chunk = plan[first : first + batch]
+        env = VectorNavigationEnv(scenes, [(s, g) for s, g, _ in chunk], history=history, reward="evaluation", max_episode_steps=max_steps, time_limit_terminal=True, input_tables=input_tables)
+        starts = np.array([env.offsets[s] + start for s, _, start in chunk])
+        ids, info = env.reset_to(starts)
+        shortest = info["distance"].copy()
+        running = np.ones(env.num_envs, dtype=bool)
+        success = np.zeros(env.num_envs, dtype=bool)
+        length = np.zeros(env.num_envs, dtype=np.int64)
+        collisions = np.zeros(env.num_envs, dtype=np.int64)
+        while running.any():
+            ids, _, terminated, truncated, info = env.step(policy(env, ids, running))
+            collisions += info["collided"] & running
+            ended = (terminated | truncated) & running
+            if ended.any():
+                success[ended] = info["final_state"][ended] == env.goal[ended]
+                length[ended] = info["episode_length"][ended]
+                running &= ~ended
+                bar.update(int(ended.sum()))
+        for i, (s, g, start) in enumerate(chunk):
+            episodes.append(Episode(scenes[s].name, g, (s, g) in training_goals, start, int(shortest[i]), bool(success[i]), int(length[i]), int(collisions[i])))
+    bar.close()
+    return episodes
+
+
+def summarise(episodes: Sequence[Episode]) -> dict:
+    """Success rate, mean length, SPL and collisions per scene and overall, for all, training and unseen goals."""
+    def stats(group: list[Episode]) -> dict | None:
+        if not group:
+            return None
+        return {
+            "episodes": len(group),
+            "goals": len({(e.scene, e.goal) for e in group}),
+            "success_rate": float(np.mean([e.success for e in group])),
+            "mean_length": float(np.mean([e.length for e in group])),
+            "spl": float(np.mean([e.spl for e in group])),
+            "collisions_per_episode": float(np.mean([e.collisions for e in group])),
+        }
+
+    by_scene = collections.defaultdict(list)
+    for e in episodes:
+        by_scene[e.scene].append(e)
+    result = {}
+    for scene, group in [*sorted(by_scene.items()), ("overall", list(episodes))]:
+        result[scene] = {"all": stats(group), "training": stats([e for e in group if e.training_goal]), "unseen": stats([e for e in group if not e.training_goal])}
+    return result
+
+
+def markdown_table(summary: dict, title: str) -> str:
+    """Scenes as columns, like the thesis's Table 7.1."""
+    columns = list(summary)
+    def cell(scene: str, split: str, key: str, percent: bool = False) -> str:
+        value = summary[scene][split]
+        if value is None:
+            return "-"
+        return f"{100 * value[key]:.1f}%" if percent else f"{value[key]:.2f}"
+
+    rows = [
+        ("success, all goals", "all", "success_rate", True),
+        ("success, training goals", "training", "success_rate", True),
+        ("success, unseen goals", "unseen", "success_rate", True),
+        ("mean episode length", "all", "mean_length", False),
+        ("SPL", "all", "spl", False),
+        ("collisions per episode", "all", "collisions_per_episode", False),
+    ]
+    lines = [f"**{title}**", "", "| | " + " | ".join(columns) + " |", "|---|" + "---|" * len(columns)]
+    lines += ["| " + name + " | " + " | ".join(cell(c, split, key, pct) for c in columns) + " |" for name, split, key, pct in rows]
+    episodes = summary["overall"]["all"]
+    lines += ["", f"{episodes['episodes']:,} episodes over {episodes['goals']:,} goals."]
+    return "\n".join(lines) + "\n"
+
+
+def write_outputs(episodes: Sequence[Episode], summary: dict, out: Path, title: str) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / "episodes.csv", "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(["scene", "goal", "training_goal", "start", "shortest_path", "success", "length", "spl", "collisions"])
+        for e in episodes:
+            writer.writerow([e.scene, e.goal, int(e.training_goal), e.start, e.shortest, int(e.success), e.length, f"{e.spl:.4f}", e.collisions])
+    per_goal = collections.defaultdict(list)
+    for e in episodes:
+        per_goal[(e.scene, e.goal, e.training_goal)].append(e)
+    with open(out / "goals.csv", "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(["scene", "goal", "training_goal", "episodes", "success_rate", "mean_length", "spl", "collisions_per_episode"])
+        for (scene, goal, training), group in per_goal.items():
+            writer.writerow([scene, goal, int(training), len(group), f"{np.mean([e.success for e in group]):.4f}", f"{np.mean([e.length for e in group]):.2f}", f"{np.mean([e.spl for e in group]):.4f}", f"{np.mean([e.collisions for e in group]):.2f}"])
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    (out / "table.md").write_text(markdown_table(summary, title))
+
+
+def load_policy(checkpoint: str | Path, scenes: Sequence[Scene], greedy: bool, seed: int) -> tuple[NetworkPolicy, dict, list | None]:
+    """The checkpoint's agent, checked against the scenes it must be evaluated on."""
+    state = load_checkpoint(checkpoint)
+    saved = [s["content_hash"] for s in state["scenes"]]
+    given = [s.content_hash for s in scenes]
+    if saved != given:
+        names = ", ".join(s["name"] for s in state["scenes"])
+        raise ValueError(f"{checkpoint} was trained on the scenes {names} (by content); --scenes holds other scenes or another order, and each scene has its own branch of the network")
+    config = load_config(None, state["config"])
+    device = pick_device(config.device)
+    net, tables = build_agent(config, scenes, device)
+    net.load_state_dict(state["model"])
+    return NetworkPolicy(net, device, greedy, seed), state, tables

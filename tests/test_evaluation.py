@@ -1,0 +1,93 @@
+"""Zero-shot evaluation on the tiny preset: the expert is perfect, a random policy matches an independent
+Monte-Carlo estimate, and `usfnav eval zero-shot` on a real checkpoint writes its tables."""
+
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import common.env  # noqa: F401  (registers usfnav/Navigation-v0)
+from common.evaluation.zero_shot import episode_plan, expert_policy, random_policy, run_episodes, summarise
+from common.scenes.format import load_scene
+
+
+def test_the_expert_reaches_every_goal_on_a_shortest_path(tiny_path):
+    scene = load_scene(tiny_path)
+    goals = [(0, g) for g in range(scene.num_states)]
+    episodes = run_episodes([scene], expert_policy, episode_plan([scene], goals, 10, seed=0), set(), history=1, progress=False)
+    summary = summarise(episodes)["overall"]["all"]
+    assert summary["episodes"] == 10 * scene.num_states and summary["goals"] == scene.num_states
+    assert summary["success_rate"] == 1.0 and summary["spl"] == 1.0 and summary["collisions_per_episode"] == 0.0
+    assert all(e.length == e.shortest for e in episodes)
+
+
+def test_a_random_policy_matches_an_independent_monte_carlo_estimate(tiny_path):
+    """The same goals, 400 random-walk episodes each way: the batched evaluator's success rate against
+    the single gymnasium env's, with a 30-step cap so that success is neither rare nor certain."""
+    scene = load_scene(tiny_path)
+    goals, per_goal, cap = [(0, g) for g in (0, 7, 19, 33)], 100, 30
+    episodes = run_episodes([scene], random_policy(seed=1), episode_plan([scene], goals, per_goal, seed=2), set(), history=1, max_steps=cap, progress=False)
+    evaluated = np.mean([e.success for e in episodes])
+
+    rng = np.random.default_rng(3)
+    successes = []
+    for _, goal in goals:
+        env = gym.make("usfnav/Navigation-v0", scene_path=str(tiny_path), goal=goal, history=1, max_episode_steps=cap, time_limit_terminal=False)
+        for episode in range(per_goal):
+            env.reset(seed=10_000 * goal + episode)
+            while True:
+                _, _, terminated, truncated, _ = env.step(int(rng.integers(4)))
+                if terminated or truncated:
+                    successes.append(terminated)
+                    break
+        env.close()
+    estimated = np.mean(successes)
+    n = len(successes)
+    assert 0.15 < estimated < 0.85  # informative: far from 0 and 1
+    # two independent binomial estimates of one rate: within 4 standard errors of their difference
+    tolerance = 4 * np.sqrt(2 * estimated * (1 - estimated) / n)
+    assert abs(evaluated - estimated) < tolerance, (evaluated, estimated, tolerance)
+
+
+def usfnav(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "common.cli", *args], capture_output=True, text=True, timeout=300)
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tiny_dir, tmp_path_factory):
+    run = tmp_path_factory.mktemp("run")
+    trained = usfnav("train", "--agent", "sfdp", "--scenes", str(tiny_dir), "--frames", "400", "--out", str(run), "--set", "history=1", "--set", "envs_per_worker=4")
+    assert trained.returncode == 0, trained.stderr
+    return run / "checkpoint.pt"
+
+
+def test_zero_shot_command_on_a_checkpoint(checkpoint, tiny_dir, tmp_path):
+    out = tmp_path / "eval"
+    result = usfnav("eval", "zero-shot", "--checkpoint", str(checkpoint), "--scenes", str(tiny_dir), "--out", str(out), "--goals-per-scene", "6", "--episodes", "3", "--max-steps", "50", "--batch", "7")
+    assert result.returncode == 0, result.stderr
+    assert "zero-shot episodes" in result.stderr  # progress bar
+    with open(out / "episodes.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 18 and {r["scene"] for r in rows} == {"tiny_living_room"}
+    assert all(int(r["length"]) <= 50 and (r["success"] == "1") == (float(r["spl"]) > 0) for r in rows)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["overall"]["all"]["episodes"] == 18
+    table = (out / "table.md").read_text()
+    assert "| success, unseen goals |" in table and "tiny_living_room" in table and table in result.stdout + "\n"
+    with open(out / "goals.csv") as f:
+        assert len(list(csv.DictReader(f))) == 6
+
+
+def test_zero_shot_refuses_other_scenes(checkpoint, tmp_path):
+    from common.scenes.build import build_preset
+
+    other = tmp_path / "other"
+    build_preset("tiny", other, seed=5, quiet=True)
+    result = usfnav("eval", "zero-shot", "--checkpoint", str(checkpoint), "--scenes", str(other), "--out", str(tmp_path / "e"))
+    assert result.returncode == 2 and "was trained on the scenes" in result.stderr and "Traceback" not in result.stderr
