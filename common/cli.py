@@ -206,29 +206,46 @@ def cmd_launch(args) -> int:
     return 0
 
 
+def _zero_shot_options(args) -> dict:
+    return {"goals_per_scene": args.goals_per_scene, "episodes": args.episodes, "max_steps": args.max_steps, "greedy": args.greedy, "batch": args.batch, "seed": args.seed}
+
+
 def cmd_eval_zero_shot(args) -> int:
     """Zero-shot success of a checkpoint on every (or a sample of) goal state, from random starts."""
-    from common.evaluation.zero_shot import episode_plan, load_policy, markdown_table, run_episodes, summarise, write_outputs
+    from common.evaluation.report import zero_shot
 
     scenes = [load_scene(p) for p in scene_paths(args.scenes)]
-    policy, state, tables = load_policy(args.checkpoint, scenes, args.greedy, args.seed)
-    rng = np.random.default_rng(args.seed)
-    goals = []
-    for index, scene in enumerate(scenes):
-        states = np.arange(scene.num_states)
-        if args.goals_per_scene and args.goals_per_scene < scene.num_states:
-            states = np.sort(rng.choice(states, args.goals_per_scene, replace=False))
-        goals += [(index, int(g)) for g in states]
-    plan = episode_plan(scenes, goals, args.episodes, args.seed)
-    training = {tuple(t) for t in state["tasks"]}
     start = time.perf_counter()
-    episodes = run_episodes(scenes, policy, plan, training, state["config"]["history"], args.max_steps, args.batch, tables)
-    wall = time.perf_counter() - start
-    summary = summarise(episodes)
-    title = f"Zero-shot, {state['agent']} ({args.checkpoint}), {'greedy' if args.greedy else 'sampled'} actions, {args.max_steps}-step cap"
-    write_outputs(episodes, summary, Path(args.out), title)
-    print(markdown_table(summary, title))
-    print(f"{len(episodes):,} episodes in {wall:.0f} s; wrote episodes.csv, goals.csv, table.md and summary.json to {args.out}")
+    summary, table = zero_shot(args.checkpoint, scenes, Path(args.out), **_zero_shot_options(args))
+    print(table)
+    print(f"{summary['overall']['all']['episodes']:,} episodes in {time.perf_counter() - start:.0f} s; wrote episodes.csv, goals.csv, table.md and summary.json to {args.out}")
+    return 0
+
+
+def cmd_report(args) -> int:
+    """Zero-shot and fine-tuning results of several checkpoints in one markdown report."""
+    from common.evaluation.report import report
+
+    scenes = [load_scene(p) for p in scene_paths(args.scenes)]
+    path = report(args.checkpoints, scenes, args.out, _zero_shot_options(args), args.finetune_frames, args.trials, [d.strip() for d in args.distances.split(",")], log=lambda line: print(line, flush=True))
+    print(f"wrote {path}")
+    return 0
+
+
+def cmd_eval_finetune(args) -> int:
+    """Fine-tuning transfer: new goals near the training goals, fixed trial seeds, curves and a plot."""
+    from common.evaluation.finetune import finetune, plot_curves, read_curves
+
+    scenes = [load_scene(p) for p in scene_paths(args.scenes)]
+    overrides = {}
+    for item in args.set:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise ValueError(f"--set {item!r}: expected KEY=VALUE")
+        overrides[key.strip()] = value.strip()
+    path = finetune(args.checkpoint, scenes, args.frames, args.out, args.trials, [d.strip() for d in args.distances.split(",")], overrides, log=lambda line: print(line, flush=True))
+    plot = plot_curves(read_curves([path]), Path(args.out) / "finetune.png")
+    print(f"wrote {path} and {plot}")
     return 0
 
 
@@ -267,6 +284,15 @@ def _add_service_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--listen", action="append", metavar="ENDPOINT", help=f"where the learner listens (repeatable; default {DEFAULT_ENDPOINT}, launch picks a free loopback port)")
     parser.add_argument("--run", help="run name, the key namespace (default: the run folder's name)")
     parser.add_argument("--zenoh-config", help="a Zenoh json5 config to start from (see deploy/zenoh/)")
+
+
+def _add_zero_shot_options(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--goals-per-scene", type=int, default=0, help="evaluate a random sample of this many goal states per scene (0: all)")
+    parser.add_argument("--episodes", type=int, default=10, help="random starts per goal")
+    parser.add_argument("--max-steps", type=int, default=500, help="step cap; reaching the goal within it is a success")
+    parser.add_argument("--greedy", action="store_true", help="argmax actions instead of sampling")
+    parser.add_argument("--batch", type=int, default=1024, help="episodes per vector env (one forward pass)")
+    parser.add_argument("--seed", type=int, default=0, help="starts, goal sample and action sampling")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -327,13 +353,28 @@ def build_parser() -> argparse.ArgumentParser:
     zero.add_argument("--checkpoint", required=True, help="checkpoint.pt of a run")
     zero.add_argument("--scenes", required=True, help="the scene dumps it was trained on (same content and order)")
     zero.add_argument("--out", default="runs/eval/zero-shot", help="output folder")
-    zero.add_argument("--goals-per-scene", type=int, default=0, help="evaluate a random sample of this many goal states per scene (0: all)")
-    zero.add_argument("--episodes", type=int, default=10, help="random starts per goal")
-    zero.add_argument("--max-steps", type=int, default=500, help="step cap; reaching the goal within it is a success")
-    zero.add_argument("--greedy", action="store_true", help="argmax actions instead of sampling")
-    zero.add_argument("--batch", type=int, default=1024, help="episodes per vector env (one forward pass)")
-    zero.add_argument("--seed", type=int, default=0, help="starts, goal sample and action sampling")
+    _add_zero_shot_options(zero)
     zero.set_defaults(func=cmd_eval_zero_shot)
+
+    tune = eval_sub.add_parser("finetune", help="fine-tuning transfer to new goals at distance 1, 2, 4 and random", description="For each of --trials fixed seeds (the same for every agent) and each distance, pick a new goal that many steps from a training goal (or any new goal for 'random'), fine-tune a copy of the checkpoint on it for --frames frames with the in-process trainer, and log episode length against frames. Writes curves.csv and finetune.png (mean episode length against frames, one standard deviation shaded, one panel per distance, like the thesis's Fig. 7.3).", formatter_class=fmt)
+    tune.add_argument("--checkpoint", required=True, help="checkpoint.pt of a run")
+    tune.add_argument("--scenes", required=True, help="the scene dumps it was trained on")
+    tune.add_argument("--out", default="runs/eval/finetune", help="output folder")
+    tune.add_argument("--frames", type=int, default=200_000, help="fine-tuning frames per trial and distance")
+    tune.add_argument("--trials", type=int, default=5, help="trials (fixed seeds)")
+    tune.add_argument("--distances", default="1,2,4,random", help="comma-separated distances from the training goals")
+    tune.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a training setting for fine-tuning, e.g. --set envs_per_worker=16")
+    tune.set_defaults(func=cmd_eval_finetune)
+
+    rep = sub.add_parser("report", help="zero-shot and fine-tuning results of several checkpoints in one markdown report", description="Run (or collect, when OUT/<run>/ already holds results made with the same settings) the zero-shot protocol and the fine-tuning protocol for each checkpoint, then write OUT/report.md with the tables and the fine-tuning plot of all of them.", formatter_class=fmt)
+    rep.add_argument("checkpoints", nargs="+", metavar="CKPT", help="checkpoint.pt files (labelled by their run folder)")
+    rep.add_argument("--scenes", required=True, help="the scene dumps they were trained on")
+    rep.add_argument("--out", default="runs/report", help="output folder")
+    _add_zero_shot_options(rep)
+    rep.add_argument("--finetune-frames", type=int, default=200_000, help="fine-tuning frames per trial and distance (0: skip fine-tuning)")
+    rep.add_argument("--trials", type=int, default=5, help="fine-tuning trials (fixed seeds)")
+    rep.add_argument("--distances", default="1,2,4,random", help="fine-tuning distances")
+    rep.set_defaults(func=cmd_report)
 
     scenes = sub.add_parser("scenes", help="inspect, generate and featurise scene dumps", description="Scene dumps in the AI2-THOR HDF5 layout (one row per grid location and heading).", formatter_class=fmt)
     scenes_sub = scenes.add_subparsers(dest="scenes_command", required=True, metavar="SUBCOMMAND")

@@ -335,7 +335,13 @@ class ParameterServer(TrainingState):
     # --- the run --------------------------------------------------------------------------------------
     def serve(self, log: Callable[[str], None] = print) -> dict:
         """Serve until the frame budget, the time limit, the target, SIGTERM or Ctrl-C; returns the summary."""
-        self.log = log
+        lock = threading.Lock()
+
+        def serialised(line: str) -> None:  # appliers and the bookkeeper log concurrently
+            with lock:
+                log(line)
+
+        self.log = serialised
         cfg = self.config
         self.out.mkdir(parents=True, exist_ok=True)
         (self.out / "config.toml").write_text(cfg.to_toml())
@@ -357,19 +363,19 @@ class ParameterServer(TrainingState):
             for t in threads:
                 t.start()
             self._write_ready_file()
-            log(f"learner: run {self.keys.run} ({cfg.agent}, {len(self.tasks)} tasks) listening on {', '.join(self.listen)}, version {self.updates}, incarnation {self.incarnation}")
+            self.log(f"learner: run {self.keys.run} ({cfg.agent}, {len(self.tasks)} tasks) listening on {', '.join(self.listen)}, version {self.updates}, incarnation {self.incarnation}")
             start_frames, start = self.frames, time.perf_counter()
             try:
-                self.monitor(log, start)
+                self.monitor(self.log, start)
             except KeyboardInterrupt:
-                log("learner: interrupted: saving a checkpoint")
+                self.log("learner: interrupted: saving a checkpoint")
             self.stop.set()
             for t in threads:
                 t.join(timeout=30)
             session.put(self.keys.control, pack("finished", self.keys.run, version=self.updates))
             if self.errors:
                 raise self.errors[0]
-            return self.finish(start_frames, start, log)
+            return self.finish(start_frames, start, self.log)
         finally:
             self.stop.set()
             self.closing = True

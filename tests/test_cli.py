@@ -14,7 +14,7 @@ from PIL import Image
 
 from common.scenes.format import load_scene
 
-COMMANDS = [[], ["demo"], ["train"], ["pretrain"], ["learner"], ["actor"], ["launch"], ["eval"], ["eval", "zero-shot"], ["scenes"], ["scenes", "info"], ["scenes", "build"], ["scenes", "features"], ["scenes", "preview"]]
+COMMANDS = [[], ["demo"], ["train"], ["pretrain"], ["learner"], ["actor"], ["launch"], ["eval"], ["eval", "zero-shot"], ["eval", "finetune"], ["report"], ["scenes"], ["scenes", "info"], ["scenes", "build"], ["scenes", "features"], ["scenes", "preview"]]
 
 
 def usfnav(*args: str, timeout: int = 300) -> subprocess.CompletedProcess:

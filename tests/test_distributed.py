@@ -10,6 +10,7 @@ import subprocess
 
 import pytest
 import torch
+import zenoh
 
 from common.agents.networks import build_network
 from common.scenes.format import load_scene
@@ -132,6 +133,9 @@ def test_bad_messages_are_rejected_counted_and_never_applied(tiny_dir, tmp_path,
         def gradient(grads, version=weights["version"]):
             return pack("gradient", "faults", actor="evil", incarnation=weights["incarnation"], version=version, frames=10, kl=None, losses={}, grads=grads)
 
+        def send(key: str, payload: bytes) -> None:
+            observer.session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)  # as actors send: never dropped on the way
+
         nan = {name: torch.full_like(param, float("nan"))}
         good = gradient({n: torch.full_like(p, 0.01) for n, p in net.named_parameters()})
         rollout_fields = dict(actor="evil", incarnation=weights["incarnation"], version=weights["version"])
@@ -143,7 +147,7 @@ def test_bad_messages_are_rejected_counted_and_never_applied(tiny_dir, tmp_path,
         }
         for key, payloads in bad.items():
             for payload in payloads:
-                observer.session.put(key, payload)
+                send(key, payload)
         hello_rejected = [r.err for r in observer.session.get(observer.keys.hello, payload=b"\xc1", timeout=3) if r.err is not None]
         expected = {"gradients": 5, "rollouts": 5, "stats": 5, "hello": 1}  # each of the five kinds of damage, on every key
         status = wait_for(lambda: (s := observer.status()) and s["rejected"] == expected and s, 30, f"rejections {expected}")
@@ -155,15 +159,15 @@ def test_bad_messages_are_rejected_counted_and_never_applied(tiny_dir, tmp_path,
         assert all(torch.equal(after["state"][k], v) for k, v in weights["state"].items())  # bit for bit
         assert learner.poll() is None and "rejected a gradients message from evil" in output(learner)
 
-        observer.session.put(observer.keys.gradients("evil"), good)
+        send(observer.keys.gradients("evil"), good)
         wait_for(lambda: "never registered" in " ".join(r["reason"] for r in observer.status()["rejections"]), 20, "an unregistered sender to be refused")
         hello = pack("hello", "faults", actor="evil", mode="gradients", envs=1, host="test", pid=os.getpid())
         assert any(r.ok is not None for r in observer.session.get(observer.keys.hello, payload=hello, timeout=5))
-        observer.session.put(observer.keys.gradients("evil"), good)  # registered, the learner applies good updates
+        send(observer.keys.gradients("evil"), good)  # registered, the learner applies good updates
         wait_for(lambda: observer.status()["updates"] == 1, 20, "the good gradient to be applied")
         # the same gradient is now one version behind, beyond max_policy_lag=0; one from a previous learner too
-        observer.session.put(observer.keys.gradients("evil"), good)
-        observer.session.put(observer.keys.gradients("evil"), pack("gradient", "faults", actor="evil", incarnation="gone", version=0, frames=10, kl=None, losses={}, grads={name: torch.zeros_like(param)}))
+        send(observer.keys.gradients("evil"), good)
+        send(observer.keys.gradients("evil"), pack("gradient", "faults", actor="evil", incarnation="gone", version=0, frames=10, kl=None, losses={}, grads={name: torch.zeros_like(param)}))
         status = wait_for(lambda: (s := observer.status())["dropped"] == {"stale": 1, "previous learner": 1} and s, 20, "the stale updates to be dropped")
         assert status["updates"] == 1 and status["frames_dropped"] == 10 and status["policy_lag"]["max"] == 1
     finally:

@@ -91,3 +91,54 @@ def test_zero_shot_refuses_other_scenes(checkpoint, tmp_path):
     build_preset("tiny", other, seed=5, quiet=True)
     result = usfnav("eval", "zero-shot", "--checkpoint", str(checkpoint), "--scenes", str(other), "--out", str(tmp_path / "e"))
     assert result.returncode == 2 and "was trained on the scenes" in result.stderr and "Traceback" not in result.stderr
+
+
+def test_finetuning_near_a_trained_goal_lowers_its_episode_length(tiny_dir, tmp_path):
+    from common.evaluation.finetune import finetune, read_curves
+    from common.training.config import load_config
+    from common.training.hogwild import HogwildTrainer
+
+    scenes = [load_scene(p) for p in sorted(tiny_dir.glob("*.h5"))]
+    tasks = [(0, g) for g in scenes[0].training_goals]
+    # the learning tests' settings, trained for 40 s: about halfway to 3x the shortest path on this scene
+    config = load_config(None, {"agent": "zhu", "history": 1, "workers": 1, "envs_per_worker": 32, "lr": 0.002, "minutes": 40 / 60, "status_seconds": 1e9})
+    HogwildTrainer(config, scenes, tasks, tmp_path / "run").run(log=lambda line: None)
+    curves = read_curves([finetune(tmp_path / "run" / "checkpoint.pt", scenes, 60_000, tmp_path / "tune", trials=1, distances=["1"], log=print)])
+    assert {r["distance"] for r in curves} == {"1"} and all(r["goal"] not in {str(g) for g in scenes[0].training_goals} for r in curves)
+    assert all(scenes[0].distance[int(r["from_goal"]), int(r["goal"])] == 1 for r in curves)
+    lengths = [r["length"] for r in curves]
+    assert len(lengths) >= 200
+    assert np.mean(lengths[-50:]) < np.mean(lengths[:50]), (np.mean(lengths[:50]), np.mean(lengths[-50:]))
+
+
+def test_finetune_command_writes_curves_and_a_plot(checkpoint, tiny_dir, tmp_path):
+    from PIL import Image
+
+    out = tmp_path / "tune"
+    result = usfnav("eval", "finetune", "--checkpoint", str(checkpoint), "--scenes", str(tiny_dir), "--out", str(out), "--frames", "1500", "--trials", "2", "--distances", "1,random", "--set", "envs_per_worker=4", "--set", "workers=1")
+    assert result.returncode == 0, result.stderr
+    with open(out / "curves.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert {(r["trial"], r["distance"]) for r in rows} == {("0", "1"), ("0", "random"), ("1", "1"), ("1", "random")}
+    assert all(r["agent"] == "sfdp" for r in rows)
+    with Image.open(out / "finetune.png") as image:
+        assert image.width > 600
+    bad = usfnav("eval", "finetune", "--checkpoint", str(checkpoint), "--scenes", str(tiny_dir), "--out", str(out), "--distances", "3")
+    assert bad.returncode == 2 and "--distances" in bad.stderr
+
+
+def test_report_runs_then_collects_several_checkpoints(checkpoint, tiny_dir, tmp_path):
+    import shutil
+
+    second = tmp_path / "second-run" / "checkpoint.pt"
+    second.parent.mkdir()
+    shutil.copy(checkpoint, second)
+    args = ["report", str(checkpoint), str(second), "--scenes", str(tiny_dir), "--out", str(tmp_path / "report"), "--goals-per-scene", "4", "--episodes", "2", "--max-steps", "40", "--finetune-frames", "600", "--trials", "1", "--distances", "1"]
+    first = usfnav(*args)
+    assert first.returncode == 0, first.stderr
+    text = (tmp_path / "report" / "report.md").read_text()
+    assert text.count("| success, unseen goals |") == 2 and "(second-run)" in text and "![fine-tuning](finetune.png)" in text
+    assert (tmp_path / "report" / "finetune.png").is_file()
+    again = usfnav(*args)
+    assert again.returncode == 0 and again.stdout.count("collecting the results already") == 2
+    assert (tmp_path / "report" / "report.md").read_text() == text

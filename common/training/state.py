@@ -88,12 +88,15 @@ class TrainingState:
         self.counter_lock = threading.Lock()
         self.stop = threading.Event()
         self.latest_losses: dict[str, float] = {}
+        self.curve: list[tuple[int, int, int]] | None = None  # set to a list to keep (frames, length, shortest) per episode
         self.weights = LossWeights(config.entropy, config.value_weight, config.successor_coef, config.info_budget)
         if resume:
             self.restore(self.out / "checkpoint.pt")
 
     def record_episode(self, scene: int, goal: int, length: int, shortest: int, reward: float, max_value: float) -> None:
         self.episodes.add(self.scenes[scene].name, goal, length, shortest, reward, max_value)
+        if self.curve is not None:
+            self.curve.append((self.frames, length, shortest))
 
     def apply_update(self, grads: Sequence[torch.Tensor | None], frames: int, kl: float | None = None) -> int:
         """One shared-RMSProp step at the annealed rate, the dual-ascent beta, the counters; no lock, so

@@ -1,0 +1,141 @@
+"""Fine-tuning transfer (SPEC section 6; thesis Figs. 7.3 and 8.5): how fast a trained agent adapts to new
+goals at shortest-path distance 1, 2 and 4 from its training goals, and to random new goals.
+
+Each trial picks its new goals with a fixed seed, the same seeds for every agent, and fine-tunes a copy of
+the checkpoint (weights, optimiser statistics, beta) with the in-process trainer for a set number of
+frames, logging every episode's length against the frames trained so far.
+"""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+
+from common.scenes.format import Scene
+from common.training.checkpoint import load_checkpoint
+from common.training.config import load_config
+from common.training.hogwild import HogwildTrainer
+
+DISTANCES = ("1", "2", "4", "random")
+TRIAL_SEEDS = (11, 23, 37, 41, 53)
+CURVE_COLUMNS = ["agent", "trial", "distance", "scene", "goal", "from_goal", "frames", "length", "shortest"]
+
+
+def pick_new_goal(scenes: Sequence[Scene], training: Sequence[tuple[int, int]], distance: str, rng: np.random.Generator) -> tuple[int, int, int]:
+    """(scene, new goal, the training goal it is near): a state `distance` steps from a training goal, or
+    any state that is not a training goal for "random". Never a training goal itself."""
+    taken = set(training)
+    order = rng.permutation(len(training))
+    for index in order:
+        s, g = training[index]
+        if distance == "random":
+            candidates = [x for x in range(scenes[s].num_states) if (s, x) not in taken]
+        else:
+            candidates = [x for x in np.flatnonzero(scenes[s].distance[g] == int(distance)) if (s, int(x)) not in taken]
+        candidates = [int(x) for x in candidates if (scenes[s].distance[:, x] > 0).any()]
+        if candidates:
+            return s, candidates[rng.integers(len(candidates))], g
+    raise ValueError(f"no state is {distance} steps from any training goal")
+
+
+def finetune_trial(checkpoint: dict, scenes: Sequence[Scene], task: tuple[int, int], frames: int, seed: int, out: Path, overrides: dict | None = None) -> list[tuple[int, int, int]]:
+    """Fine-tune from the checkpoint on one new goal; returns (frames so far, length, shortest) per episode."""
+    settings = {**checkpoint["config"], "frames": frames, "minutes": 0.0, "target_ratio": 0.0, "seed": seed, "status_seconds": 1e9, "checkpoint_seconds": 1e9, **(overrides or {})}
+    trainer = HogwildTrainer(load_config(None, settings), scenes, [task], out)
+    trainer.net.load_state_dict(checkpoint["model"])
+    trainer.optimizer.load_state_dict(checkpoint["optimizer"])
+    trainer.beta = checkpoint["beta"]
+    trainer.curve = []
+    trainer.run(log=lambda line: None)
+    return trainer.curve
+
+
+def finetune(checkpoint_path: str | Path, scenes: Sequence[Scene], frames: int, out: str | Path, trials: int = 5, distances: Sequence[str] = DISTANCES,
+             overrides: dict | None = None, log: Callable[[str], None] = print) -> Path:
+    """Every (trial, distance) fine-tuning run; writes and returns curves.csv."""
+    checkpoint = load_checkpoint(checkpoint_path)
+    saved = [s["content_hash"] for s in checkpoint["scenes"]]
+    if saved != [s.content_hash for s in scenes]:
+        raise ValueError(f"{checkpoint_path} was trained on other scenes ({', '.join(s['name'] for s in checkpoint['scenes'])}); pass the same dumps in the same order")
+    if trials > len(TRIAL_SEEDS):
+        raise ValueError(f"--trials: at most {len(TRIAL_SEEDS)} (the fixed trial seeds)")
+    for d in distances:
+        if d not in DISTANCES:
+            raise ValueError(f"--distances: expected some of {', '.join(DISTANCES)}, got {d!r}")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    training = [tuple(t) for t in checkpoint["tasks"]]
+    rows = []
+    for trial, seed in enumerate(TRIAL_SEEDS[:trials]):
+        for distance in distances:
+            s, goal, near = pick_new_goal(scenes, training, distance, np.random.default_rng([seed, DISTANCES.index(distance)]))
+            curve = finetune_trial(checkpoint, scenes, (s, goal), frames, seed, out / "runs" / f"trial{trial}-d{distance}", overrides)
+            rows += [[checkpoint["agent"], trial, distance, scenes[s].name, goal, near, f, length, shortest] for f, length, shortest in curve]
+            tail = [length / max(shortest, 1) for _, length, shortest in curve[-20:]]
+            log(f"trial {trial} distance {distance}: {scenes[s].name} goal {goal} (near training goal {near}), {len(curve)} episodes; last 20 at {np.mean(tail) if tail else float('nan'):.2f}x the shortest path")
+    path = out / "curves.csv"
+    with open(path, "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(CURVE_COLUMNS)
+        writer.writerows(rows)
+    return path
+
+
+def read_curves(paths: Sequence[str | Path]) -> list[dict]:
+    rows = []
+    for path in paths:
+        with open(path) as f:
+            rows += [{**r, "trial": int(r["trial"]), "frames": int(r["frames"]), "length": int(r["length"]), "shortest": int(r["shortest"])} for r in csv.DictReader(f)]
+    return rows
+
+
+def binned_mean_lengths(rows: list[dict], frames: int, bins: int = 20) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Bin centres, and the mean and standard deviation over trials of each trial's mean episode length per
+    bin of frames (bins without an episode in a trial are skipped for that trial)."""
+    edges = np.linspace(0, frames, bins + 1)
+    trials = sorted({r["trial"] for r in rows})
+    per_trial = np.full((len(trials), bins), np.nan)
+    for t_index, trial in enumerate(trials):
+        mine = [r for r in rows if r["trial"] == trial]
+        positions = np.clip(np.digitize([r["frames"] for r in mine], edges) - 1, 0, bins - 1)
+        lengths = np.array([r["length"] for r in mine], dtype=float)
+        for b in range(bins):
+            if (positions == b).any():
+                per_trial[t_index, b] = lengths[positions == b].mean()
+    with np.errstate(all="ignore"):
+        return (edges[:-1] + edges[1:]) / 2, np.nanmean(per_trial, axis=0), np.nanstd(per_trial, axis=0)
+
+
+def plot_curves(rows: list[dict], out: str | Path, title: str = "Fine-tuning on new goals") -> Path:
+    """Mean episode length against frames per agent, one standard deviation shaded, one panel per distance
+    (the thesis's Fig. 7.3)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib import pyplot as plt
+
+    distances = [d for d in DISTANCES if any(r["distance"] == d for r in rows)]
+    frames = max(r["frames"] for r in rows)
+    figure, axes = plt.subplots(1, len(distances), figsize=(4 * len(distances), 3.4), sharey=True, squeeze=False)
+    for axis, distance in zip(axes[0], distances):
+        for agent in sorted({r["agent"] for r in rows}):
+            mine = [r for r in rows if r["agent"] == agent and r["distance"] == distance]
+            if not mine:
+                continue
+            x, mean, std = binned_mean_lengths(mine, frames)
+            axis.plot(x, mean, label=agent)
+            axis.fill_between(x, mean - std, mean + std, alpha=0.25)
+        axis.set_title(f"distance {distance}" if distance != "random" else "random goals")
+        axis.set_xlabel("fine-tuning frames")
+        axis.grid(alpha=0.3)
+    axes[0][0].set_ylabel("mean episode length")
+    axes[0][0].legend()
+    figure.suptitle(title)
+    figure.tight_layout()
+    out = Path(out)
+    figure.savefig(out, dpi=120)
+    plt.close(figure)
+    return out
