@@ -160,3 +160,16 @@ def test_usf_ma_advantage_is_the_successor_td_error_through_omega():
     hybrid = pretrained_successor_loss(*args, gamma=0.9, hybrid_lambda=0.5)
     torch.testing.assert_close(hybrid.policy, -torch.log(torch.tensor(0.25)) * (0.55 + 2.5))
     torch.testing.assert_close(hybrid.value, torch.tensor(0.5 * 2.5**2))
+
+
+@pytest.mark.parametrize("agent", ["zhu", "usf", "sfdp", "vusfa"])
+def test_a_precomputed_goal_code_gives_the_same_outputs(agent):
+    """The evaluator encodes each goal once per batch; the outputs must not change."""
+    net = build_network(agent, feature_dim=16, history=2, num_scenes=2).eval()
+    state, goal, scene = torch.randn(5, 2, 16), torch.randn(5, 2, 16), torch.tensor([0, 1, 1, 0, 1])
+    with torch.no_grad():
+        direct = net(state, goal, scene)
+        cached = net(state, None, scene, net.encode_goal(goal))
+    for a, b in zip(direct, cached):
+        if a is not None:
+            torch.testing.assert_close(a, b, rtol=0, atol=0)

@@ -73,8 +73,12 @@ class Zhu(nn.Module):
     def encode(self, x: torch.Tensor) -> torch.Tensor:
         return F.relu(self.siamese(x.flatten(1)))
 
-    def forward(self, state, goal, scene) -> AgentOutput:
-        fused = F.relu(self.fusion(torch.cat([self.encode(state), self.encode(goal)], dim=1)))
+    def encode_goal(self, goal: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        return (self.encode(goal),)
+
+    def forward(self, state, goal, scene, goal_code: tuple[torch.Tensor, ...] | None = None) -> AgentOutput:
+        (embedded_goal,) = goal_code or self.encode_goal(goal)
+        fused = F.relu(self.fusion(torch.cat([self.encode(state), embedded_goal], dim=1)))
         logits, value = per_scene(self.branches, scene, fused)
         return AgentOutput(logits, value)
 
@@ -171,9 +175,12 @@ class UniversalSuccessor(nn.Module):
         value = (psi * self.omega(goal_code)).sum(dim=1)
         return AgentOutput(logits, value, psi, phi_state, kl)
 
-    def forward(self, state, goal, scene) -> AgentOutput:
-        phi_state, phi_goal = self.encode(state), self.encode(goal)
-        return self.heads(phi_state, phi_goal, phi_goal, scene)
+    def encode_goal(self, goal: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        return (self.encode(goal),)
+
+    def forward(self, state, goal, scene, goal_code: tuple[torch.Tensor, ...] | None = None) -> AgentOutput:
+        (phi_goal,) = goal_code or self.encode_goal(goal)
+        return self.heads(self.encode(state), phi_goal, phi_goal, scene)
 
 
 class VUSFA(UniversalSuccessor):
@@ -194,8 +201,11 @@ class VUSFA(UniversalSuccessor):
         mu, raw = self.encode(x).chunk(2, dim=1)
         return mu, F.softplus(raw) + 1e-4
 
-    def forward(self, state, goal, scene) -> AgentOutput:
-        (mu_s, sigma_s), (mu_g, sigma_g) = self.gaussian(state), self.gaussian(goal)
+    def encode_goal(self, goal: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        return self.gaussian(goal)
+
+    def forward(self, state, goal, scene, goal_code: tuple[torch.Tensor, ...] | None = None) -> AgentOutput:
+        (mu_s, sigma_s), (mu_g, sigma_g) = self.gaussian(state), goal_code or self.encode_goal(goal)
         z_goal = mu_g + torch.randn_like(sigma_g) * sigma_g if self.training else mu_g
         mus, sigmas = torch.cat([mu_s, mu_g]), torch.cat([sigma_s, sigma_g])
         kl = 0.5 * (mus.pow(2) + sigmas.pow(2) - torch.log(sigmas.pow(2)) - 1).mean()
@@ -239,11 +249,14 @@ class PretrainedSuccessor(nn.Module):
         self.branches = nn.ModuleList(PretrainedBranch(value_head) for _ in range(num_scenes))
         self.hybrid = value_head
 
-    def forward(self, state, goal, scene) -> AgentOutput:
-        phi_state, phi_goal = self.autoencoder.phi(state), self.autoencoder.phi(goal)
+    def encode_goal(self, goal: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        return self.autoencoder.phi(goal), self.omega_net(goal)
+
+    def forward(self, state, goal, scene, goal_code: tuple[torch.Tensor, ...] | None = None) -> AgentOutput:
+        phi_goal, omega = goal_code or self.encode_goal(goal)
+        phi_state = self.autoencoder.phi(state)
         fused = F.relu(self.fusion(torch.cat([phi_state, phi_goal], dim=1)))
         logits, psi, head_value = per_scene(self.branches, scene, fused)
-        omega = self.omega_net(goal)
         value = head_value if self.hybrid else (psi * omega).sum(dim=1)
         return AgentOutput(logits, value, psi, phi_state, None, omega)
 

@@ -56,14 +56,17 @@ class NetworkPolicy:
         self._env: VectorNavigationEnv | None = None
 
     def __call__(self, env: VectorNavigationEnv, ids: np.ndarray, running: np.ndarray) -> np.ndarray:
-        if env is not self._env:  # a new batch: its goals and scenes
+        if env is not self._env:  # a new batch: encode its goals once, not at every step
             self._env = env
-            self.goal = torch.from_numpy(env.features(env.goal_ids())).to(self.device)
+            with torch.no_grad():
+                self.goal_code = self.net.encode_goal(torch.from_numpy(env.features(env.goal_ids())).to(self.device))
             self.scene = torch.from_numpy(env.scene_index).to(self.device)
         actions = np.zeros(env.num_envs, dtype=np.int64)
         rows = np.flatnonzero(running)
+        index = torch.from_numpy(rows).to(self.device)
         with torch.no_grad():
-            logits = self.net(torch.from_numpy(env.features(ids[rows])).to(self.device), self.goal[rows], self.scene[rows]).logits.float().cpu()
+            state = torch.from_numpy(env.features(ids[rows])).to(self.device)
+            logits = self.net(state, None, self.scene[index], tuple(code[index] for code in self.goal_code)).logits.float().cpu()
         if self.greedy:
             actions[rows] = logits.argmax(dim=1).numpy()
         else:
