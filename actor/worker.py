@@ -27,7 +27,7 @@ from common.env.vector import VectorNavigationEnv
 from common.scenes.format import Scene, load_scene, scene_paths
 from common.training.config import load_config
 from common.training.rollout import RolloutCollector, rollout_gradients
-from common.training.state import EpisodeLog, build_agent, pick_device
+from common.training.state import build_agent, pick_device
 from common.wire.keys import Keys, check_name
 from common.wire.messages import ACTOR_MODES, ModelSpec, ProtocolError, decode_weights, encode_rollout, pack, unpack
 from common.wire.session import check_endpoint, zenoh_config
@@ -39,6 +39,10 @@ BACKOFF_SECONDS = (0.2, 0.5, 1.0, 2.0, 5.0)
 
 class LearnerGone(Exception):
     """The learner left (crash, restart or end of run): register again."""
+
+
+class Stopped(Exception):
+    """SIGTERM or Ctrl-C while the actor was still waiting for its learner."""
 
 
 class Actor:
@@ -54,7 +58,6 @@ class Actor:
         self.bytes_sent = 0
         self.pending_episodes: list[list] = []
         self.pending_latencies: list[float] = []
-        self.episodes = EpisodeLog()
         self.version = -1
         self.incarnation = ""
         self.beta = 0.0
@@ -78,7 +81,7 @@ class Actor:
             except zenoh.ZError:
                 self._backoff(attempt, f"no learner at {', '.join(self.connect)}")
                 attempt += 1
-        raise KeyboardInterrupt
+        raise Stopped
 
     def find_run(self, session: zenoh.Session) -> str:
         attempt = 0
@@ -90,7 +93,7 @@ class Actor:
                 raise ValueError(f"several runs share this router ({', '.join(runs)}): pick one with --run")
             self._backoff(attempt, "connected, but no learner has announced a run yet")
             attempt += 1
-        raise KeyboardInterrupt
+        raise Stopped
 
     def register(self, session: zenoh.Session, keys: Keys) -> dict:
         attempt = 0
@@ -104,7 +107,7 @@ class Actor:
                     raise ValueError(f"the learner refused this actor: {reason}")
             self._backoff(attempt, f"learner of run {keys.run} is not answering")
             attempt += 1
-        raise KeyboardInterrupt
+        raise Stopped
 
     # --- setting up from the welcome ------------------------------------------------------------
     def locate_scenes(self, listed: list[dict]) -> list[Scene]:
@@ -152,7 +155,6 @@ class Actor:
 
     def _on_episode(self, scene: int, goal: int, length: int, shortest: int, reward: float, max_value: float) -> None:
         self.pending_episodes.append([scene, goal, length, shortest, reward, max_value])
-        self.episodes.add(self.scenes[scene].name, goal, length, shortest, reward, max_value)
 
     # --- weights -------------------------------------------------------------------------------------
     def load_weights(self, payload: bytes, keys: Keys) -> bool:
@@ -296,5 +298,5 @@ def run_actor(connect: list[str], envs: int | None = None, mode: str | None = No
     signal.signal(signal.SIGINT, on_signal)
     try:
         return actor.run()
-    except KeyboardInterrupt:  # stopped while still looking for the learner
+    except Stopped:
         return actor.frames

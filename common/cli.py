@@ -134,16 +134,22 @@ def cmd_demo(args) -> int:
     return 0
 
 
-def _run_config(args):
-    """--config (or, with --resume and no --config, the run folder's config.toml), then the flags."""
-    from common.training.config import load_config
-
+def _set_overrides(items: list[str]) -> dict[str, str]:
+    """--set KEY=VALUE items as a dict (values stay strings; load_config converts them by field type)."""
     overrides = {}
-    for item in args.set:
+    for item in items:
         key, sep, value = item.partition("=")
         if not sep:
             raise ValueError(f"--set {item!r}: expected KEY=VALUE")
         overrides[key.strip()] = value.strip()
+    return overrides
+
+
+def _run_config(args):
+    """--config (or, with --resume and no --config, the run folder's config.toml), then the flags."""
+    from common.training.config import load_config
+
+    overrides = _set_overrides(args.set)
     for key in ("agent", "frames", "minutes", "mode"):
         if getattr(args, key, None):
             overrides[key] = getattr(args, key)
@@ -237,13 +243,7 @@ def cmd_eval_finetune(args) -> int:
     from common.evaluation.finetune import finetune, plot_curves, read_curves
 
     scenes = [load_scene(p) for p in scene_paths(args.scenes)]
-    overrides = {}
-    for item in args.set:
-        key, sep, value = item.partition("=")
-        if not sep:
-            raise ValueError(f"--set {item!r}: expected KEY=VALUE")
-        overrides[key.strip()] = value.strip()
-    path = finetune(args.checkpoint, scenes, args.frames, args.out, args.trials, [d.strip() for d in args.distances.split(",")], overrides, log=lambda line: print(line, flush=True))
+    path = finetune(args.checkpoint, scenes, args.frames, args.out, args.trials, [d.strip() for d in args.distances.split(",")], _set_overrides(args.set), log=lambda line: print(line, flush=True))
     plot = plot_curves(read_curves([path]), Path(args.out) / "finetune.png")
     print(f"wrote {path} and {plot}")
     return 0

@@ -15,7 +15,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from common.scenes.format import Scene
-from common.training.checkpoint import load_checkpoint
+from common.training.checkpoint import check_scenes, load_checkpoint
 from common.training.config import load_config
 from common.training.hogwild import HogwildTrainer
 
@@ -57,9 +57,7 @@ def finetune(checkpoint_path: str | Path, scenes: Sequence[Scene], frames: int, 
              overrides: dict | None = None, log: Callable[[str], None] = print) -> Path:
     """Every (trial, distance) fine-tuning run; writes and returns curves.csv."""
     checkpoint = load_checkpoint(checkpoint_path)
-    saved = [s["content_hash"] for s in checkpoint["scenes"]]
-    if saved != [s.content_hash for s in scenes]:
-        raise ValueError(f"{checkpoint_path} was trained on other scenes ({', '.join(s['name'] for s in checkpoint['scenes'])}); pass the same dumps in the same order")
+    check_scenes(checkpoint, scenes, checkpoint_path)
     if trials > len(TRIAL_SEEDS):
         raise ValueError(f"--trials: at most {len(TRIAL_SEEDS)} (the fixed trial seeds)")
     for d in distances:

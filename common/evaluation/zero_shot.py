@@ -22,7 +22,7 @@ from tqdm import tqdm
 from common.env.rules import valid_starts
 from common.env.vector import VectorNavigationEnv
 from common.scenes.format import Scene
-from common.training.checkpoint import load_checkpoint
+from common.training.checkpoint import check_scenes, load_checkpoint
 from common.training.config import load_config
 from common.training.state import build_agent, pick_device
 
@@ -193,11 +193,7 @@ def write_outputs(episodes: Sequence[Episode], summary: dict, out: Path, title: 
 def load_policy(checkpoint: str | Path, scenes: Sequence[Scene], greedy: bool, seed: int) -> tuple[NetworkPolicy, dict, list | None]:
     """The checkpoint's agent, checked against the scenes it must be evaluated on."""
     state = load_checkpoint(checkpoint)
-    saved = [s["content_hash"] for s in state["scenes"]]
-    given = [s.content_hash for s in scenes]
-    if saved != given:
-        names = ", ".join(s["name"] for s in state["scenes"])
-        raise ValueError(f"{checkpoint} was trained on the scenes {names} (by content); --scenes holds other scenes or another order, and each scene has its own branch of the network")
+    check_scenes(state, scenes, checkpoint)
     config = load_config(None, state["config"])
     device = pick_device(config.device)
     net, tables = build_agent(config, scenes, device)

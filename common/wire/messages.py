@@ -216,7 +216,9 @@ def decode_stats(payload: bytes, run: str, num_scenes: int) -> dict:
         if not (math.isfinite(reward) and (math.isfinite(max_value) or max_value == -math.inf)):
             raise ProtocolError("field 'episodes': reward or max value not finite")
         checked.append((scene, goal, length, shortest, float(reward), float(max_value)))
-    latencies = [float(v) for v in field(message, "weight_latencies", list) if isinstance(v, (int, float)) and math.isfinite(v)]
+    latencies = field(message, "weight_latencies", list)
+    if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in latencies):
+        raise ProtocolError("field 'weight_latencies': expected finite numbers")
     return {
         "actor": field(message, "actor", str),
         "frames": count(message, "frames"),
@@ -224,7 +226,7 @@ def decode_stats(payload: bytes, run: str, num_scenes: int) -> dict:
         "bytes_sent": count(message, "bytes_sent"),
         "version": count(message, "version"),
         "episodes": checked,
-        "weight_latencies": latencies,
+        "weight_latencies": [float(v) for v in latencies],
     }
 
 
