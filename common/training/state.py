@@ -49,9 +49,18 @@ class EpisodeLog:
         self.lock = threading.Lock()
         self.by_task: dict[tuple[str, int], collections.deque] = collections.defaultdict(lambda: collections.deque(maxlen=EPISODE_WINDOW))
         self.count = 0
+        self.frozen = False
+
+    def freeze(self) -> None:
+        """Keep the statistics as they were when the run ended: episodes that workers or actors finish
+        after the stopping decision would otherwise change a target that was already met."""
+        with self.lock:
+            self.frozen = True
 
     def add(self, scene: str, goal: int, length: int, shortest: int, reward: float, max_value: float) -> None:
         with self.lock:
+            if self.frozen:
+                return
             self.by_task[(scene, goal)].append((length, shortest, reward, max_value))
             self.count += 1
 
@@ -59,7 +68,18 @@ class EpisodeLog:
         """(scene, goal) -> (episodes in window, mean length, mean shortest path from the same starts,
         mean episode reward, mean of each episode's max value)."""
         with self.lock:
-            return {k: (len(v), *(float(np.mean([e[i] for e in v])) for i in range(4))) for k, v in self.by_task.items() if v}
+            return self._per_task()
+
+    def _per_task(self) -> dict[tuple[str, int], tuple[int, float, float, float, float]]:
+        return {k: (len(v), *(float(np.mean([e[i] for e in v])) for i in range(4))) for k, v in self.by_task.items() if v}
+
+    def freeze_if(self, test: Callable[[dict], bool]) -> bool:
+        """Freeze when `test` holds for the current per-task statistics, atomically: no episode can
+        slip in between the check and the freeze."""
+        with self.lock:
+            if not self.frozen and test(self._per_task()):
+                self.frozen = True
+            return self.frozen
 
     def per_scene(self) -> dict[str, tuple[float, float]]:
         with self.lock:
@@ -137,12 +157,12 @@ class TrainingState:
         return save_checkpoint(self.out / "checkpoint.pt", self.state())
 
     # --- progress, stopping rules and the summary ----------------------------------------------
-    def reached_target(self) -> bool:
+    def reached_target(self, per_task: dict | None = None) -> bool:
         """Every task's mean episode length over its last episodes is within target_ratio of optimal."""
         ratio, needed = self.config.target_ratio, self.config.target_min_episodes
         if ratio <= 0:
             return False
-        per_task = self.episodes.per_task()
+        per_task = self.episodes.per_task() if per_task is None else per_task
         keys = {(self.scenes[s].name, g) for s, g in self.tasks}
         return all(k in per_task and per_task[k][0] >= min(needed, EPISODE_WINDOW) and per_task[k][1] <= ratio * per_task[k][2] for k in keys)
 
@@ -168,7 +188,7 @@ class TrainingState:
         last_status, last_frames, last_checkpoint = start, self.frames, start
         while not self.stop.wait(0.2):
             now = time.perf_counter()
-            if now >= deadline or self.reached_target() or self.frames >= cfg.frames:
+            if now >= deadline or self.frames >= cfg.frames or self.episodes.freeze_if(self.reached_target):
                 self.stop.set()
             if now - last_status >= cfg.status_seconds:
                 log(self.status_line((self.frames - last_frames) / (now - last_status)))
@@ -176,6 +196,7 @@ class TrainingState:
             if now - last_checkpoint >= cfg.checkpoint_seconds:
                 self.checkpoint()
                 last_checkpoint = now
+        self.episodes.freeze()
 
     def finish(self, start_frames: int, start: float, log: Callable[[str], None]) -> dict:
         """The final checkpoint and summary.json."""
