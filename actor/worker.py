@@ -23,6 +23,9 @@ import zenoh
 from zenoh.handlers import RingChannel
 
 from common.agents.losses import LossWeights
+from common.dashboard.recorder import Recorder
+from common.dashboard.telemetry import actor_recorder
+from common.dashboard.trace import EnvTracer
 from common.env.vector import VectorNavigationEnv
 from common.scenes.format import Scene, load_scene, scene_paths
 from common.training.config import load_config
@@ -65,6 +68,8 @@ class Actor:
         self.pushed = 0  # updates sent to the current learner incarnation
         self.consumed = 0  # of those, how many the learner has taken off its queue (from the weights)
         self.welcome: dict | None = None
+        self.recorder: Recorder | None = None
+        self.dashboard_url: str | None = None
 
     # --- connection ----------------------------------------------------------------------------
     def _backoff(self, attempt: int, what: str) -> None:
@@ -135,6 +140,7 @@ class Actor:
             if not same:
                 raise ValueError("the learner came back with another agent or other scenes; start a new actor for the new run")
             self.welcome = welcome
+            self.join_dashboard(welcome.get("dashboard"))
             return
         self.welcome = welcome
         config = load_config(None, welcome["config"])
@@ -151,7 +157,23 @@ class Actor:
         self.env = VectorNavigationEnv(self.scenes, mine, history=config.history, max_episode_steps=config.max_episode_steps, time_limit_terminal=config.time_limit_terminal, input_tables=tables)
         self.collector = RolloutCollector(self.env, self.net, config, self.device, seed=config.seed * 1000 + 100 + first, on_episode=self._on_episode)
         self.loss_weights = LossWeights(config.entropy, config.value_weight, config.successor_coef, config.info_budget)
+        self.join_dashboard(welcome.get("dashboard"))
         self.log(f"actor {self.name}: run {self.run_name}, {config.agent}, {self.envs} envs in {self.mode} mode{' (observations by value)' if self.by_value and self.mode == 'rollouts' else ''}")
+
+    def join_dashboard(self, dashboard: dict | None) -> None:
+        """Stream the traced environments to the learner's rerun server (again, if it moved)."""
+        url = dashboard["url"] if dashboard and self.config.trace_envs else None
+        if url == self.dashboard_url:
+            return
+        if self.recorder is not None:
+            self.collector.on_step = None
+            threading.Thread(target=self.recorder.close, daemon=True).start()  # a gone server's sink takes seconds to give up
+            self.recorder = None
+        self.dashboard_url = url
+        if url is not None:
+            self.recorder = actor_recorder(url, dashboard["recording_id"], self.connect, self.log)
+            if self.recorder is not None:
+                self.collector.on_step = EnvTracer(self.recorder, self.env, self.scenes, self.name, self.config.trace_envs, self.config.image_every).step
 
     def _on_episode(self, scene: int, goal: int, length: int, shortest: int, reward: float, max_value: float) -> None:
         self.pending_episodes.append([scene, goal, length, shortest, reward, max_value])
@@ -278,6 +300,8 @@ class Actor:
         finally:
             self.stop.set()
             session.close()
+            if self.recorder is not None:
+                self.recorder.close(seconds=1.0)
 
 
 

@@ -207,8 +207,29 @@ def cmd_launch(args) -> int:
     from deploy.launch import launch
 
     config = _run_config(args)
-    summary = launch(config, args.scenes, args.out, args.actors, args.goals, args.listen, args.run, args.resume, args.zenoh_config, log=lambda line: print(line, flush=True))
+    summary = launch(config, args.scenes, args.out, args.actors, args.goals, args.listen, args.run, args.resume, args.zenoh_config, dashboard=args.dashboard, log=lambda line: print(line, flush=True))
     _print_summary(summary)
+    return 0
+
+
+def cmd_dashboard(args) -> int:
+    """Open the rerun viewer on a live run or a finished run's recording."""
+    from common.dashboard.viewer import start_viewer
+
+    viewer = start_viewer(Path(args.run) if args.run else None, args.connect, True if args.web else None, args.web_port)
+    try:
+        return viewer.wait()
+    except KeyboardInterrupt:
+        viewer.terminate()
+        viewer.wait()
+        return 0
+
+
+def cmd_plot(args) -> int:
+    """A run's per-goal training curves as a PNG."""
+    from common.dashboard.plot import plot_run
+
+    print(f"wrote {plot_run(Path(args.run), args.out, args.smooth)}")
     return 0
 
 
@@ -334,7 +355,22 @@ def build_parser() -> argparse.ArgumentParser:
     launch.add_argument("--actors", type=int, default=2, help="actor processes")
     launch.add_argument("--envs", type=int, help="tasks per actor (config key actor_envs)")
     launch.add_argument("--mode", choices=["gradients", "rollouts"], help="what actors push (config key mode)")
+    launch.add_argument("--dashboard", action="store_true", help="also open the rerun dashboard for the run (usfnav dashboard --run OUT)")
     launch.set_defaults(func=cmd_launch)
+
+    board = sub.add_parser("dashboard", help="open the live rerun dashboard of a run, or a finished run's recording", description="Open the rerun viewer with the dashboard layout (scene maps with trajectories, what the traced agents see, per-goal curves, learner curves, the fleet). With --run, it connects to the run's live rerun server when the run is going (RUN/dashboard.json), else opens RUN/dashboard*.rrd. The native viewer opens where there is a display; elsewhere, or with --web, the web viewer is served on 127.0.0.1 and its address printed. Ctrl-C closes it. See docs/dashboard.md.", formatter_class=fmt)
+    where = board.add_mutually_exclusive_group(required=True)
+    where.add_argument("--run", help="run folder of usfnav train, learner or launch")
+    where.add_argument("--connect", metavar="ENDPOINT", help="a rerun server: rerun+http://HOST:PORT/proxy or HOST:PORT")
+    board.add_argument("--web", action="store_true", help="serve the web viewer on 127.0.0.1 even where there is a display")
+    board.add_argument("--web-port", type=int, default=9090, help="the web viewer's HTTP port (a free one if taken)")
+    board.set_defaults(func=cmd_dashboard)
+
+    plot = sub.add_parser("plot", help="draw a run's per-goal training curves as a PNG", description="Read RUN/metrics.jsonl and draw, per scene, the episode length (optimal dashed), episode reward and max value of each training goal against frames, like the thesis's Figs. 4.2 and 4.3.", formatter_class=fmt)
+    plot.add_argument("run", help="run folder")
+    plot.add_argument("--out", help="PNG path (default: RUN/curves.png)")
+    plot.add_argument("--smooth", type=int, default=20, help="mean over this many episodes")
+    plot.set_defaults(func=cmd_plot)
 
     pre = sub.add_parser("pretrain", help="pre-train phi and omega for usf-ma and usf-hybrid (Algorithm 11)", description="Collect every shortest path from every start to each training goal, then train the convolutional autoencoder (reconstruction + forward- + inverse-dynamics losses, Eq. 6.4) and the omega network (reward regression, Eq. 6.6) on them with Adam. usf-ma and usf-hybrid load the file: usfnav train --agent usf-ma --set pretrained=FILE.", formatter_class=fmt)
     pre.add_argument("--scenes", required=True, help="folder of scene dumps with observations, or one file")

@@ -15,9 +15,13 @@ import time
 from pathlib import Path
 from typing import Callable
 
+from common.dashboard.telemetry import SERVER_FILE
+from common.dashboard.viewer import has_display, start_viewer
 from common.training.config import TrainConfig, load_config
+from common.wire.keys import default_run_name
 
 REAP_SECONDS = 30.0
+DASHBOARD_WAIT_SECONDS = 60.0
 
 
 def free_loopback_endpoint() -> str:
@@ -48,17 +52,30 @@ def reap(process: multiprocessing.Process, seconds: float) -> None:
         process.join()
 
 
-def launch(config: TrainConfig, scene_dir: str, out: str | Path, actors: int, goals: str | None = None, listen: str | None = None, run: str | None = None,
-           resume: bool = False, zenoh_base: str | None = None, log: Callable[[str], None] = print) -> dict:
-    """Run the learner and `actors` actors until the learner ends the run; returns its summary."""
-    from learner.parameter_server import default_run_name
+def open_dashboard(out: Path, learner: multiprocessing.Process, log: Callable[[str], None]):
+    """The viewer for the run, once the learner has written where its rerun server is."""
+    deadline = time.monotonic() + DASHBOARD_WAIT_SECONDS
+    while not (out / SERVER_FILE).is_file():
+        if not learner.is_alive() or time.monotonic() > deadline:
+            log("launch: the learner did not start its dashboard; training goes on without a viewer")
+            return None
+        time.sleep(0.2)
+    return start_viewer(out, None, None, log=log)
 
+
+def launch(config: TrainConfig, scene_dir: str, out: str | Path, actors: int, goals: str | None = None, listen: str | None = None, run: str | None = None,
+           resume: bool = False, zenoh_base: str | None = None, dashboard: bool = False, log: Callable[[str], None] = print) -> dict:
+    """Run the learner and `actors` actors until the learner ends the run; returns its summary.
+    With `dashboard`, the rerun viewer opens for the run too."""
     if actors < 1:
         raise ValueError(f"--actors must be at least 1, got {actors}")
     out = Path(out)
     endpoint = listen or free_loopback_endpoint()
     run = run or default_run_name(out)
+    if dashboard and not config.dashboard:
+        raise ValueError("--dashboard needs the config's dashboard = true")
     (out / "summary.json").unlink(missing_ok=True)
+    (out / SERVER_FILE).unlink(missing_ok=True)
     context = multiprocessing.get_context("spawn")
     learner = context.Process(target=_learner_process, args=(config.to_dict(), scene_dir, str(out), goals, run, [endpoint], resume, zenoh_base), name="learner")
     fleet = [context.Process(target=_actor_process, args=([endpoint], config.actor_envs, config.mode, run, f"actor-{i}", zenoh_base), name=f"actor-{i}") for i in range(actors)]
@@ -67,6 +84,7 @@ def launch(config: TrainConfig, scene_dir: str, out: str | Path, actors: int, go
     learner.start()
     for process in fleet:
         process.start()
+    viewer = open_dashboard(out, learner, log) if dashboard else None
     try:
         try:
             learner.join()
@@ -76,6 +94,11 @@ def launch(config: TrainConfig, scene_dir: str, out: str | Path, actors: int, go
     finally:
         for process in (learner, *fleet):
             reap(process, REAP_SECONDS)
+        if viewer is not None and not has_display():
+            viewer.terminate()  # the web viewer's server; a browser tab keeps what it has shown
+            viewer.wait()
+        if viewer is not None:
+            log(f"launch: the run's recording stays in {out}; reopen it with usfnav dashboard --run {out}")
     summary_path = out / "summary.json"
     if learner.exitcode != 0 or not summary_path.is_file():
         raise RuntimeError(f"the learner exited with code {learner.exitcode} after {time.perf_counter() - started:.0f} s; see its messages above")

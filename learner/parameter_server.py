@@ -19,7 +19,6 @@ import copy
 import json
 import os
 import queue
-import re
 import secrets
 import signal
 import socket
@@ -32,12 +31,13 @@ import numpy as np
 import torch
 import zenoh
 
+from common.dashboard.trace import view_entity
 from common.env.vector import VectorNavigationEnv
 from common.scenes.format import load_scene, scene_paths
 from common.training.config import TrainConfig, training_tasks
 from common.training.rollout import Rollout, rollout_gradients
 from common.training.state import TrainingState
-from common.wire.keys import Keys
+from common.wire.keys import Keys, default_run_name
 from common.wire.messages import ModelSpec, ProtocolError, decode_gradient, decode_hello, decode_rollout, decode_stats, pack
 from common.wire.session import DEFAULT_ENDPOINT, check_endpoint, zenoh_config
 
@@ -93,6 +93,7 @@ class ParameterServer(TrainingState):
         self.bytes_received = collections.Counter()
         self.consumed = collections.Counter()  # per actor: updates taken off the queue, the actors' flow-control credit
         self.weight_latencies: collections.deque[float] = collections.deque(maxlen=10_000)
+        self.bytes_at_last_metrics = 0
         self.weights_blob = b""
         self.weights_version = -1
         self.errors: list[BaseException] = []
@@ -154,7 +155,12 @@ class ParameterServer(TrainingState):
             self.actors[hello["actor"]] = ActorRecord(index, hello) if record is None else record
             self.actors[hello["actor"]].alive = True
         scenes = [{"name": s.name, "content_hash": s.content_hash, "states": s.num_states, "path": path} for s, path in zip(self.scenes, self.scene_paths)]
-        return pack("welcome", self.keys.run, incarnation=self.incarnation, actor_index=index, config=self.config.to_dict(), scenes=scenes, tasks=[list(t) for t in self.tasks], version=self.updates)
+        telemetry = self.telemetry
+        dashboard = None
+        if telemetry is not None and telemetry.url:
+            dashboard = {"url": telemetry.url, "recording_id": telemetry.recording_id}
+            telemetry.add_views([view_entity(hello["actor"], i) for i in range(min(self.config.trace_envs, hello["envs"]))])
+        return pack("welcome", self.keys.run, incarnation=self.incarnation, actor_index=index, config=self.config.to_dict(), scenes=scenes, tasks=[list(t) for t in self.tasks], version=self.updates, dashboard=dashboard)
 
     # --- rejecting and dropping -----------------------------------------------------------------
     def reject(self, kind: str, key: str, error: Exception) -> None:
@@ -165,6 +171,8 @@ class ParameterServer(TrainingState):
             logged = sum(1 for r in self.rejections if r["sender"] == sender)
         if logged <= REJECTIONS_LOGGED_PER_SENDER:
             self.log(f"learner: rejected a {kind} message from {sender}: {error}")
+            if self.telemetry is not None:
+                self.telemetry.event(f"rejected a {kind} message from {sender}: {error}", self.times(), level="WARN")
 
     def admit(self, update: dict) -> bool:
         """Whether an update's policy is recent enough; records its lag."""
@@ -281,7 +289,10 @@ class ParameterServer(TrainingState):
                     if record is not None:
                         record.alive = kind == "join"
                         record.last_seen = time.time()
-                self.log(f"learner: actor {name} {'joined' if kind == 'join' else 'left'} ({self.actors_alive()} alive)")
+                line = f"actor {name} {'joined' if kind == 'join' else 'left'} ({self.actors_alive()} alive)"
+                self.log(f"learner: {line}")
+                if self.telemetry is not None:
+                    self.telemetry.event(line, self.times(), level="INFO" if kind == "join" else "WARN")
 
     def actors_alive(self) -> int:
         with self.lock:
@@ -301,6 +312,26 @@ class ParameterServer(TrainingState):
             "dropped": dict(self.dropped), "frames_dropped": self.frames_dropped, "bytes_received": dict(self.bytes_received),
             "queue_depth": self.update_queue.qsize(), "losses": dict(self.latest_losses),
         }
+
+    def metrics(self, fps: float, ups: float, seconds: float) -> dict[str, float | None]:
+        values = super().metrics(fps, ups, seconds)
+        received = sum(self.bytes_received.values())
+        lag = self.policy_lag()
+        values.update({
+            "throughput/bytes_per_second": (received - self.bytes_at_last_metrics) / seconds,
+            "policy_lag/min": lag["min"], "policy_lag/mean": lag["mean"], "policy_lag/max": lag["max"],
+            "dropped/stale": self.dropped["stale"], "dropped/queue_full": self.dropped["queue full"], "dropped/previous_learner": self.dropped["previous learner"],
+            "dropped/rejected": sum(self.rejected.values()),
+        })
+        self.bytes_at_last_metrics = received
+        return values
+
+    def log_metrics(self, fps: float, ups: float, seconds: float) -> None:
+        super().log_metrics(fps, ups, seconds)
+        now = time.time()
+        with self.lock:
+            actors = {name: {"frames_per_second": r.frames_per_second if r.alive else 0.0, "last_seen_seconds": now - r.last_seen, "alive": r.alive, "frames": r.frames} for name, r in self.actors.items()}
+        self.telemetry.fleet(sum(a["alive"] for a in actors.values()), actors, self.times())
 
     def status_parts(self) -> list[str]:
         lag = self.policy_lag()
@@ -350,6 +381,7 @@ class ParameterServer(TrainingState):
         session = zenoh.open(zenoh_config("router", listen=self.listen, base=self.zenoh_base))
         threads: list[threading.Thread] = []
         try:
+            self.open_telemetry(self.keys.run, endpoint_interface(self.listen[0]), save_remote=True, log=self.log)
             declared = [session.liveliness().declare_token(self.keys.learner_alive)]  # kept: a dropped declaration is undeclared
             for key, kind in ((self.keys.gradients_all, "gradients"), (self.keys.rollouts_all, "rollouts")):
                 declared.append(session.declare_subscriber(key, self._on_update(kind)))
@@ -380,6 +412,8 @@ class ParameterServer(TrainingState):
             self.stop.set()
             self.closing = True
             session.close()
+            if self.telemetry is not None:
+                self.telemetry.close()  # already closed by finish() unless the run failed
 
     def _guard(self, target: Callable, *args) -> None:
         try:
@@ -395,9 +429,10 @@ class ParameterServer(TrainingState):
         os.replace(partial, self.out / "learner.json")
 
 
-def default_run_name(out: str | Path) -> str:
-    """The run folder's name, made into a valid key chunk: runs in different folders get different keys."""
-    return re.sub(r"[^A-Za-z0-9_.-]", "-", Path(out).resolve().name)[:64] or "run"
+def endpoint_interface(endpoint: str) -> str:
+    """The IP address a Zenoh endpoint such as tcp/127.0.0.1:7447 listens on: the dashboard's too."""
+    host = endpoint.split("/", 1)[1].rsplit(":", 1)[0].strip("[]")
+    return socket.gethostbyname(host) if host and ":" not in host and not host.replace(".", "").isdigit() else host
 
 
 def run_learner(config: TrainConfig, scene_dir: str, out: str | Path, goals: str | None = None, run: str | None = None, listen: list[str] = (DEFAULT_ENDPOINT,),

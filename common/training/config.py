@@ -52,6 +52,13 @@ class TrainConfig:
     appliers: int = 2  # learner threads that apply updates Hogwild-style
     learner_batch: int = 4  # rollouts: rollouts the learner joins into one gradient
     queue_size: int = 64  # bounded hand-off between Zenoh callbacks and the appliers; a full queue drops and counts
+    # --- the dashboard (docs/dashboard.md): a rerun recording and metrics.jsonl in the run folder ---------
+    dashboard: bool = True  # log to rerun: the learner hosts a gRPC server and saves dashboard.rrd (metrics.jsonl is always written)
+    dashboard_port: int = 9876  # the learner's rerun gRPC port, on the interface of its first listen endpoint; 0 or a taken port: a free one
+    dashboard_memory: str = "512MiB"  # what the learner's rerun server keeps for viewers that connect late
+    trace_envs: int = 1  # environments per actor whose trajectories are drawn on the scene maps
+    image_every: int = 10  # steps between first-person frames of a traced environment
+    metrics_seconds: float = 1.0  # how often learner and fleet scalars are logged
 
     def __post_init__(self):
         if self.agent not in AGENTS:
@@ -61,6 +68,8 @@ class TrainConfig:
         for name in ("history", "t_max", "workers", "envs_per_worker", "frames", "max_episode_steps", "actor_envs", "max_updates_in_flight", "appliers", "learner_batch", "queue_size"):
             if getattr(self, name) < 1:
                 raise ValueError(f"config: {name} must be at least 1, got {getattr(self, name)}")
+        if self.image_every < 1 or self.trace_envs < 0 or not 0 <= self.dashboard_port <= 65535 or self.metrics_seconds <= 0:
+            raise ValueError(f"config: need image_every >= 1, trace_envs >= 0, 0 <= dashboard_port <= 65535 and metrics_seconds > 0 (got {self.image_every}, {self.trace_envs}, {self.dashboard_port}, {self.metrics_seconds})")
 
     @property
     def successor_coef(self) -> float:

@@ -14,7 +14,9 @@ import time
 
 import torch
 
+from common.dashboard.trace import EnvTracer
 from common.env.vector import VectorNavigationEnv
+from common.wire.keys import default_run_name
 from common.training.rollout import RolloutCollector, rollout_gradients
 from common.training.state import TrainingState
 
@@ -47,6 +49,10 @@ class HogwildTrainer(TrainingState):
         local = copy.deepcopy(self.net)
         local.train()
         collector = RolloutCollector(env, local, cfg, self.device, seed=cfg.seed * 1000 + index * env.num_envs, on_episode=self.record_episode)
+        if index == 0 and cfg.dashboard and cfg.trace_envs:
+            tracer = EnvTracer(self.telemetry.recorder, env, self.scenes, "worker-0", cfg.trace_envs, cfg.image_every)
+            self.telemetry.add_views(tracer.views)
+            collector.on_step = tracer.step
         while not self.stop.is_set():
             with torch.no_grad():  # sync the local copy with the shared parameters
                 for lp, gp in zip(local.parameters(), self.net.parameters()):
@@ -62,6 +68,7 @@ class HogwildTrainer(TrainingState):
         self.errors = []
         self.out.mkdir(parents=True, exist_ok=True)
         (self.out / "config.toml").write_text(cfg.to_toml())
+        self.open_telemetry(default_run_name(self.out), "127.0.0.1", log=log)
         torch.set_num_threads(max(1, (torch.get_num_threads() or 1) // cfg.workers))
         start_frames, start = self.frames, time.perf_counter()
         monitor = threading.Thread(target=self.monitor, args=(log, start), name="monitor", daemon=True)
@@ -74,6 +81,7 @@ class HogwildTrainer(TrainingState):
             t.join()
         monitor.join()
         if self.errors:
+            self.telemetry.close()
             raise self.errors[0]
         if self.interrupted:
             log("interrupted: saving a checkpoint")

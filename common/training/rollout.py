@@ -25,6 +25,8 @@ from common.training.config import TrainConfig
 
 # (scene index, goal state, episode length, shortest path from its start, episode reward, max value)
 EpisodeCallback = Callable[[int, int, int, int, float, float], None]
+# (actions, the env's step info, done, policy version): what a tracer sees after every step
+StepCallback = Callable[[np.ndarray, dict, np.ndarray, int], None]
 
 
 @dataclasses.dataclass
@@ -77,6 +79,7 @@ class RolloutCollector:
     def __init__(self, env: VectorNavigationEnv, net: torch.nn.Module, config: TrainConfig, device: torch.device, seed: int, on_episode: EpisodeCallback):
         self.env, self.net, self.config, self.device = env, net, config, device
         self.on_episode = on_episode
+        self.on_step: StepCallback | None = None  # set by a tracer, once the env has been reset here
         self.rng = torch.Generator().manual_seed(seed)
         self.ids, info = env.reset(seed=seed)
         self.goal_ids = env.goal_ids()
@@ -97,6 +100,8 @@ class RolloutCollector:
             self.max_value = np.maximum(self.max_value, out.value.cpu().numpy())
             new_ids, reward, term, trunc, info = env.step(action)
             done = term | trunc
+            if self.on_step is not None:
+                self.on_step(action, info, done, version)
             after = new_ids.copy()
             if done.any():
                 after[done] = info["final_ids"][done]

@@ -21,6 +21,7 @@ import torch
 from common.agents.losses import LossWeights, dual_ascent_beta
 from common.agents.networks import PRETRAINED_AGENTS, build_network, input_tables
 from common.agents.optim import SharedRMSProp, annealed_lr
+from common.dashboard.telemetry import RunTelemetry
 from common.scenes.format import Scene
 from common.training.checkpoint import load_checkpoint, save_checkpoint
 from common.training.config import TrainConfig
@@ -109,12 +110,16 @@ class TrainingState:
         self.stop = threading.Event()
         self.latest_losses: dict[str, float] = {}
         self.curve: list[tuple[int, int, int]] | None = None  # set to a list to keep (frames, length, shortest) per episode
+        self.telemetry: RunTelemetry | None = None
         self.weights = LossWeights(config.entropy, config.value_weight, config.successor_coef, config.info_budget)
         if resume:
             self.restore(self.out / "checkpoint.pt")
 
     def record_episode(self, scene: int, goal: int, length: int, shortest: int, reward: float, max_value: float) -> None:
         self.episodes.add(self.scenes[scene].name, goal, length, shortest, reward, max_value)
+        telemetry = self.telemetry
+        if telemetry is not None:
+            telemetry.episode(self.scenes[scene].name, goal, length, shortest, reward, max_value, self.times())
         if self.curve is not None:
             self.curve.append((self.frames, length, shortest))
 
@@ -129,6 +134,29 @@ class TrainingState:
             self.frames += frames
             self.updates += 1
             return self.updates
+
+    # --- telemetry: the dashboard's recording and metrics.jsonl ----------------------------------
+    def open_telemetry(self, run: str, serve_on: str | None, save_remote: bool = False, log: Callable[[str], None] = print) -> RunTelemetry:
+        self.telemetry = RunTelemetry(self.config, self.scenes, self.tasks, self.out, run, serve_on, save_remote, log)
+        return self.telemetry
+
+    def times(self) -> dict:
+        return {"frames": self.frames, "version": self.updates, "wall": time.time()}
+
+    def metrics(self, fps: float, ups: float, seconds: float) -> dict[str, float | None]:
+        """The learner curves' latest values (`seconds` since the last call), by their path under /learner."""
+        losses = self.latest_losses
+        values = {
+            "throughput/frames_per_second": fps, "throughput/updates_per_second": ups,
+            "loss/total": losses.get("loss"), "loss/policy": losses.get("policy_loss"), "loss/value": losses.get("value_loss"), "loss/successor_features": losses.get("sf_loss"),
+            "entropy": losses.get("entropy"),
+        }
+        if self.config.agent == "vusfa":
+            values.update({"vusfa/beta": float(self.beta), "vusfa/kl": losses.get("kl")})
+        return values
+
+    def log_metrics(self, fps: float, ups: float, seconds: float) -> None:
+        self.telemetry.scalars(self.metrics(fps, ups, seconds), self.times())
 
     # --- checkpoints ---------------------------------------------------------------------------
     def state(self) -> dict:
@@ -186,10 +214,15 @@ class TrainingState:
         cfg = self.config
         deadline = start + cfg.minutes * 60 if cfg.minutes else math.inf
         last_status, last_frames, last_checkpoint = start, self.frames, start
+        last_metrics, metrics_frames, metrics_updates = start, self.frames, self.updates
         while not self.stop.wait(0.2):
             now = time.perf_counter()
             if now >= deadline or self.frames >= cfg.frames or self.episodes.freeze_if(self.reached_target):
                 self.stop.set()
+            if self.telemetry is not None and now - last_metrics >= cfg.metrics_seconds:
+                seconds = now - last_metrics
+                self.log_metrics((self.frames - metrics_frames) / seconds, (self.updates - metrics_updates) / seconds, seconds)
+                last_metrics, metrics_frames, metrics_updates = now, self.frames, self.updates
             if now - last_status >= cfg.status_seconds:
                 log(self.status_line((self.frames - last_frames) / (now - last_status)))
                 last_status, last_frames = now, self.frames
@@ -205,6 +238,9 @@ class TrainingState:
         summary = self.summary(wall, (self.frames - start_frames) / wall, path)
         (self.out / "summary.json").write_text(json.dumps(summary, indent=2))
         log(self.status_line(summary["frames_per_second"]))
+        if self.telemetry is not None:
+            self.telemetry.event(f"run finished: {self.frames:,} frames, {self.updates:,} updates", self.times())
+            self.telemetry.close()
         return summary
 
     def summary(self, wall: float, fps: float, checkpoint: Path) -> dict:
