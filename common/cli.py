@@ -131,6 +131,7 @@ def cmd_demo(args) -> int:
     # the tiny scene learns quickly at a higher rate and without frame stacking (docs/agents.md)
     config = load_config(None, {"agent": "zhu", "history": 1, "lr": 0.002, "minutes": args.minutes, "target_ratio": 1.5, "seed": args.seed, "status_seconds": 10})
     _print_summary(launch(config, str(out / "scenes"), out / "run", args.actors, log=lambda line: print(line, flush=True)))
+    print(f"the run's rerun recording: {out / 'run' / 'dashboard.rrd'}; open it with usfnav dashboard --run {out / 'run'}")
     return 0
 
 

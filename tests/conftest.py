@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import atexit
 import os
+import shutil
+import tempfile
 from collections import deque
 from pathlib import Path
 
@@ -11,6 +14,10 @@ import numpy as np
 import pytest
 
 os.environ.setdefault("MUJOCO_GL", "egl")
+# the rerun binary keeps its settings (analytics, first-run banner) under XDG folders: not the user's in tests
+_RERUN_HOME = tempfile.mkdtemp(prefix="usfnav-tests-xdg-")
+atexit.register(shutil.rmtree, _RERUN_HOME, ignore_errors=True)
+os.environ["XDG_CONFIG_HOME"] = os.environ["XDG_DATA_HOME"] = _RERUN_HOME
 
 # A 4x3 grid of 0.5 m cells with one obstacle, plus one island cell that nothing connects to.
 GRID_CELLS = [(x, z) for x in range(4) for z in range(3) if (x, z) != (1, 1)] + [(6, 6)]

@@ -14,7 +14,7 @@ from PIL import Image
 
 from common.scenes.format import load_scene
 
-COMMANDS = [[], ["demo"], ["train"], ["pretrain"], ["learner"], ["actor"], ["launch"], ["eval"], ["eval", "zero-shot"], ["eval", "finetune"], ["report"], ["scenes"], ["scenes", "info"], ["scenes", "build"], ["scenes", "features"], ["scenes", "preview"]]
+COMMANDS = [[], ["demo"], ["train"], ["pretrain"], ["learner"], ["actor"], ["launch"], ["eval"], ["eval", "zero-shot"], ["eval", "finetune"], ["report"], ["dashboard"], ["plot"], ["scenes"], ["scenes", "info"], ["scenes", "build"], ["scenes", "features"], ["scenes", "preview"]]
 
 
 def usfnav(*args: str, timeout: int = 300) -> subprocess.CompletedProcess:
@@ -81,6 +81,7 @@ def test_main_job_trains_with_a_local_learner_and_actors(tmp_path):
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert summary["updates"] > 0 and set(summary["actors"]) == {"actor-0", "actor-1"}
     assert "policy lag min/mean/max" in result.stdout and f"checkpoint {summary['checkpoint']}" in result.stdout
+    assert (tmp_path / "run" / "dashboard.rrd").stat().st_size > 0 and f"usfnav dashboard --run {tmp_path / 'run'}" in result.stdout
 
 
 def test_bad_input_gets_a_message_not_a_traceback(tmp_path):

@@ -24,7 +24,9 @@ APP_ID = "usfnav"
 QUEUE_EVENTS = 20_000
 CLOSE_SECONDS = 3.0
 Times = dict[str, float | int]  # "frames", "version", "step": sequence timelines; "wall": seconds since the epoch
-Archetypes = Any  # an archetype, a sequence of them, or a callable returning either (built in the logging thread)
+# An archetype, a list of them, or a callable returning either (or a list of (entity, archetype) pairs).
+# Callables run in the logging thread: building archetypes costs tens of microseconds of Python each.
+Archetypes = Any
 
 
 def grpc_url(host: str, port: int) -> str:
@@ -81,8 +83,17 @@ class Recorder:
 
     def row(self, record: dict) -> None:
         """One line of metrics.jsonl (nothing when there is no file)."""
-        if self.jsonl is not None:
-            self._put(("row", record))
+        self.rows([record])
+
+    def rows(self, records: list[dict]) -> None:
+        if self.jsonl is not None and records:
+            self._put(("rows", records))
+
+    def columns(self, entity: str, times: dict[str, list], values: list[float]) -> None:
+        """Many scalar rows of one entity in one call (rerun's send_columns): far cheaper than a log
+        call per row, for per-episode curves when hundreds of episodes end each second."""
+        if self.stream is not None and values:
+            self._put(("columns", entity, times, values))
 
     def scalars(self, prefix: str, values: dict[str, float | None], times: Times, kind: str) -> None:
         """Each value as a rerun series `prefix/name`, and all of them as one JSONL row of this kind."""
@@ -119,8 +130,13 @@ class Recorder:
 
     def _handle(self, event: tuple) -> None:
         kind = event[0]
-        if kind == "row":
-            self.jsonl.write(json.dumps(event[1]) + "\n")
+        if kind == "rows":
+            self.jsonl.writelines(json.dumps(record) + "\n" for record in event[1])
+            return
+        if kind == "columns":
+            _, entity, times, values = event
+            indexes = [rr.TimeColumn(name, timestamp=v) if name == "wall" else rr.TimeColumn(name, sequence=v) for name, v in times.items()]
+            self.stream.send_columns(entity, indexes=indexes, columns=rr.Scalars.columns(scalars=values))
             return
         if kind == "call":
             event[1](self.stream)

@@ -8,9 +8,11 @@ them into one recording. The same scalars go to `metrics.jsonl` for scripts and 
 
 from __future__ import annotations
 
+import collections
 import hashlib
 import json
 import os
+import threading
 from pathlib import Path
 from typing import Callable, Sequence
 
@@ -78,6 +80,8 @@ class RunTelemetry:
             partial.write_text(json.dumps({"url": self.url, "recording_id": self.recording_id, "pid": os.getpid(), "recording": str(self.recording)}, indent=2))
             os.replace(partial, out / SERVER_FILE)
         self.recorder = Recorder(stream, out / METRICS_FILE)
+        self.pending: list[tuple] = []
+        self.pending_lock = threading.Lock()
         goals: dict[int, list[int]] = {}
         for s, g in tasks:
             goals.setdefault(s, []).append(g)
@@ -106,9 +110,25 @@ class RunTelemetry:
             self.recorder.call(lambda stream: stream.send_blueprint(blueprint, make_active=True, make_default=True))
 
     def episode(self, scene: str, goal: int, length: int, shortest: int, reward: float, max_value: float, times: dict) -> None:
-        values = {"length": length, "reward": reward, "max_value": max_value}
-        self.recorder.log(curve_entity("length", scene, goal), lambda: [(curve_entity(c, scene, goal), rr.Scalars(v)) for c, v in values.items()] + [(f"{curve_entity('length', scene, goal)}/optimal", rr.Scalars(shortest))], times)
-        self.recorder.row({"kind": "episode", **times, "scene": scene, "goal": goal, "length": length, "shortest": shortest, "reward": reward, "max_value": max_value})
+        """Kept until the next `flush`: workers call this for every finished episode."""
+        with self.pending_lock:
+            self.pending.append((scene, goal, length, shortest, reward, max_value, times))
+
+    def flush(self) -> None:
+        """The episodes finished since the last flush, as one send_columns per curve and goal."""
+        with self.pending_lock:
+            pending, self.pending = self.pending, []
+        if not pending:
+            return
+        by_goal = collections.defaultdict(list)
+        for episode in pending:
+            by_goal[episode[:2]].append(episode)
+        for (scene, goal), episodes in by_goal.items():
+            times = {name: [e[6][name] for e in episodes] for name in episodes[0][6]}
+            for column, curve in ((2, "length"), (4, "reward"), (5, "max_value")):
+                self.recorder.columns(curve_entity(curve, scene, goal), times, [e[column] for e in episodes])
+            self.recorder.columns(f"{curve_entity('length', scene, goal)}/optimal", times, [e[3] for e in episodes])
+        self.recorder.rows([{"kind": "episode", **e[6], "scene": e[0], "goal": e[1], "length": e[2], "shortest": e[3], "reward": e[4], "max_value": e[5]} for e in pending])
 
     def scalars(self, values: dict[str, float | None], times: dict) -> None:
         """Learner scalars by their path under /learner, such as `loss/policy`."""
@@ -132,6 +152,7 @@ class RunTelemetry:
         """Flush the recording and finish the file; later calls do nothing."""
         if self.recorder.closed:
             return
+        self.flush()
         self.recorder.close()
         if self.saver is not None:
             self.saver.finish()

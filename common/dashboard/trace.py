@@ -3,7 +3,8 @@
 A few environments of a vector env are traced (config `trace_envs`). After every step the collector
 hands over the actions and the env's info; the tracer keeps each traced env's current episode as global
 state ids and logs, under `/map/<scene>/agents/<who>/env<i>/`:
-- `current`: the last `TAIL_POINTS` positions of the running episode and an arrow for the heading;
+- `current` and `heading`: the last `TAIL_POINTS` positions of the running episode and an arrow for
+  the heading, redrawn at most every `LIVE_SECONDS`;
 - `start`: where the running episode started;
 - `episode/<k mod 8>`: each finished episode's whole path, in a new colour per episode, with the
   scene-local state ids and actions it took (so the path can be checked against the scene's graph).
@@ -26,6 +27,7 @@ from common.env.vector import VectorNavigationEnv
 from common.scenes.format import Scene
 
 TAIL_POINTS = 64
+LIVE_SECONDS = 0.1  # the running episode's tail and heading are redrawn at most this often (10 Hz)
 JPEG_QUALITY = 80
 
 
@@ -52,6 +54,7 @@ class EnvTracer:
         self.actions: dict[int, list[int]] = {i: [] for i in self.traced}
         self.episodes = {i: 0 for i in self.traced}
         self.steps = 0
+        self.next_live = 0.0
         for i in self.traced:
             self._log_start(i, {"wall": time.time()})
             scene = int(env.scene_index[i])
@@ -70,41 +73,52 @@ class EnvTracer:
         return lambda: rr.Image(self.scenes[scene].observations([state])[0]).compress(jpeg_quality=JPEG_QUALITY)
 
     def _log_start(self, i: int, times: dict) -> None:
-        start = self.paths[i][0]
-        scene_map = self.maps[int(self.env.scene_index[i])]
-        self.recorder.log(f"{self._entity(i)}/start", rr.Points2D(scene_map.to_map(self.env.location[[start]]), radii=0.2, colors=[episode_colour(self.episodes[i])], draw_order=4.0), times)
+        start, colour = self.paths[i][0], episode_colour(self.episodes[i])
+        scene_map, location = self.maps[int(self.env.scene_index[i])], self.env.location
+        self.recorder.log(f"{self._entity(i)}/start", lambda: rr.Points2D(scene_map.to_map(location[[start]]), radii=0.2, colors=[colour], draw_order=4.0), times)
 
     def step(self, actions: np.ndarray, info: dict, done: np.ndarray, version: int) -> None:
-        """Called by the collector after each env step."""
+        """Called by the collector after each env step. Only bookkeeping happens here; archetypes are
+        built in the logging thread, and the running episode is redrawn at most every LIVE_SECONDS."""
         self.steps += 1
         times = {"version": version, "wall": time.time()}
-        env = self.env
+        now = time.monotonic()
+        live = now >= self.next_live
+        if live:
+            self.next_live = now + LIVE_SECONDS
+        image = self.steps % self.image_every == 0
         for i in self.traced:
             self.actions[i].append(int(actions[i]))
             state = int(info["final_state"][i]) if done[i] else int(info["state"][i])
             self.paths[i].append(state)
-            self._log_current(i, state, times)
+            if live or done[i]:
+                self._log_current(i, state, times)
             if done[i]:
                 self._log_episode(i, times)
                 self.episodes[i] += 1
                 self.paths[i], self.actions[i] = [int(info["state"][i])], []
                 self._log_start(i, times)
-            if self.steps % self.image_every == 0 and self.images[int(env.scene_index[i])]:
-                scene = int(env.scene_index[i])
-                self.recorder.log(f"{view_entity(self.who, i)}/observation", self._frame(scene, int(env.local_state(np.array([state]))[0])), times)
+            scene = int(self.env.scene_index[i])
+            if image and self.images[scene]:
+                self.recorder.log(f"{view_entity(self.who, i)}/observation", self._frame(scene, int(self.env.local_state(np.array([state]))[0])), times)
 
     def _log_current(self, i: int, state: int, times: dict) -> None:
         env, scene_map = self.env, self.maps[int(self.env.scene_index[i])]
-        tail = scene_map.to_map(env.location[self.paths[i][-TAIL_POINTS:]])
-        colour = episode_colour(self.episodes[i])
-        entity = self._entity(i)
-        self.recorder.log(f"{entity}/current", rr.LineStrips2D([tail], colors=[colour], radii=0.05, draw_order=5.0), times)
-        self.recorder.log(f"{entity}/heading", rr.Arrows2D(origins=tail[-1:], vectors=(heading(env.rotation[state]) * ARROW_LENGTH)[None], colors=[colour], radii=0.07, draw_order=6.0), times)
+        tail, colour, entity = self.paths[i][-TAIL_POINTS:], episode_colour(self.episodes[i]), self._entity(i)
+
+        def build():
+            points = scene_map.to_map(env.location[tail])
+            return [(f"{entity}/current", rr.LineStrips2D([points], colors=[colour], radii=0.05, draw_order=5.0)),
+                    (f"{entity}/heading", rr.Arrows2D(origins=points[-1:], vectors=(heading(env.rotation[state]) * ARROW_LENGTH)[None], colors=[colour], radii=0.07, draw_order=6.0))]
+
+        self.recorder.log(entity, build, times)
 
     def _log_episode(self, i: int, times: dict) -> None:
         env, scene_map, k = self.env, self.maps[int(self.env.scene_index[i])], self.episodes[i]
-        path = np.array(self.paths[i], dtype=np.int64)
-        local = env.local_state(path)
-        strip = rr.LineStrips2D([scene_map.to_map(env.location[path])], colors=[episode_colour(k)], radii=0.04, draw_order=4.0)
-        values = rr.AnyValues(states=local.tolist(), actions=list(self.actions[i]), episode=[k], goal=env.local_state(env.goal[i : i + 1]).tolist())
-        self.recorder.log(f"{self._entity(i)}/episode/{k % len(EPISODE_COLOURS)}", [strip, values], times)
+        path, actions = self.paths[i], self.actions[i]
+
+        def build():
+            strip = rr.LineStrips2D([scene_map.to_map(env.location[path])], colors=[episode_colour(k)], radii=0.04, draw_order=4.0)
+            return [strip, rr.AnyValues(states=env.local_state(np.array(path, dtype=np.int64)).tolist(), actions=actions, episode=[k], goal=env.local_state(env.goal[i : i + 1]).tolist())]
+
+        self.recorder.log(f"{self._entity(i)}/episode/{k % len(EPISODE_COLOURS)}", build, times)

@@ -156,6 +156,7 @@ class TrainingState:
         return values
 
     def log_metrics(self, fps: float, ups: float, seconds: float) -> None:
+        self.telemetry.flush()
         self.telemetry.scalars(self.metrics(fps, ups, seconds), self.times())
 
     # --- checkpoints ---------------------------------------------------------------------------
