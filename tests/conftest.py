@@ -18,6 +18,9 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 _RERUN_HOME = tempfile.mkdtemp(prefix="usfnav-tests-xdg-")
 atexit.register(shutil.rmtree, _RERUN_HOME, ignore_errors=True)
 os.environ["XDG_CONFIG_HOME"] = os.environ["XDG_DATA_HOME"] = _RERUN_HOME
+# viewers that tests open are web viewers on loopback, never windows on the developer's display
+for _display in ("DISPLAY", "WAYLAND_DISPLAY"):
+    os.environ.pop(_display, None)
 
 # A 4x3 grid of 0.5 m cells with one obstacle, plus one island cell that nothing connects to.
 GRID_CELLS = [(x, z) for x in range(4) for z in range(3) if (x, z) != (1, 1)] + [(6, 6)]

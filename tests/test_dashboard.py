@@ -21,7 +21,7 @@ from common.dashboard.telemetry import actor_recorder
 from common.scenes.format import load_scene
 from tests.service import output, wait_for
 
-LAUNCH = ("--actors", "2", "--envs", "8", "--set", "history=1", "--set", "dashboard_port=0", "--set", "trace_envs=2", "--set", "image_every=5", "--set", "status_seconds=5")
+LAUNCH = ("--dashboard", "--actors", "2", "--envs", "8", "--set", "history=1", "--set", "dashboard_port=0", "--set", "trace_envs=2", "--set", "image_every=5", "--set", "status_seconds=5")
 
 
 def recording_rows(path: Path) -> dict[str, list[dict]]:
@@ -116,6 +116,14 @@ def test_recording_of_a_launch_holds_trajectories_curves_and_fleet(launched_run,
     for curve in ("loss/policy", "entropy", "throughput/frames_per_second", "policy_lag/mean", "dropped/stale", "throughput/bytes_per_second"):
         assert series(rows, f"/learner/{curve}"), curve
     assert {m["kind"] for m in metrics} >= {"episode", "learner", "fleet", "event"}
+
+
+def test_launch_dashboard_serves_the_web_viewer_and_closes_it_at_the_end(launched_run):
+    _, log = launched_run
+    address = log.split("dashboard: web viewer at ")[1].split()[0]
+    assert address.startswith("http://127.0.0.1:") and "?url=rerun%2Bhttp" in address
+    assert _get(address) is None, "launch must close the web viewer it opened"
+    assert "reopen it with usfnav dashboard --run" in log
 
 
 def test_plot_draws_the_runs_curves(launched_run, tmp_path):

@@ -3,7 +3,8 @@
 The learner's gRPC server receives the actors' streams, but an in-process file sink only records the
 learner's own stream. So the learner runs `rerun URL --save FILE` beside it: a client of its own server
 that writes everything the server receives, learner and actors alike, into the run folder. It exits with
-the server; at the end of a run the learner stops it and compacts the file, which also writes the footer.
+the server (so also when the learner is killed); at the end of a run the learner stops it and compacts
+the file, which also writes the footer.
 """
 
 from __future__ import annotations
@@ -38,6 +39,7 @@ class RecordingSaver:
         self.process = subprocess.Popen(
             [rerun_binary(), url, "--save", str(path), "--bind", "127.0.0.1", "--port", str(port_or_free("127.0.0.1", 0)), "--hide-welcome-screen"],
             stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+            start_new_session=True,  # a Ctrl-C in the terminal must not cut the file before the learner's last flush
         )
 
     def finish(self, seconds: float = 5.0) -> None:
