@@ -199,3 +199,16 @@ def test_scene_map_finds_obstacles_and_walls(public_dump):
     image = scene_map.image()
     assert image.shape == (9, 9, 3) and (image[1, 7] == FREE).all() and (image[6, 2] == OBSTACLE).all() and (image[0, 0] == OUTSIDE).all()
     np.testing.assert_allclose(scene_map.to_map(np.array([[3.0, 3.0], [0.0, 0.0]])), [[7.5, 1.5], [1.5, 7.5]])
+
+
+def test_a_bad_event_is_reported_and_logging_goes_on(tmp_path):
+    import rerun as rr
+
+    stream = rr.RecordingStream("usfnav", recording_id="bad-event")
+    stream.set_sinks(rr.FileSink(str(tmp_path / "x.rrd")))
+    recorder = Recorder(stream, tmp_path / "metrics.jsonl")
+    recorder.log("/bad", lambda: 1 / 0)
+    recorder.row({"kind": "after"})
+    recorder.close()
+    assert "ZeroDivisionError" in recorder.problems()
+    assert json.loads((tmp_path / "metrics.jsonl").read_text()) == {"kind": "after"}

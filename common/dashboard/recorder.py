@@ -69,7 +69,6 @@ class Recorder:
         self.jsonl = open(jsonl, "a", buffering=1 << 16) if jsonl is not None else None
         self.events: queue.Queue = queue.Queue(QUEUE_EVENTS)
         self.dropped = 0
-        self.logged = 0
         self.errors: list[str] = []
         self.closed = False
         self.thread = threading.Thread(target=self._drain, name="recorder", daemon=True)
@@ -105,6 +104,11 @@ class Recorder:
         """Run `function(stream)` in the logging thread, such as sending a blueprint."""
         if self.stream is not None:
             self._put(("call", function))
+
+    def problems(self) -> str | None:
+        """What went wrong while logging, in one line, or None."""
+        parts = ([f"{self.dropped:,} events dropped (queue full)"] if self.dropped else []) + (["errors: " + "; ".join(self.errors)] if self.errors else [])
+        return ", ".join(parts) or None
 
     def _put(self, event: tuple) -> None:
         if self.closed:
@@ -158,7 +162,6 @@ class Recorder:
             stream.log(entity, *archetypes, static=static)
         else:
             stream.log(entity, archetypes, static=static)
-        self.logged += 1
 
     def close(self, seconds: float = CLOSE_SECONDS) -> None:
         """Log what is queued (for at most `seconds`), then flush and close the sinks; later calls are ignored."""

@@ -148,14 +148,17 @@ class RunTelemetry:
         self.recorder.log(FLEET_EVENTS, rr.TextLog(text, level=level), times)
         self.recorder.row({"kind": "event", **times, "text": text, "level": level})
 
-    def close(self) -> None:
-        """Flush the recording and finish the file; later calls do nothing."""
+    def close(self) -> str | None:
+        """Flush the recording and finish the file; later calls do nothing. Returns what went wrong
+        while logging, if anything, for the run's log."""
         if self.recorder.closed:
-            return
+            return None
         self.flush()
         self.recorder.close()
         if self.saver is not None:
             self.saver.finish()
+        problems = self.recorder.problems()
+        return f"dashboard: {problems}" if problems else None
 
 
 def actor_recorder(url: str, run_recording_id: str, connect: Sequence[str], log: Callable[[str], None]) -> Recorder | None:

@@ -241,7 +241,9 @@ class TrainingState:
         log(self.status_line(summary["frames_per_second"]))
         if self.telemetry is not None:
             self.telemetry.event(f"run finished: {self.frames:,} frames, {self.updates:,} updates", self.times())
-            self.telemetry.close()
+            problems = self.telemetry.close()
+            if problems:
+                log(problems)
         return summary
 
     def summary(self, wall: float, fps: float, checkpoint: Path) -> dict:
