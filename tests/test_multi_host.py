@@ -78,5 +78,11 @@ def test_learner_and_actors_in_separate_network_namespaces(two_hosts, tiny_dir, 
         assert received >= summary["bytes_received"]["gradients"] > 0  # the gradients crossed the veth link
         assert all(a["host"] == os.uname().nodename for a in summary["actors"].values())
         wait_for(lambda: all("the learner ended the run" in output(a) for a in actors), 10, "actors to log the end")
+        # the actors streamed their traced environments over the link to the learner's rerun server
+        from rerun.chunk import RrdReader
+
+        entities = {chunk.entity_path for chunk in RrdReader(str(run / "dashboard.rrd")).stream().to_chunks()}
+        for name in ("remote-0", "remote-1"):
+            assert any(e.startswith("/map/") and f"/agents/{name}/env0/current" in e for e in entities), sorted(entities)[:20]
     finally:
         processes.close()
