@@ -4,7 +4,7 @@ Callers never wait on logging. Each call puts one event on a bounded queue (a fu
 and counts it) and a single background thread does the rerun calls and the file writes. That thread
 matters for three reasons: rerun timelines are per thread, so every event carries its own times and the
 logging thread sets them before each call; a rerun sink that cannot reach its server makes each log call
-take about 300 us instead of 40 (measured), which the training loop must not pay; and building images
+take about 300 us instead of 40 (measured here), which the training loop must not pay; and building images
 reads the scene file, which is slow.
 """
 
