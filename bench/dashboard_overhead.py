@@ -18,8 +18,8 @@ metrics.jsonl; the cost is the drop against `dashboard = false`, as a ratio of t
 
 from __future__ import annotations
 
-import argparse
 import json
+import sys
 import tempfile
 import threading
 import time
@@ -27,12 +27,16 @@ from pathlib import Path
 
 import numpy as np
 
-from common.dashboard.telemetry import METRICS_FILE, SERVER_FILE
-from common.dashboard.viewer import RecordingSaver
-from common.scenes.format import load_scene, scene_paths
-from common.training.config import load_config
-from common.training.hogwild import HogwildTrainer
-from deploy.launch import launch
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from distributed_throughput import launch_arguments  # noqa: E402
+
+from common.dashboard.telemetry import METRICS_FILE, SERVER_FILE  # noqa: E402
+from common.dashboard.viewer import RecordingSaver  # noqa: E402
+from common.scenes.format import load_scene, scene_paths  # noqa: E402
+from common.training.config import load_config  # noqa: E402
+from common.training.hogwild import HogwildTrainer  # noqa: E402
+from deploy.launch import launch  # noqa: E402
 
 CONFIGURATIONS = ("dashboard = false", "dashboard = true", "dashboard = true, viewer attached")
 WARM_UP_SECONDS = 15.0
@@ -83,13 +87,8 @@ def measure(configuration: str, scene_dir: str, seconds: float, actors: int, env
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--scenes", required=True, help="folder of scene dumps (the thesis preset for docs/benchmarks.md)")
-    parser.add_argument("--agent", default="zhu")
-    parser.add_argument("--seconds", type=float, default=60.0, help="training time per run")
+    parser = launch_arguments(__doc__)
     parser.add_argument("--repeats", type=int, default=2, help="runs of each configuration, interleaved")
-    parser.add_argument("--actors", type=int, default=2)
-    parser.add_argument("--envs", type=int, default=16, help="envs per actor")
     args = parser.parse_args()
     results: dict[str, list[float]] = {c: [] for c in CONFIGURATIONS}
     local: dict[str, list[float]] = {f"train, {c}": [] for c in CONFIGURATIONS[:2]}

@@ -34,14 +34,19 @@ def distributed(agent: str, scene_dir: str, seconds: float, actors: int, mode: s
         return launch(config, scene_dir, Path(out) / "run", actors, log=lambda line: None)
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def launch_arguments(description: str) -> argparse.ArgumentParser:
+    """The options of the benchmarks that run `usfnav launch`."""
+    parser = argparse.ArgumentParser(description=description, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--scenes", required=True, help="folder of scene dumps (the thesis preset for docs/benchmarks.md)")
     parser.add_argument("--agent", default="zhu")
-    parser.add_argument("--seconds", type=float, default=60.0, help="training time per configuration")
+    parser.add_argument("--seconds", type=float, default=60.0, help="training time per run")
     parser.add_argument("--actors", type=int, default=2, help="actor processes of the distributed runs")
     parser.add_argument("--envs", type=int, default=16, help="envs per actor")
-    args = parser.parse_args()
+    return parser
+
+
+def main() -> None:
+    args = launch_arguments(__doc__).parse_args()
     scenes = [load_scene(p, check_consistency=False) for p in scene_paths(args.scenes)]
     tasks = [(i, g) for i, s in enumerate(scenes) for g in s.training_goals]
     runs = {"in-process reference design": measure(args.agent, scenes, tasks, args.seconds, workers=len(tasks), envs_per_worker=1, tasks_per_worker=1)}

@@ -39,7 +39,7 @@ from common.training.rollout import Rollout, rollout_gradients
 from common.training.state import TrainingState
 from common.wire.keys import Keys, default_run_name
 from common.wire.messages import ModelSpec, ProtocolError, decode_gradient, decode_hello, decode_rollout, decode_stats, pack
-from common.wire.session import DEFAULT_ENDPOINT, check_endpoint, zenoh_config
+from common.wire.session import DEFAULT_ENDPOINT, check_endpoint, endpoint_host, zenoh_config
 
 LAG_WINDOW = 1000
 REJECTIONS_LOGGED_PER_SENDER = 5
@@ -431,7 +431,7 @@ class ParameterServer(TrainingState):
 
 def endpoint_interface(endpoint: str) -> str:
     """The IP address a Zenoh endpoint such as tcp/127.0.0.1:7447 listens on: the dashboard's too."""
-    host = endpoint.split("/", 1)[1].rsplit(":", 1)[0].strip("[]")
+    host = endpoint_host(endpoint)
     return socket.gethostbyname(host) if host and ":" not in host and not host.replace(".", "").isdigit() else host
 
 

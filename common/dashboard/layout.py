@@ -28,7 +28,7 @@ def dashboard_blueprint(scenes: Sequence[str], views: Sequence[str] = (), vusfa:
     """Maps and first-person views on top; per-goal curves, learner curves and the fleet below.
     `views` are the `/view/...` entities of traced environments known so far."""
     maps = rrb.Tabs(*[rrb.Spatial2DView(origin=f"/map/{scene}", name=f"Map: {scene}") for scene in scenes], name="Maps")
-    seen = [rrb.Horizontal(rrb.Spatial2DView(origin=f"{view}/observation", name=f"{view[6:]} sees"), rrb.Spatial2DView(origin=f"{view}/goal", name="its goal"), name=view[6:]) for view in views]
+    seen = [rrb.Horizontal(rrb.Spatial2DView(origin=f"{view}/observation", name=f"{view.removeprefix('/view/')} sees"), rrb.Spatial2DView(origin=f"{view}/goal", name="its goal"), name=view.removeprefix("/view/")) for view in views]
     top = rrb.Horizontal(maps, rrb.Tabs(*seen, name="Views"), column_shares=[3, 2]) if seen else maps
     curves = rrb.Tabs(*[rrb.Grid(*[rrb.TimeSeriesView(origin=f"/curves/{curve}/{scene}", name=f"{scene}: {CURVE_TITLES[curve].lower()}") for scene in scenes], name=CURVE_TITLES[curve]) for curve in CURVES], name="Goals")
     learner = [

@@ -30,7 +30,7 @@ Archetypes = Any
 
 
 def grpc_url(host: str, port: int) -> str:
-    return f"rerun+http://{host}:{port}/proxy"
+    return f"rerun+http://{f'[{host}]' if ':' in host else host}:{port}/proxy"
 
 
 def url_address(url: str) -> tuple[str, int]:

@@ -20,11 +20,11 @@ import rerun as rr
 
 from common.dashboard.layout import CURVES, FLEET_EVENTS, curve_entity, dashboard_blueprint
 from common.dashboard.recorder import APP_ID, Recorder, grpc_url, port_or_free, reachable, url_address
-from common.dashboard.scene_map import EPISODE_COLOURS as GOAL_COLOURS
-from common.dashboard.scene_map import SceneMap
+from common.dashboard.scene_map import EPISODE_COLOURS, SceneMap
 from common.dashboard.viewer import RecordingSaver
 from common.scenes.format import Scene
 from common.training.config import TrainConfig
+from common.wire.session import endpoint_host
 
 METRICS_FILE = "metrics.jsonl"
 RECORDING_FILE = "dashboard.rrd"
@@ -93,7 +93,7 @@ class RunTelemetry:
 
     def _style_goal(self, scene: str, goal: int, k: int) -> None:
         """One colour per goal across its curves; its optimal length as a thin line of the same colour."""
-        colour = GOAL_COLOURS[k % len(GOAL_COLOURS)]
+        colour = EPISODE_COLOURS[k % len(EPISODE_COLOURS)]
         for curve in CURVES:
             self.recorder.log(curve_entity(curve, scene, goal), rr.SeriesLines(colors=[colour], names=[f"goal {goal}"], widths=[2.0]), static=True)
         self.recorder.log(f"{curve_entity('length', scene, goal)}/optimal", rr.SeriesLines(colors=[colour], names=[f"goal {goal} optimal"], widths=[0.75]), static=True)
@@ -166,7 +166,7 @@ def actor_recorder(url: str, run_recording_id: str, connect: Sequence[str], log:
     that server cannot be reached from this host: a sink that cannot connect would only cost time."""
     host, port = url_address(url)
     if host in ("0.0.0.0", "::"):  # the learner serves on every interface: use the address we reached it by
-        host = connect[0].split("/", 1)[1].rsplit(":", 1)[0].strip("[]")
+        host = endpoint_host(connect[0])
         url = grpc_url(host, port)
     if not reachable(host, port):
         log(f"dashboard: the learner's rerun server {url} cannot be reached from here; this actor logs no trajectories (set the learner's dashboard interface with its --listen)")

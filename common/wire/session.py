@@ -41,6 +41,11 @@ def zenoh_config(mode: str, listen: list[str] = (), connect: list[str] = (), bas
     return config
 
 
+def endpoint_host(endpoint: str) -> str:
+    """The host of a Zenoh endpoint: tcp/127.0.0.1:7447 -> 127.0.0.1, tcp/[::1]:7447 -> ::1."""
+    return check_endpoint(endpoint).split("/", 1)[1].rsplit(":", 1)[0].strip("[]")
+
+
 def check_endpoint(endpoint: str) -> str:
     if "/" not in endpoint or not endpoint.split("/", 1)[1]:
         raise ValueError(f"endpoint {endpoint!r}: expected PROTOCOL/ADDRESS:PORT such as {DEFAULT_ENDPOINT}")
