@@ -255,7 +255,8 @@ def cmd_report(args) -> int:
     from common.evaluation.report import report
 
     scenes = [load_scene(p) for p in scene_paths(args.scenes)]
-    path = report(args.checkpoints, scenes, args.out, _zero_shot_options(args), args.finetune_frames, args.trials, [d.strip() for d in args.distances.split(",")], log=lambda line: print(line, flush=True))
+    path = report(args.checkpoints, scenes, args.out, _zero_shot_options(args), args.finetune_frames, args.trials, [d.strip() for d in args.distances.split(",")],
+                  args.finetune_per_agent, args.jobs, log=lambda line: print(line, flush=True))
     print(f"wrote {path}")
     return 0
 
@@ -403,7 +404,7 @@ def build_parser() -> argparse.ArgumentParser:
     tune.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a training setting for fine-tuning, e.g. --set envs_per_worker=16")
     tune.set_defaults(func=cmd_eval_finetune)
 
-    rep = sub.add_parser("report", help="zero-shot and fine-tuning results of several checkpoints in one markdown report", description="Run (or collect, when OUT/<run>/ already holds results made with the same settings) the zero-shot protocol and the fine-tuning protocol for each checkpoint, then write OUT/report.md with the tables and the fine-tuning plot of all of them.", formatter_class=fmt)
+    rep = sub.add_parser("report", help="zero-shot and fine-tuning results of several checkpoints in one markdown report", description="Run (or collect, when OUT/<run>/<protocol>/ already holds results made with the same settings) the zero-shot protocol and the fine-tuning protocol for each checkpoint, then write OUT/report.md: per agent, the zero-shot figures as mean +- standard deviation over its checkpoints (seeds) next to a uniformly random policy on the same episodes, a success plot, each checkpoint's table, and the fine-tuning plot and table of all of them.", formatter_class=fmt)
     rep.add_argument("checkpoints", nargs="+", metavar="CKPT", help="checkpoint.pt files (labelled by their run folder)")
     rep.add_argument("--scenes", required=True, help="the scene dumps they were trained on")
     rep.add_argument("--out", default="runs/report", help="output folder")
@@ -411,6 +412,8 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--finetune-frames", type=int, default=200_000, help="fine-tuning frames per trial and distance (0: skip fine-tuning)")
     rep.add_argument("--trials", type=int, default=5, help="fine-tuning trials (fixed seeds)")
     rep.add_argument("--distances", default="1,2,4,random", help="fine-tuning distances")
+    rep.add_argument("--finetune-per-agent", type=int, default=0, help="fine-tune only the first N checkpoints given of each agent (0: all); fine-tuning costs far more than zero-shot")
+    rep.add_argument("--jobs", type=int, default=1, help="protocol runs at a time, each in its own process with its share of the cores")
     rep.set_defaults(func=cmd_report)
 
     scenes = sub.add_parser("scenes", help="inspect, generate and featurise scene dumps", description="Scene dumps in the AI2-THOR HDF5 layout (one row per grid location and heading).", formatter_class=fmt)

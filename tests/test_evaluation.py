@@ -72,16 +72,18 @@ def test_zero_shot_command_on_a_checkpoint(checkpoint, tiny_dir, tmp_path):
     result = usfnav("eval", "zero-shot", "--checkpoint", str(checkpoint), "--scenes", str(tiny_dir), "--out", str(out), "--goals-per-scene", "6", "--episodes", "3", "--max-steps", "50", "--batch", "7")
     assert result.returncode == 0, result.stderr
     assert "zero-shot episodes" in result.stderr  # progress bar
+    with open(out / "goals.csv") as f:
+        goals = list(csv.DictReader(f))
+    # 6 sampled goal states, and the 5 training goals beside them however many the sample already held
+    assert 6 < len(goals) <= 11 and sum(g["training_goal"] == "1" for g in goals) == 5
     with open(out / "episodes.csv") as f:
         rows = list(csv.DictReader(f))
-    assert len(rows) == 18 and {r["scene"] for r in rows} == {"tiny_living_room"}
+    assert len(rows) == 3 * len(goals) and {r["scene"] for r in rows} == {"tiny_living_room"}
     assert all(int(r["length"]) <= 50 and (r["success"] == "1") == (float(r["spl"]) > 0) for r in rows)
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["overall"]["all"]["episodes"] == 18
+    assert summary["overall"]["all"]["episodes"] == len(rows) and summary["overall"]["training"]["goals"] == 5
     table = (out / "table.md").read_text()
     assert "| success, unseen goals |" in table and "tiny_living_room" in table and table in result.stdout + "\n"
-    with open(out / "goals.csv") as f:
-        assert len(list(csv.DictReader(f))) == 6
 
 
 def test_zero_shot_refuses_other_scenes(checkpoint, tmp_path):
@@ -133,12 +135,27 @@ def test_report_runs_then_collects_several_checkpoints(checkpoint, tiny_dir, tmp
     second = tmp_path / "second-run" / "checkpoint.pt"
     second.parent.mkdir()
     shutil.copy(checkpoint, second)
-    args = ["report", str(checkpoint), str(second), "--scenes", str(tiny_dir), "--out", str(tmp_path / "report"), "--goals-per-scene", "4", "--episodes", "2", "--max-steps", "40", "--finetune-frames", "600", "--trials", "1", "--distances", "1"]
+    out = tmp_path / "report"
+    args = ["report", str(checkpoint), str(second), "--scenes", str(tiny_dir), "--out", str(out), "--goals-per-scene", "4", "--episodes", "2", "--max-steps", "40",
+            "--finetune-frames", "600", "--trials", "1", "--distances", "1", "--finetune-per-agent", "1", "--jobs", "2"]
     first = usfnav(*args)
     assert first.returncode == 0, first.stderr
-    text = (tmp_path / "report" / "report.md").read_text()
-    assert text.count("| success, unseen goals |") == 2 and "(second-run)" in text and "![fine-tuning](finetune.png)" in text
-    assert (tmp_path / "report" / "finetune.png").is_file()
+    text = (out / "report.md").read_text()
+    assert text.count("\n| success, training goals |") == 2 and "(second-run)" in text and "![fine-tuning](finetune.png)" in text
+    # a 4-goal sample still holds the 5 training goals, so both splits are reported
+    training = [json.loads((out / label / "zero-shot" / "summary.json").read_text())["overall"]["training"] for label in (checkpoint.parent.name, "second-run")]
+    assert all(t is not None and t["goals"] == 5 for t in training)
+    # the same weights twice: one agent row, over 2 checkpoints, with no spread; the random floor on the same episodes
+    agent_row = next(line for line in text.splitlines() if line.startswith("| sfdp | 2 |"))
+    assert agent_row.count("± 0.0") >= 4
+    floor = json.loads((out / "random" / "zero-shot" / "summary.json").read_text())["overall"]["all"]
+    assert "| random policy | 1 |" in text and floor["episodes"] == json.loads((out / "second-run" / "zero-shot" / "summary.json").read_text())["overall"]["all"]["episodes"]
+    # the training table reads the summary.json beside a checkpoint; the copied one has none
+    training = text.split("## Training")[1].split("## Zero-shot")[0]
+    assert f"| {checkpoint.parent.name} | sfdp |" in training and "second-run" not in training
+    # --finetune-per-agent 1: only the first sfdp checkpoint is fine-tuned
+    assert (out / checkpoint.parent.name / "finetune" / "curves.csv").is_file() and not (out / "second-run" / "finetune").exists()
+    assert (out / "finetune.png").is_file() and (out / "zero_shot.png").is_file()
     again = usfnav(*args)
-    assert again.returncode == 0 and again.stdout.count("collecting the results already") == 2
-    assert (tmp_path / "report" / "report.md").read_text() == text
+    assert again.returncode == 0 and again.stdout.count("collecting the") == 3 and "protocol runs" not in again.stdout
+    assert (out / "report.md").read_text() == text

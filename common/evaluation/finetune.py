@@ -83,21 +83,22 @@ def finetune(checkpoint_path: str | Path, scenes: Sequence[Scene], frames: int, 
 
 
 def read_curves(paths: Sequence[str | Path]) -> list[dict]:
+    """Every curve row; "source" (the file) keeps trial k of one checkpoint apart from trial k of another."""
     rows = []
     for path in paths:
         with open(path) as f:
-            rows += [{**r, "trial": int(r["trial"]), "frames": int(r["frames"]), "length": int(r["length"]), "shortest": int(r["shortest"])} for r in csv.DictReader(f)]
+            rows += [{**r, "source": str(path), "trial": int(r["trial"]), "frames": int(r["frames"]), "length": int(r["length"]), "shortest": int(r["shortest"])} for r in csv.DictReader(f)]
     return rows
 
 
 def binned_mean_lengths(rows: list[dict], frames: int, bins: int = 20) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Bin centres, and the mean and standard deviation over trials of each trial's mean episode length per
-    bin of frames (bins without an episode in a trial are skipped for that trial)."""
+    """Bin centres, and the mean and standard deviation over trials (of every source) of each trial's mean
+    episode length per bin of frames (bins without an episode in a trial are skipped for that trial)."""
     edges = np.linspace(0, frames, bins + 1)
-    trials = sorted({r["trial"] for r in rows})
+    trials = sorted({(r["source"], r["trial"]) for r in rows})
     per_trial = np.full((len(trials), bins), np.nan)
     for t_index, trial in enumerate(trials):
-        mine = [r for r in rows if r["trial"] == trial]
+        mine = [r for r in rows if (r["source"], r["trial"]) == trial]
         positions = np.clip(np.digitize([r["frames"] for r in mine], edges) - 1, 0, bins - 1)
         lengths = np.array([r["length"] for r in mine], dtype=float)
         for b in range(bins):

@@ -1,21 +1,31 @@
 """`usfnav report`: zero-shot and fine-tuning results of several checkpoints in one markdown report.
 
-Each checkpoint's results go to OUT/<label>/ (label: the run folder's name). Results that are already
-there, written with the same settings, are collected instead of recomputed, so a report can be rebuilt
-or extended with one more checkpoint cheaply.
+Each checkpoint's results go to OUT/<label>/zero-shot and OUT/<label>/finetune (label: the run folder's
+name). A protocol whose folder already holds results written with the same settings is collected instead
+of recomputed, so a report can be rebuilt, extended with one more checkpoint, or continued after an
+interruption cheaply. Checkpoints of the same agent (seeds) are also summarised together, next to a
+uniformly random policy evaluated on the same episodes.
 """
 
 from __future__ import annotations
 
+import collections
+import concurrent.futures
 import json
+import multiprocessing
+import os
 from pathlib import Path
 from typing import Callable, Sequence
 
 import numpy as np
 
 from common.evaluation.finetune import finetune, plot_curves, read_curves
-from common.evaluation.zero_shot import episode_plan, load_policy, markdown_table, run_episodes, summarise, write_outputs
-from common.scenes.format import Scene
+from common.evaluation.zero_shot import episode_plan, load_policy, markdown_table, random_policy, run_episodes, summarise, write_outputs
+from common.scenes.format import Scene, load_scene
+from common.training.checkpoint import load_checkpoint
+
+SETTINGS_FILE = "settings.json"  # what a protocol folder's results were made with
+RANDOM_LABEL = "random policy"
 
 
 def label_of(checkpoint: str | Path) -> str:
@@ -23,58 +33,221 @@ def label_of(checkpoint: str | Path) -> str:
     return path.parent.name if path.name == "checkpoint.pt" else path.stem
 
 
-def zero_shot_goals(scenes: Sequence[Scene], goals_per_scene: int, seed: int) -> list[tuple[int, int]]:
-    """Every state of every scene, or a seeded sample of `goals_per_scene` per scene."""
+def zero_shot_goals(scenes: Sequence[Scene], goals_per_scene: int, seed: int, keep: Sequence[tuple[int, int]] = ()) -> list[tuple[int, int]]:
+    """Every state of every scene, or a seeded sample of `goals_per_scene` per scene. A sample also holds
+    the `keep` goals (the training goals), which a small sample would otherwise miss, so that training and
+    unseen goals are both reported."""
     rng = np.random.default_rng(seed)
     goals = []
     for index, scene in enumerate(scenes):
         states = np.arange(scene.num_states)
         if goals_per_scene and goals_per_scene < scene.num_states:
-            states = np.sort(rng.choice(states, goals_per_scene, replace=False))
+            states = np.union1d(rng.choice(states, goals_per_scene, replace=False), [g for s, g in keep if s == index])
         goals += [(index, int(g)) for g in states]
     return goals
 
 
 def zero_shot(checkpoint: str | Path, scenes: Sequence[Scene], out: Path, goals_per_scene: int = 0, episodes: int = 10, max_steps: int = 500, greedy: bool = False,
-              batch: int = 1024, seed: int = 0) -> tuple[dict, str]:
+              batch: int = 1024, seed: int = 0, progress: bool = True) -> tuple[dict, str]:
     """Run the zero-shot protocol and write its files; returns the summary and the markdown table."""
     policy, state, tables = load_policy(checkpoint, scenes, greedy, seed)
-    plan = episode_plan(scenes, zero_shot_goals(scenes, goals_per_scene, seed), episodes, seed)
-    result = run_episodes(scenes, policy, plan, {tuple(t) for t in state["tasks"]}, state["config"]["history"], max_steps, batch, tables)
+    training = [tuple(t) for t in state["tasks"]]
+    plan = episode_plan(scenes, zero_shot_goals(scenes, goals_per_scene, seed, training), episodes, seed)
+    result = run_episodes(scenes, policy, plan, set(training), state["config"]["history"], max_steps, batch, tables, progress)
     summary = summarise(result)
     title = f"Zero-shot, {state['agent']} ({label_of(checkpoint)}), {'greedy' if greedy else 'sampled'} actions, {max_steps}-step cap"
     write_outputs(result, summary, out, title)
     return summary, markdown_table(summary, title)
 
 
+def random_zero_shot(scenes: Sequence[Scene], training: Sequence[tuple[int, int]], out: Path, goals_per_scene: int = 0, episodes: int = 10, max_steps: int = 500,
+                     batch: int = 1024, seed: int = 0, progress: bool = True) -> dict:
+    """The floor every agent must clear: uniformly random actions on the episodes the agents get."""
+    plan = episode_plan(scenes, zero_shot_goals(scenes, goals_per_scene, seed, training), episodes, seed)
+    result = run_episodes(scenes, random_policy(seed), plan, set(training), 1, max_steps, batch, None, progress)
+    summary = summarise(result)
+    write_outputs(result, summary, out, f"Zero-shot, uniformly random actions, {max_steps}-step cap")
+    return summary
+
+
+def _is_done(folder: Path, settings: dict) -> bool:
+    path = folder / SETTINGS_FILE
+    return path.is_file() and json.loads(path.read_text()) == settings
+
+
+def _mark_done(folder: Path, settings: dict) -> None:
+    (folder / SETTINGS_FILE).write_text(json.dumps(settings, indent=2))
+
+
+def _run_protocol(protocol: str, checkpoint: str, scene_paths: list[str], folder: str, settings: dict, threads: int) -> str:
+    """One protocol for one checkpoint, in a worker process of its own (scenes reloaded from their files)."""
+    import torch
+
+    torch.set_num_threads(threads)
+    scenes = [load_scene(p) for p in scene_paths]
+    label = label_of(checkpoint)
+    if protocol == "zero-shot":
+        summary, _ = zero_shot(checkpoint, scenes, Path(folder), **settings["options"], progress=False)
+        overall = summary["overall"]["all"]
+        _mark_done(Path(folder), settings)
+        return f"report: {label}: zero-shot done, success {100 * overall['success_rate']:.1f}% over {overall['episodes']:,} episodes"
+    finetune(checkpoint, scenes, settings["frames"], folder, settings["trials"], settings["distances"], log=lambda line: print(f"report: {label}: {line}", flush=True))
+    _mark_done(Path(folder), settings)
+    return f"report: {label}: fine-tuning done"
+
+
+def _first_per_agent(checkpoints: Sequence[str | Path], agents: Sequence[str], count: int) -> set[str]:
+    """The first `count` checkpoints of each agent in the given order (all when count is 0)."""
+    seen: collections.Counter = collections.Counter()
+    chosen = set()
+    for checkpoint, agent in zip(checkpoints, agents):
+        if not count or seen[agent] < count:
+            chosen.add(str(checkpoint))
+        seen[agent] += 1
+    return chosen
+
+
+def training_table(checkpoints: Sequence[str | Path], labels: Sequence[str]) -> str | None:
+    """How far each run trained: from the summary.json `usfnav train` wrote beside its checkpoint."""
+    lines = ["| run | agent | frames | wall time | frames/s | training goals: mean length (last 100 episodes) / shortest path |", "|---|---|---|---|---|---|"]
+    found = False
+    for checkpoint, label in zip(checkpoints, labels):
+        path = Path(checkpoint).parent / "summary.json"
+        if not path.is_file():
+            continue
+        found = True
+        summary = json.loads(path.read_text())
+        tasks = [t for t in summary["tasks"] if t["episodes"]]
+        length = np.mean([t["mean_length_last_100"] for t in tasks]) if tasks else float("nan")
+        shortest = np.mean([t["mean_shortest_last_100"] for t in tasks]) if tasks else float("nan")
+        lines.append(f"| {label} | {summary['agent']} | {summary['frames']:,} | {summary['wall_seconds'] / 60:.1f} min | {summary['frames_per_second']:,.0f} | {length:.0f} / {shortest:.1f} ({length / shortest:.1f}x) |")
+    return "\n".join(lines) + "\n" if found else None
+
+
+def agent_table(summaries: dict[str, dict], agents: dict[str, str]) -> str:
+    """One row per agent: each zero-shot figure as the mean +- standard deviation over its checkpoints."""
+    def figure(rows: list[dict], split: str, key: str, scale: float, digits: int, unit: str) -> str:
+        values = [scale * r[split][key] for r in rows if r[split] is not None]
+        if not values:
+            return "-"
+        return f"{np.mean(values):.{digits}f}{unit}" + (f" ± {np.std(values):.{digits}f}" if len(values) > 1 else "")
+
+    groups: dict[str, list[dict]] = collections.defaultdict(list)
+    for label, summary in summaries.items():
+        groups[agents[label]].append(summary["overall"])
+    columns = [("success, training goals", "training", "success_rate", 100, 1, "%"), ("success, unseen goals", "unseen", "success_rate", 100, 1, "%"),
+               ("SPL, unseen goals", "unseen", "spl", 1, 3, ""), ("mean length, unseen goals", "unseen", "mean_length", 1, 1, ""),
+               ("collisions per episode", "all", "collisions_per_episode", 1, 1, "")]
+    lines = ["| agent | checkpoints | " + " | ".join(c[0] for c in columns) + " |", "|---|---|" + "---|" * len(columns)]
+    for agent, rows in groups.items():
+        lines.append(f"| {agent} | {len(rows)} | " + " | ".join(figure(rows, *c[1:]) for c in columns) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def finetune_table(rows: list[dict]) -> str:
+    """Per agent and distance, mean +- standard deviation over trials: the episodes finished within the
+    fine-tuning frames (more means shorter episodes) and their mean length over the shortest path."""
+    def cell(mine: list[dict]) -> str:
+        per_trial = collections.defaultdict(list)
+        for r in mine:
+            per_trial[(r["source"], r["trial"])].append(r["length"] / max(r["shortest"], 1))
+        if not per_trial:
+            return "-"
+        counts, ratios = [len(v) for v in per_trial.values()], [float(np.mean(v)) for v in per_trial.values()]
+        return f"{np.mean(counts):.0f} ± {np.std(counts):.0f} episodes, {np.mean(ratios):.0f}x ± {np.std(ratios):.0f}"
+
+    distances = sorted({r["distance"] for r in rows}, key=lambda d: (d == "random", d))
+    lines = ["| agent | " + " | ".join(f"distance {d}" if d != "random" else "random goals" for d in distances) + " |", "|---|" + "---|" * len(distances)]
+    for agent in sorted({r["agent"] for r in rows}):
+        lines.append(f"| {agent} | " + " | ".join(cell([r for r in rows if r["agent"] == agent and r["distance"] == d]) for d in distances) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def plot_zero_shot(summaries: dict[str, dict], agents: dict[str, str], floor: dict, out: Path) -> Path:
+    """Success on training and unseen goals per agent: a bar at the mean over checkpoints, a dot per
+    checkpoint, and the random policy's success (`floor`, a summary) as dashed lines."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib import pyplot as plt
+
+    names = list(dict.fromkeys(agents[label] for label in summaries))
+    figure, axis = plt.subplots(figsize=(1.6 * len(names) + 2, 3.4))
+    for offset, split, colour in ((-0.2, "training", "tab:blue"), (0.2, "unseen", "tab:orange")):
+        for x, name in enumerate(names):
+            values = [100 * s["overall"][split]["success_rate"] for label, s in summaries.items() if agents[label] == name and s["overall"][split] is not None]
+            if values:
+                axis.bar(x + offset, np.mean(values), width=0.38, color=colour, alpha=0.6, label=f"{split} goals" if x == 0 else None)
+                axis.scatter([x + offset] * len(values), values, color="black", s=10, zorder=3)
+        if floor["overall"][split] is not None:
+            axis.axhline(100 * floor["overall"][split]["success_rate"], color=colour, linestyle="--", label=f"random policy, {split} goals")
+    axis.set_xticks(range(len(names)), names)
+    axis.set_ylabel("zero-shot success (%)")
+    axis.legend(fontsize="small", loc="lower right")
+    axis.grid(alpha=0.3, axis="y")
+    figure.tight_layout()
+    figure.savefig(out, dpi=120)
+    plt.close(figure)
+    return out
+
+
 def report(checkpoints: Sequence[str | Path], scenes: Sequence[Scene], out: str | Path, zero_shot_options: dict, finetune_frames: int, trials: int,
-           distances: Sequence[str], log: Callable[[str], None] = print) -> Path:
+           distances: Sequence[str], finetune_per_agent: int = 0, jobs: int = 1, log: Callable[[str], None] = print) -> Path:
+    """Every checkpoint's protocols (up to `jobs` at a time, each in its own process), then OUT/report.md."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    settings = {"zero_shot": zero_shot_options, "finetune_frames": finetune_frames, "trials": trials, "distances": list(distances)}
-    sections, curve_files = [], []
-    for checkpoint in checkpoints:
-        label = label_of(checkpoint)
-        folder = out / label
-        done = folder / "settings.json"
-        if done.is_file() and json.loads(done.read_text()) == settings:
-            log(f"report: {label}: collecting the results already in {folder}")
-            table = (folder / "zero-shot" / "table.md").read_text()
-        else:
-            log(f"report: {label}: zero-shot protocol")
-            _, table = zero_shot(checkpoint, scenes, folder / "zero-shot", **zero_shot_options)
-            if finetune_frames:
-                log(f"report: {label}: fine-tuning, {trials} trials x {len(distances)} distances x {finetune_frames:,} frames")
-                finetune(checkpoint, scenes, finetune_frames, folder / "finetune", trials, distances, log=log)
-            done.write_text(json.dumps(settings))
-        sections.append(table)
-        if (folder / "finetune" / "curves.csv").is_file():
-            curve_files.append(folder / "finetune" / "curves.csv")
-    lines = ["# usfnav evaluation report", "", f"Checkpoints: {', '.join(f'`{c}`' for c in checkpoints)}", f"Scenes: {', '.join(s.name for s in scenes)}", "", "## Zero-shot success", ""]
-    lines += [section + "\n" for section in sections]
+    labels = [label_of(c) for c in checkpoints]
+    if len(set(labels)) != len(labels):
+        raise ValueError(f"report: checkpoints must come from differently named run folders (got {', '.join(labels)})")
+    states = {label: load_checkpoint(c) for label, c in zip(labels, checkpoints)}
+    agents = {label: states[label]["agent"] for label in labels}
+    tuned = _first_per_agent(checkpoints, [agents[label] for label in labels], finetune_per_agent) if finetune_frames else set()
+    work = []
+    for checkpoint, label in zip(checkpoints, labels):
+        # the checkpoint's frame and update counters tell a retrained run from the one evaluated before
+        source = {"checkpoint": str(Path(checkpoint).resolve()), "trained_frames": int(states[label]["frames"]), "updates": int(states[label]["updates"])}
+        protocols = [("zero-shot", {**source, "options": zero_shot_options})]
+        if str(checkpoint) in tuned:
+            protocols.append(("finetune", {**source, "frames": finetune_frames, "trials": trials, "distances": list(distances)}))
+        for protocol, settings in protocols:
+            folder = out / label / protocol
+            if _is_done(folder, settings):
+                log(f"report: {label}: collecting the {protocol} results already in {folder}")
+            else:
+                work.append((protocol, str(checkpoint), [str(s.path) for s in scenes], str(folder), settings))
+    if work:
+        work.sort(key=lambda item: item[0] != "finetune")  # the long runs first, so that the pool ends together
+        jobs = max(1, min(jobs, len(work)))
+        threads = max(1, (os.cpu_count() or 1) // jobs)
+        log(f"report: {len(work)} protocol runs, {jobs} at a time")
+        with concurrent.futures.ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
+            for done in concurrent.futures.as_completed([pool.submit(_run_protocol, *item, threads) for item in work]):
+                log(done.result())
+
+    summaries = {label: json.loads((out / label / "zero-shot" / "summary.json").read_text()) for label in labels}
+    baseline_settings = {"training": sorted([int(s), int(g)] for s, g in states[labels[0]]["tasks"]), "options": {k: v for k, v in zero_shot_options.items() if k != "greedy"}}
+    baseline = out / "random" / "zero-shot"
+    if not _is_done(baseline, baseline_settings):
+        random_zero_shot(scenes, [tuple(t) for t in baseline_settings["training"]], baseline, **baseline_settings["options"])
+        _mark_done(baseline, baseline_settings)
+    summaries_with_floor = {**summaries, RANDOM_LABEL: json.loads((baseline / "summary.json").read_text())}
+    zero_plot = plot_zero_shot(summaries, agents, summaries_with_floor[RANDOM_LABEL], out / "zero_shot.png")
+
+    lines = ["# usfnav evaluation report", "", f"Checkpoints: {', '.join(f'`{c}`' for c in checkpoints)}", f"Scenes: {', '.join(s.name for s in scenes)}", "",
+             *(["## Training", "", training, ""] if (training := training_table(checkpoints, labels)) else []),
+             "## Zero-shot success by agent", "", "Mean ± standard deviation over each agent's checkpoints; the random policy acts on the same episodes.", "",
+             agent_table(summaries_with_floor, {**agents, RANDOM_LABEL: RANDOM_LABEL}), f"![zero-shot success]({zero_plot.name})", "", "## Zero-shot success by checkpoint", ""]
+    lines += [(out / label / "zero-shot" / "table.md").read_text() + "\n" for label in labels]
+    curve_files = [out / label / "finetune" / "curves.csv" for label in labels if (out / label / "finetune" / "curves.csv").is_file() and str(checkpoints[labels.index(label)]) in tuned]
     if curve_files:
-        plot = plot_curves(read_curves(curve_files), out / "finetune.png")
-        lines += ["## Fine-tuning on new goals", "", f"{trials} trials with fixed seeds (the same for every agent), {finetune_frames:,} frames each; mean episode length against frames, one standard deviation shaded.", "", f"![fine-tuning]({plot.name})", ""]
+        rows = read_curves(curve_files)
+        plot = plot_curves(rows, out / "finetune.png")
+        tuned_labels = ", ".join(path.parent.parent.name for path in curve_files)
+        lines += ["## Fine-tuning on new goals", "", f"Fine-tuned: {tuned_labels}. {trials} trials with fixed seeds (the same for every agent), {finetune_frames:,} frames each; mean episode length against frames, one standard deviation shaded.", "",
+                  f"![fine-tuning]({plot.name})", "",
+                  "An episode is counted at the frame it ends, so the first bins hold only the episodes short enough to end early: compare agents at the same frames, not the start of a curve with its end.", "",
+                  "Episodes finished within the fine-tuning frames, and their length over the shortest path (mean ± standard deviation over trials):", "",
+                  finetune_table(rows)]
     path = out / "report.md"
     path.write_text("\n".join(lines))
     return path
