@@ -149,6 +149,7 @@ def test_report_runs_then_collects_several_checkpoints(checkpoint, tiny_dir, tmp
     agent_row = next(line for line in text.splitlines() if line.startswith("| sfdp | 2 |"))
     assert agent_row.count("± 0.0") >= 4
     floor = json.loads((out / "random" / "zero-shot" / "summary.json").read_text())["overall"]["all"]
+    assert "| scene | sfdp | random policy |" in text and "| tiny_living_room | " in text
     assert "| random policy | 1 |" in text and floor["episodes"] == json.loads((out / "second-run" / "zero-shot" / "summary.json").read_text())["overall"]["all"]["episodes"]
     # the training table reads the summary.json beside a checkpoint; the copied one has none
     training = text.split("## Training")[1].split("## Zero-shot")[0]

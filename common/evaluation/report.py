@@ -144,6 +144,20 @@ def agent_table(summaries: dict[str, dict], agents: dict[str, str]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def scene_table(summaries: dict[str, dict], agents: dict[str, str]) -> str:
+    """Success on all goals, scenes as rows and agents as columns (the thesis's Tables 7.1 and 8.1), each a
+    mean +- standard deviation over the agent's checkpoints."""
+    names = list(dict.fromkeys(agents[label] for label in summaries))
+    lines = ["| scene | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+    for scene in next(iter(summaries.values())):
+        cells = []
+        for name in names:
+            values = [100 * s[scene]["all"]["success_rate"] for label, s in summaries.items() if agents[label] == name]
+            cells.append(f"{np.mean(values):.1f}%" + (f" ± {np.std(values):.1f}" if len(values) > 1 else ""))
+        lines.append(f"| {scene} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def finetune_table(rows: list[dict]) -> str:
     """Per agent and distance, mean +- standard deviation over trials: the episodes finished within the
     fine-tuning frames (more means shorter episodes) and their mean length over the shortest path."""
@@ -236,7 +250,9 @@ def report(checkpoints: Sequence[str | Path], scenes: Sequence[Scene], out: str 
     lines = ["# usfnav evaluation report", "", f"Checkpoints: {', '.join(f'`{c}`' for c in checkpoints)}", f"Scenes: {', '.join(s.name for s in scenes)}", "",
              *(["## Training", "", training, ""] if (training := training_table(checkpoints, labels)) else []),
              "## Zero-shot success by agent", "", "Mean ± standard deviation over each agent's checkpoints; the random policy acts on the same episodes.", "",
-             agent_table(summaries_with_floor, {**agents, RANDOM_LABEL: RANDOM_LABEL}), f"![zero-shot success]({zero_plot.name})", "", "## Zero-shot success by checkpoint", ""]
+             agent_table(summaries_with_floor, {**agents, RANDOM_LABEL: RANDOM_LABEL}), f"![zero-shot success]({zero_plot.name})", "",
+             "Success on all goals per scene, laid out like the thesis's Tables 7.1 and 8.1:", "", scene_table(summaries_with_floor, {**agents, RANDOM_LABEL: RANDOM_LABEL}),
+             "## Zero-shot success by checkpoint", ""]
     lines += [(out / label / "zero-shot" / "table.md").read_text() + "\n" for label in labels]
     curve_files = [out / label / "finetune" / "curves.csv" for label in labels if (out / label / "finetune" / "curves.csv").is_file() and str(checkpoints[labels.index(label)]) in tuned]
     if curve_files:
