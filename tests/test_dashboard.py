@@ -175,8 +175,8 @@ def test_logging_never_waits_for_an_unreachable_server():
     stream.set_sinks(rr.GrpcSink(dead))
     recorder = Recorder(stream)
     start = time.perf_counter()
-    for i in range(5000):
-        recorder.log("/x", rr.Scalars(float(i)), {"frames": i})
+    for i in range(5000):  # archetypes built lazily, in the logging thread, as the telemetry does
+        recorder.log("/x", lambda i=i: rr.Scalars(float(i)), {"frames": i})
     enqueue = time.perf_counter() - start
     start = time.perf_counter()
     recorder.close(seconds=1.0)
