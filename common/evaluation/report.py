@@ -20,7 +20,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from common.evaluation.finetune import finetune, plot_curves, read_curves
-from common.evaluation.zero_shot import episode_plan, load_policy, markdown_table, random_policy, run_episodes, summarise, write_outputs
+from common.evaluation.zero_shot import Policy, episode_plan, load_policy, markdown_table, random_policy, run_episodes, summarise, write_outputs
 from common.scenes.format import Scene, load_scene
 from common.training.checkpoint import load_checkpoint
 
@@ -47,27 +47,31 @@ def zero_shot_goals(scenes: Sequence[Scene], goals_per_scene: int, seed: int, ke
     return goals
 
 
+def _evaluate(scenes: Sequence[Scene], policy: Policy, training: Sequence[tuple[int, int]], history: int, tables: list | None, out: Path, title: str,
+              goals_per_scene: int, episodes: int, max_steps: int, batch: int, seed: int, progress: bool) -> dict:
+    """The protocol's episodes for one policy; writes its files and returns the summary."""
+    plan = episode_plan(scenes, zero_shot_goals(scenes, goals_per_scene, seed, training), episodes, seed)
+    result = run_episodes(scenes, policy, plan, set(training), history, max_steps, batch, tables, progress)
+    summary = summarise(result)
+    write_outputs(result, summary, out, title)
+    return summary
+
+
 def zero_shot(checkpoint: str | Path, scenes: Sequence[Scene], out: Path, goals_per_scene: int = 0, episodes: int = 10, max_steps: int = 500, greedy: bool = False,
               batch: int = 1024, seed: int = 0, progress: bool = True) -> tuple[dict, str]:
     """Run the zero-shot protocol and write its files; returns the summary and the markdown table."""
     policy, state, tables = load_policy(checkpoint, scenes, greedy, seed)
-    training = [tuple(t) for t in state["tasks"]]
-    plan = episode_plan(scenes, zero_shot_goals(scenes, goals_per_scene, seed, training), episodes, seed)
-    result = run_episodes(scenes, policy, plan, set(training), state["config"]["history"], max_steps, batch, tables, progress)
-    summary = summarise(result)
     title = f"Zero-shot, {state['agent']} ({label_of(checkpoint)}), {'greedy' if greedy else 'sampled'} actions, {max_steps}-step cap"
-    write_outputs(result, summary, out, title)
+    training = [tuple(t) for t in state["tasks"]]
+    summary = _evaluate(scenes, policy, training, state["config"]["history"], tables, out, title, goals_per_scene, episodes, max_steps, batch, seed, progress)
     return summary, markdown_table(summary, title)
 
 
 def random_zero_shot(scenes: Sequence[Scene], training: Sequence[tuple[int, int]], out: Path, goals_per_scene: int = 0, episodes: int = 10, max_steps: int = 500,
                      batch: int = 1024, seed: int = 0, progress: bool = True) -> dict:
     """The floor every agent must clear: uniformly random actions on the episodes the agents get."""
-    plan = episode_plan(scenes, zero_shot_goals(scenes, goals_per_scene, seed, training), episodes, seed)
-    result = run_episodes(scenes, random_policy(seed), plan, set(training), 1, max_steps, batch, None, progress)
-    summary = summarise(result)
-    write_outputs(result, summary, out, f"Zero-shot, uniformly random actions, {max_steps}-step cap")
-    return summary
+    title = f"Zero-shot, uniformly random actions, {max_steps}-step cap"
+    return _evaluate(scenes, random_policy(seed), training, 1, None, out, title, goals_per_scene, episodes, max_steps, batch, seed, progress)
 
 
 def _is_done(folder: Path, settings: dict) -> bool:
@@ -96,14 +100,14 @@ def _run_protocol(protocol: str, checkpoint: str, scene_paths: list[str], folder
     return f"report: {label}: fine-tuning done"
 
 
-def _first_per_agent(checkpoints: Sequence[str | Path], agents: Sequence[str], count: int) -> set[str]:
-    """The first `count` checkpoints of each agent in the given order (all when count is 0)."""
+def _first_per_agent(labels: Sequence[str], agents: dict[str, str], count: int) -> set[str]:
+    """The first `count` checkpoints (by label, in the given order) of each agent; all when count is 0."""
     seen: collections.Counter = collections.Counter()
     chosen = set()
-    for checkpoint, agent in zip(checkpoints, agents):
-        if not count or seen[agent] < count:
-            chosen.add(str(checkpoint))
-        seen[agent] += 1
+    for label in labels:
+        if not count or seen[agents[label]] < count:
+            chosen.add(label)
+        seen[agents[label]] += 1
     return chosen
 
 
@@ -124,22 +128,31 @@ def training_table(checkpoints: Sequence[str | Path], labels: Sequence[str]) -> 
     return "\n".join(lines) + "\n" if found else None
 
 
+def _by_agent(summaries: dict[str, dict], agents: dict[str, str]) -> dict[str, list[dict]]:
+    """Zero-shot summaries grouped by agent, agents in the order their first checkpoint came."""
+    groups: dict[str, list[dict]] = {}
+    for label, summary in summaries.items():
+        groups.setdefault(agents[label], []).append(summary)
+    return groups
+
+
+def _spread(values: list[float], digits: int, unit: str = "") -> str:
+    """mean +- standard deviation over checkpoints (just the value for one)."""
+    if not values:
+        return "-"
+    return f"{np.mean(values):.{digits}f}{unit}" + (f" ± {np.std(values):.{digits}f}" if len(values) > 1 else "")
+
+
 def agent_table(summaries: dict[str, dict], agents: dict[str, str]) -> str:
     """One row per agent: each zero-shot figure as the mean +- standard deviation over its checkpoints."""
     def figure(rows: list[dict], split: str, key: str, scale: float, digits: int, unit: str) -> str:
-        values = [scale * r[split][key] for r in rows if r[split] is not None]
-        if not values:
-            return "-"
-        return f"{np.mean(values):.{digits}f}{unit}" + (f" ± {np.std(values):.{digits}f}" if len(values) > 1 else "")
+        return _spread([scale * r["overall"][split][key] for r in rows if r["overall"][split] is not None], digits, unit)
 
-    groups: dict[str, list[dict]] = collections.defaultdict(list)
-    for label, summary in summaries.items():
-        groups[agents[label]].append(summary["overall"])
     columns = [("success, training goals", "training", "success_rate", 100, 1, "%"), ("success, unseen goals", "unseen", "success_rate", 100, 1, "%"),
                ("SPL, unseen goals", "unseen", "spl", 1, 3, ""), ("mean length, unseen goals", "unseen", "mean_length", 1, 1, ""),
                ("collisions per episode", "all", "collisions_per_episode", 1, 1, "")]
     lines = ["| agent | checkpoints | " + " | ".join(c[0] for c in columns) + " |", "|---|---|" + "---|" * len(columns)]
-    for agent, rows in groups.items():
+    for agent, rows in _by_agent(summaries, agents).items():
         lines.append(f"| {agent} | {len(rows)} | " + " | ".join(figure(rows, *c[1:]) for c in columns) + " |")
     return "\n".join(lines) + "\n"
 
@@ -147,14 +160,10 @@ def agent_table(summaries: dict[str, dict], agents: dict[str, str]) -> str:
 def scene_table(summaries: dict[str, dict], agents: dict[str, str]) -> str:
     """Success on all goals, scenes as rows and agents as columns (the thesis's Tables 7.1 and 8.1), each a
     mean +- standard deviation over the agent's checkpoints."""
-    names = list(dict.fromkeys(agents[label] for label in summaries))
-    lines = ["| scene | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+    groups = _by_agent(summaries, agents)
+    lines = ["| scene | " + " | ".join(groups) + " |", "|---|" + "---|" * len(groups)]
     for scene in next(iter(summaries.values())):
-        cells = []
-        for name in names:
-            values = [100 * s[scene]["all"]["success_rate"] for label, s in summaries.items() if agents[label] == name]
-            cells.append(f"{np.mean(values):.1f}%" + (f" ± {np.std(values):.1f}" if len(values) > 1 else ""))
-        lines.append(f"| {scene} | " + " | ".join(cells) + " |")
+        lines.append(f"| {scene} | " + " | ".join(_spread([100 * s[scene]["all"]["success_rate"] for s in group], 1, "%") for group in groups.values()) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -185,17 +194,17 @@ def plot_zero_shot(summaries: dict[str, dict], agents: dict[str, str], floor: di
     matplotlib.use("Agg")
     from matplotlib import pyplot as plt
 
-    names = list(dict.fromkeys(agents[label] for label in summaries))
-    figure, axis = plt.subplots(figsize=(1.6 * len(names) + 2, 3.4))
+    groups = _by_agent(summaries, agents)
+    figure, axis = plt.subplots(figsize=(1.6 * len(groups) + 2, 3.4))
     for offset, split, colour in ((-0.2, "training", "tab:blue"), (0.2, "unseen", "tab:orange")):
-        for x, name in enumerate(names):
-            values = [100 * s["overall"][split]["success_rate"] for label, s in summaries.items() if agents[label] == name and s["overall"][split] is not None]
+        for x, group in enumerate(groups.values()):
+            values = [100 * s["overall"][split]["success_rate"] for s in group if s["overall"][split] is not None]
             if values:
                 axis.bar(x + offset, np.mean(values), width=0.38, color=colour, alpha=0.6, label=f"{split} goals" if x == 0 else None)
                 axis.scatter([x + offset] * len(values), values, color="black", s=10, zorder=3)
         if floor["overall"][split] is not None:
             axis.axhline(100 * floor["overall"][split]["success_rate"], color=colour, linestyle="--", label=f"random policy, {split} goals")
-    axis.set_xticks(range(len(names)), names)
+    axis.set_xticks(range(len(groups)), list(groups))
     axis.set_ylabel("zero-shot success (%)")
     axis.legend(fontsize="small", loc="lower right")
     axis.grid(alpha=0.3, axis="y")
@@ -213,15 +222,16 @@ def report(checkpoints: Sequence[str | Path], scenes: Sequence[Scene], out: str 
     labels = [label_of(c) for c in checkpoints]
     if len(set(labels)) != len(labels):
         raise ValueError(f"report: checkpoints must come from differently named run folders (got {', '.join(labels)})")
-    states = {label: load_checkpoint(c) for label, c in zip(labels, checkpoints)}
+    # only what the report needs from each checkpoint, not its weights and optimiser statistics
+    states = {label: {key: value for key, value in load_checkpoint(c).items() if key in ("agent", "tasks", "frames", "updates")} for label, c in zip(labels, checkpoints)}
     agents = {label: states[label]["agent"] for label in labels}
-    tuned = _first_per_agent(checkpoints, [agents[label] for label in labels], finetune_per_agent) if finetune_frames else set()
+    tuned = _first_per_agent(labels, agents, finetune_per_agent) if finetune_frames else set()
     work = []
     for checkpoint, label in zip(checkpoints, labels):
         # the checkpoint's frame and update counters tell a retrained run from the one evaluated before
         source = {"checkpoint": str(Path(checkpoint).resolve()), "trained_frames": int(states[label]["frames"]), "updates": int(states[label]["updates"])}
         protocols = [("zero-shot", {**source, "options": zero_shot_options})]
-        if str(checkpoint) in tuned:
+        if label in tuned:
             protocols.append(("finetune", {**source, "frames": finetune_frames, "trials": trials, "distances": list(distances)}))
         for protocol, settings in protocols:
             folder = out / label / protocol
@@ -244,17 +254,18 @@ def report(checkpoints: Sequence[str | Path], scenes: Sequence[Scene], out: str 
     if not _is_done(baseline, baseline_settings):
         random_zero_shot(scenes, [tuple(t) for t in baseline_settings["training"]], baseline, **baseline_settings["options"])
         _mark_done(baseline, baseline_settings)
-    summaries_with_floor = {**summaries, RANDOM_LABEL: json.loads((baseline / "summary.json").read_text())}
-    zero_plot = plot_zero_shot(summaries, agents, summaries_with_floor[RANDOM_LABEL], out / "zero_shot.png")
+    floor = json.loads((baseline / "summary.json").read_text())
+    summaries_with_floor, agents_with_floor = {**summaries, RANDOM_LABEL: floor}, {**agents, RANDOM_LABEL: RANDOM_LABEL}
+    zero_plot = plot_zero_shot(summaries, agents, floor, out / "zero_shot.png")
 
     lines = ["# usfnav evaluation report", "", f"Checkpoints: {', '.join(f'`{c}`' for c in checkpoints)}", f"Scenes: {', '.join(s.name for s in scenes)}", "",
              *(["## Training", "", training, ""] if (training := training_table(checkpoints, labels)) else []),
              "## Zero-shot success by agent", "", "Mean ± standard deviation over each agent's checkpoints; the random policy acts on the same episodes.", "",
-             agent_table(summaries_with_floor, {**agents, RANDOM_LABEL: RANDOM_LABEL}), f"![zero-shot success]({zero_plot.name})", "",
-             "Success on all goals per scene, laid out like the thesis's Tables 7.1 and 8.1:", "", scene_table(summaries_with_floor, {**agents, RANDOM_LABEL: RANDOM_LABEL}),
+             agent_table(summaries_with_floor, agents_with_floor), f"![zero-shot success]({zero_plot.name})", "",
+             "Success on all goals per scene, laid out like the thesis's Tables 7.1 and 8.1:", "", scene_table(summaries_with_floor, agents_with_floor),
              "## Zero-shot success by checkpoint", ""]
     lines += [(out / label / "zero-shot" / "table.md").read_text() + "\n" for label in labels]
-    curve_files = [out / label / "finetune" / "curves.csv" for label in labels if (out / label / "finetune" / "curves.csv").is_file() and str(checkpoints[labels.index(label)]) in tuned]
+    curve_files = [out / label / "finetune" / "curves.csv" for label in labels if label in tuned and (out / label / "finetune" / "curves.csv").is_file()]
     if curve_files:
         rows = read_curves(curve_files)
         plot = plot_curves(rows, out / "finetune.png")
