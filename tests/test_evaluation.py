@@ -96,7 +96,10 @@ def test_zero_shot_refuses_other_scenes(checkpoint, tmp_path):
 
 
 def test_finetuning_near_a_trained_goal_lowers_its_episode_length(tiny_dir, tmp_path):
+    """The same 400 starts on the new goal, before and after fine-tuning. (The fine-tuning log alone cannot
+    show this: an episode is logged when it ends, so its first entries are the short episodes.)"""
     from common.evaluation.finetune import finetune, read_curves
+    from common.evaluation.zero_shot import load_policy
     from common.training.config import load_config
     from common.training.hogwild import HogwildTrainer
 
@@ -106,11 +109,18 @@ def test_finetuning_near_a_trained_goal_lowers_its_episode_length(tiny_dir, tmp_
     config = load_config(None, {"agent": "zhu", "history": 1, "workers": 1, "envs_per_worker": 32, "lr": 0.002, "minutes": 40 / 60, "status_seconds": 1e9})
     HogwildTrainer(config, scenes, tasks, tmp_path / "run").run(log=lambda line: None)
     curves = read_curves([finetune(tmp_path / "run" / "checkpoint.pt", scenes, 60_000, tmp_path / "tune", trials=1, distances=["1"], log=print)])
-    assert {r["distance"] for r in curves} == {"1"} and all(r["goal"] not in {str(g) for g in scenes[0].training_goals} for r in curves)
-    assert all(scenes[0].distance[int(r["from_goal"]), int(r["goal"])] == 1 for r in curves)
-    lengths = [r["length"] for r in curves]
-    assert len(lengths) >= 200
-    assert np.mean(lengths[-50:]) < np.mean(lengths[:50]), (np.mean(lengths[:50]), np.mean(lengths[-50:]))
+    assert {r["distance"] for r in curves} == {"1"} and len(curves) >= 200
+    goal, near = int(curves[0]["goal"]), int(curves[0]["from_goal"])
+    assert goal not in scenes[0].training_goals and scenes[0].distance[near, goal] == 1
+
+    def mean_length(checkpoint) -> float:
+        policy, _, tables = load_policy(checkpoint, scenes, greedy=False, seed=0)
+        episodes = run_episodes(scenes, policy, episode_plan(scenes, [(0, goal)], 400, seed=5), set(), history=1, max_steps=5000, input_tables=tables, progress=False)
+        return float(np.mean([e.length for e in episodes]))
+
+    before, after = mean_length(tmp_path / "run" / "checkpoint.pt"), mean_length(tmp_path / "tune" / "runs" / "trial0-d1" / "checkpoint.pt")
+    print(f"mean episode length on goal {goal}: {before:.2f} before fine-tuning, {after:.2f} after")
+    assert after < before
 
 
 def test_finetune_command_writes_curves_and_a_plot(checkpoint, tiny_dir, tmp_path):
