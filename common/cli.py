@@ -377,7 +377,7 @@ def build_parser() -> argparse.ArgumentParser:
     pre = sub.add_parser("pretrain", help="pre-train phi and omega for usf-ma and usf-hybrid (Algorithm 11)", description="Collect every shortest path from every start to each training goal, then train the convolutional autoencoder (reconstruction + forward- + inverse-dynamics losses, Eq. 6.4) and the omega network (reward regression, Eq. 6.6) on them with Adam. usf-ma and usf-hybrid load the file: usfnav train --agent usf-ma --set pretrained=FILE.", formatter_class=fmt)
     pre.add_argument("--scenes", required=True, help="folder of scene dumps with observations, or one file")
     pre.add_argument("--out", required=True, help="file to write (e.g. runs/pretrained.pt)")
-    pre.add_argument("--goals", help="SCENE:STATE,... goals (default: the scene files' training goals)")
+    pre.add_argument("--goals", help="SCENE:STATE,... goals (default: those stored in the scene files)")
     pre.add_argument("--history", type=int, default=4, help="stacked frames; must match the agent's history")
     pre.add_argument("--steps", type=int, default=2000, help="gradient steps")
     pre.add_argument("--batch", type=int, default=64, help="transitions per step")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 
@@ -12,7 +13,6 @@ import torch
 from common.agents.networks import AGENTS, PRETRAINED_AGENTS
 from common.scenes.format import load_scene
 from common.training.config import load_config
-from common.training.hogwild import HogwildTrainer
 
 FAST = ["--set", "history=1", "--set", "workers=2", "--set", "envs_per_worker=4", "--set", "status_seconds=0.5"]
 
@@ -56,34 +56,56 @@ def test_goals_on_the_command_line_and_bad_input(tiny_dir, tmp_path):
     assert [t["goal"] for t in json.loads((tmp_path / "one" / "summary.json").read_text())["tasks"]] == [3]
 
 
-def learns(agent: str, tiny_dir, out, ratio: float, minutes: float) -> dict:
-    """Train until the mean length over the last 100 episodes of every goal is within `ratio` of optimal."""
-    scenes = [load_scene(p) for p in sorted(tiny_dir.glob("*.h5"))]
-    tasks = [(0, g) for g in scenes[0].training_goals]
-    settings = {"agent": agent, "history": 1, "workers": 1, "envs_per_worker": 32, "lr": 0.002, "frames": 10_000_000, "minutes": minutes, "target_ratio": ratio, "status_seconds": 30}
-    if agent in PRETRAINED_AGENTS:
-        settings["pretrained"] = str(out / "pretrained.pt")
-        assert usfnav("pretrain", "--scenes", str(tiny_dir), "--out", settings["pretrained"], "--history", "1", timeout=3600).returncode == 0
-    config = load_config(None, settings)
-    summary = HogwildTrainer(config, scenes, tasks, out).run(log=print)
-    for task in summary["tasks"]:
-        assert task["episodes"] >= 100
-        assert task["mean_length_last_100"] <= ratio * task["mean_shortest_last_100"], task
-    return summary
+# The measured settings of docs/agents.md: history 1, one worker of 32 batched envs; vusfa destabilises at 0.002.
+LEARNING_RATES = {agent: 0.0015 if agent == "vusfa" else 0.002 for agent in AGENTS}
 
 
-# A random policy needs about 25x the shortest path on the tiny scene. Within CI's budget zhu and sfdp
-# get to 3x (in 2 to 4 minutes here); vusfa and the issue's 1.5x need far longer (docs/agents.md has the
-# measured runs) and run under -m slow.
-@pytest.mark.parametrize("agent", ["zhu", "sfdp"])
-def test_agent_learns_the_tiny_scene(agent, tiny_dir, tmp_path):
-    assert learns(agent, tiny_dir, tmp_path, ratio=3.0, minutes=8)["reached_target"]
+def train_side_by_side(agents: list[str], tiny_dir, out, ratio: float, minutes: float) -> dict[str, dict]:
+    """`usfnav train` for each agent at once, one thread each, until the mean length over the last 100
+    episodes of every training goal is within `ratio` of the shortest path; returns each summary.json."""
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    runs = {agent: out / agent for agent in agents}
+    processes: dict[str, subprocess.Popen] = {}
+    try:
+        for agent, run in runs.items():
+            run.mkdir(parents=True)
+            settings = ["history=1", "workers=1", "envs_per_worker=32", f"lr={LEARNING_RATES[agent]}", f"target_ratio={ratio}", "status_seconds=30", "dashboard_port=0"]
+            if agent in PRETRAINED_AGENTS:
+                pretrained = out / "pretrained.pt"
+                if not pretrained.exists():
+                    assert usfnav("pretrain", "--scenes", str(tiny_dir), "--out", str(pretrained), "--history", "1", "--steps", "300", timeout=3600).returncode == 0  # docs/agents.md: losses at 0.001 to 0.04 by then
+                settings.append(f"pretrained={pretrained}")
+            command = [sys.executable, "-m", "common.cli", "train", "--agent", agent, "--scenes", str(tiny_dir), "--minutes", str(minutes), "--out", str(run)]
+            with open(run / "train.log", "w") as log:
+                processes[agent] = subprocess.Popen(command + [arg for item in settings for arg in ("--set", item)], stdout=log, stderr=subprocess.STDOUT, env=env)
+        for agent, process in processes.items():
+            assert process.wait(timeout=minutes * 60 + 300) == 0, (runs[agent] / "train.log").read_text()[-3000:]
+    finally:
+        for process in processes.values():
+            if process.poll() is None:
+                process.kill()
+                process.wait()
+    summaries = {agent: json.loads((run / "summary.json").read_text()) for agent, run in runs.items()}
+    for agent, summary in summaries.items():
+        print(agent, f"{summary['frames']:,} frames in {summary['wall_seconds']:.0f} s;", ", ".join(f"{t['mean_length_last_100']:.1f}/{t['mean_shortest_last_100']:.1f}" for t in summary["tasks"]))
+        for task in summary["tasks"]:
+            assert task["episodes"] >= 100, (agent, task)
+            assert task["mean_length_last_100"] <= ratio * task["mean_shortest_last_100"], (agent, task)
+        assert summary["reached_target"], agent
+    return summaries
+
+
+# A random policy needs about 25x the shortest path on the tiny scene. Within CI's budget, zhu, sfdp and
+# vusfa get to 3x side by side on the 2 cores; the issue's 1.5x takes each agent 7 to 30 minutes
+# (docs/agents.md has the measured runs) and runs under -m slow.
+def test_zhu_sfdp_and_vusfa_learn_the_tiny_scene(tiny_dir, tmp_path):
+    train_side_by_side(["zhu", "sfdp", "vusfa"], tiny_dir, tmp_path, ratio=3.0, minutes=12)
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("agent", AGENTS)
 def test_agent_reaches_one_and_a_half_times_the_shortest_path(agent, tiny_dir, tmp_path):
-    assert learns(agent, tiny_dir, tmp_path, ratio=1.5, minutes=60)["reached_target"]
+    train_side_by_side([agent], tiny_dir, tmp_path, ratio=1.5, minutes=60)
 
 
 def test_pretraining_feeds_usf_ma_and_usf_hybrid(tiny_dir, tmp_path):

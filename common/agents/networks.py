@@ -189,10 +189,18 @@ class VUSFA(UniversalSuccessor):
     The encoder gives mu and sigma (softplus keeps sigma positive); fusion and phi use the means, omega
     the reparameterised goal sample z = mu + eps * sigma (the mean when not training). ``kl`` is
     0.5 * mean(mu^2 + sigma^2 - log sigma^2 - 1) over state and goal codes.
+
+    sigma starts at INITIAL_SIGMA through its bias. With a zero bias it would start at softplus(0) = 0.69,
+    while mu differs between states by about 0.04, so omega would see almost only noise and learn little
+    about the goal; the bottleneck's beta, not the init, is what should widen sigma.
     """
+
+    INITIAL_SIGMA = 0.05
 
     def __init__(self, feature_dim: int, history: int, num_scenes: int):
         super().__init__(feature_dim, history, num_scenes, psi_dependent_policy=True)
+        with torch.no_grad():
+            self.embed.bias[HIDDEN:].fill_(math.log(math.expm1(self.INITIAL_SIGMA)))
 
     def embedding_width(self) -> int:
         return 2 * HIDDEN
