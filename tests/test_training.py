@@ -102,8 +102,13 @@ def test_zhu_sfdp_and_vusfa_learn_the_tiny_scene(tiny_dir, tmp_path):
     train_side_by_side(["zhu", "sfdp", "vusfa"], tiny_dir, tmp_path, ratio=3.0, minutes=12)
 
 
+# usf-ma is the agent of Ma et al. that the thesis could not train (section 6.1.3, Fig. 6.7); here too its
+# policy collapses within 50k frames (docs/agents.md), so reaching 1.5x would be news: strict xfail.
+NOT_CONVERGING = pytest.mark.xfail(strict=True, raises=AssertionError, reason="thesis 6.1.3: A3C with A_psi alone does not converge")
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("agent", AGENTS)
+@pytest.mark.parametrize("agent", [pytest.param(a, marks=NOT_CONVERGING) if a == "usf-ma" else a for a in AGENTS])
 def test_agent_reaches_one_and_a_half_times_the_shortest_path(agent, tiny_dir, tmp_path):
     train_side_by_side([agent], tiny_dir, tmp_path, ratio=1.5, minutes=60)
 
