@@ -103,7 +103,7 @@ def test_zhu_sfdp_and_vusfa_learn_the_tiny_scene(tiny_dir, tmp_path):
 
 
 # usf-ma is the agent of Ma et al. that the thesis could not train (section 6.1.3, Fig. 6.7); here too its
-# policy collapses within 50k frames (docs/agents.md), so reaching 1.5x would be news: strict xfail.
+# policy collapses within 100k frames (docs/agents.md), so reaching 1.5x would be news: strict xfail.
 NOT_CONVERGING = pytest.mark.xfail(strict=True, raises=AssertionError, reason="thesis 6.1.3: A3C with A_psi alone does not converge")
 
 
