@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 import time
 from pathlib import Path
@@ -215,14 +216,18 @@ def cmd_launch(args) -> int:
 
 def cmd_dashboard(args) -> int:
     """Open the rerun viewer on a live run or a finished run's recording."""
-    from common.dashboard.viewer import start_viewer
+    from common.dashboard.viewer import start_viewer, stop_process
 
+    def stop(signum, frame):
+        raise KeyboardInterrupt
+
+    # SIGTERM (a service manager, kill) must not orphan the rerun viewer process either
+    signal.signal(signal.SIGTERM, stop)
     viewer = start_viewer(Path(args.run) if args.run else None, args.connect, True if args.web else None, args.web_port)
     try:
         return viewer.wait()
     except KeyboardInterrupt:
-        viewer.terminate()
-        viewer.wait()
+        stop_process(viewer)
         return 0
 
 

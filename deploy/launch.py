@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Callable
 
 from common.dashboard.telemetry import SERVER_FILE
-from common.dashboard.viewer import has_display, start_viewer
+from common.dashboard.viewer import has_display, start_viewer, stop_process
 from common.training.config import TrainConfig, load_config
 from common.wire.keys import default_run_name
 
@@ -95,8 +95,7 @@ def launch(config: TrainConfig, scene_dir: str, out: str | Path, actors: int, go
         for process in (learner, *fleet):
             reap(process, REAP_SECONDS)
         if viewer is not None and not has_display():
-            viewer.terminate()  # the web viewer's server; a browser tab keeps what it has shown
-            viewer.wait()
+            stop_process(viewer)  # the web viewer's server; a browser tab keeps what it has shown
         if viewer is not None:
             log(f"launch: the run's recording stays in {out}; reopen it with usfnav dashboard --run {out}")
     summary_path = out / "summary.json"

@@ -43,10 +43,24 @@ class Processes:
         return process
 
     def close(self) -> None:
+        """SIGKILL each started process's whole session (a viewer's rerun child too), then reap it."""
         for process in self.running:
-            if process.poll() is None:
-                process.send_signal(signal.SIGKILL)
+            try:
+                os.killpg(process.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
             process.wait(timeout=30)
+
+
+def child_pids(pid: int) -> set[int]:
+    return {int(c) for task in Path(f"/proc/{pid}/task").iterdir() for c in (task / "children").read_text().split()}
+
+
+def alive(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().split(") ")[1][0] != "Z"
+    except FileNotFoundError:
+        return False
 
 
 def output(process: subprocess.Popen) -> str:

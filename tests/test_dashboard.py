@@ -141,19 +141,24 @@ def test_plot_and_dashboard_name_what_is_missing(tmp_path):
 
 
 def test_dashboard_serves_a_finished_run_on_loopback(launched_run, tmp_path):
-    from tests.service import Processes
+    from tests.service import Processes, alive, child_pids
 
     run, _ = launched_run
     processes = Processes(tmp_path)
-    port = port_or_free("127.0.0.1", 0)
     try:
-        viewer = processes.start("dashboard", "dashboard", "--run", str(run), "--web", "--web-port", str(port))
-        address = wait_for(lambda: "web viewer at" in output(viewer) and output(viewer).split("web viewer at ")[1].split()[0], 30, "the viewer's address")
-        assert address.startswith(f"http://127.0.0.1:{port}/")
-        page = wait_for(lambda: _get(address), 30, "the web viewer to answer")
-        assert b"rerun" in page.lower()
-        viewer.send_signal(signal.SIGINT)
-        assert viewer.wait(timeout=20) == 0
+        # Ctrl-C, and a service manager's SIGTERM: either ends the rerun viewer process it started too
+        for stop in (signal.SIGINT, signal.SIGTERM):
+            port = port_or_free("127.0.0.1", 0)
+            viewer = processes.start(f"dashboard-{stop.name}", "dashboard", "--run", str(run), "--web", "--web-port", str(port))
+            address = wait_for(lambda: "web viewer at" in output(viewer) and output(viewer).split("web viewer at ")[1].split()[0], 30, "the viewer's address")
+            assert address.startswith(f"http://127.0.0.1:{port}/")
+            page = wait_for(lambda: _get(address), 30, "the web viewer to answer")
+            assert b"rerun" in page.lower()
+            rerun_viewers = child_pids(viewer.pid)
+            assert rerun_viewers
+            viewer.send_signal(stop)
+            assert viewer.wait(timeout=20) == 0
+            assert not [pid for pid in rerun_viewers if alive(pid)], stop.name
     finally:
         processes.close()
 

@@ -33,6 +33,18 @@ def rerun_binary() -> str:
     return str(path)
 
 
+def stop_process(process: subprocess.Popen, first: signal.Signals = signal.SIGTERM, seconds: float = 5.0) -> None:
+    """Signal a rerun process, and SIGKILL it if it has not exited within `seconds` (a busy viewer can be
+    slow to react), so that it is always reaped and never outlives the process that started it."""
+    if process.poll() is None:
+        process.send_signal(first)
+        try:
+            process.wait(seconds)
+        except subprocess.TimeoutExpired:
+            process.kill()
+    process.wait()
+
+
 class RecordingSaver:
     def __init__(self, url: str, path: Path):
         self.path = path
@@ -53,13 +65,7 @@ class RecordingSaver:
             elif time.monotonic() - stable_since >= SETTLE_SECONDS:
                 break
             time.sleep(0.1)
-        if self.process.poll() is None:
-            self.process.send_signal(signal.SIGINT)
-            try:
-                self.process.wait(5)
-            except subprocess.TimeoutExpired:
-                self.process.kill()
-                self.process.wait()
+        stop_process(self.process, signal.SIGINT)
         if self.path.exists():
             compacted = self.path.with_suffix(".compacting")
             done = subprocess.run([rerun_binary(), "rrd", "optimize", str(self.path), "-o", str(compacted)], capture_output=True, timeout=300)
