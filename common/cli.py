@@ -221,8 +221,10 @@ def cmd_dashboard(args) -> int:
     def stop(signum, frame):
         raise KeyboardInterrupt
 
-    # SIGTERM (a service manager, kill) must not orphan the rerun viewer process either
+    # as the learner and actors do: both signals stop it, even where the shell started it with SIGINT
+    # ignored (a background job), and neither orphans the rerun viewer process
     signal.signal(signal.SIGTERM, stop)
+    signal.signal(signal.SIGINT, stop)
     viewer = start_viewer(Path(args.run) if args.run else None, args.connect, True if args.web else None, args.web_port)
     try:
         return viewer.wait()
