@@ -14,6 +14,7 @@ import argparse
 import numpy as np
 import torch
 
+from common.agents.losses import psi_advantage
 from common.env.vector import VectorNavigationEnv
 from common.scenes.format import load_scene, scene_paths
 from common.training.config import load_config
@@ -36,11 +37,11 @@ def advantage_scale(agent: str, scenes, pretrained: str, rollouts: int) -> dict[
         with torch.no_grad():
             now = net(torch.from_numpy(tables[0][rollout.states]).flatten(0, 1), goal, scene)
             after = net(torch.from_numpy(tables[0][rollout.next_states]).flatten(0, 1), goal, scene)
-        keep = torch.from_numpy(~rollout.terminated).flatten().float()[:, None]
-        advantages.append(((after.phi + config.gamma * keep * after.psi - now.psi) * now.omega).sum(dim=1))
+        done = torch.from_numpy(rollout.terminated).flatten()
+        advantages.append(psi_advantage(after.phi, after.psi, now.psi, now.omega, done, config.gamma))
         predicted.append((after.phi * now.omega).sum(dim=1))
         rewards.append(torch.from_numpy(rollout.rewards).flatten())
-        steps_only.append(keep.flatten().bool())
+        steps_only.append(~done)
     a, p, r, mid = torch.cat(advantages), torch.cat(predicted), torch.cat(rewards), torch.cat(steps_only)
     # away from the goal every real reward is the same step penalty, so any spread there is prediction noise
     return {"A_psi sd": a.std().item(), "predicted reward sd, non-goal steps": p[mid].std().item(), "real reward sd, non-goal steps": r[mid].std().item(),

@@ -107,6 +107,12 @@ def dual_ascent_beta(beta: float, kl: float, info_budget: float, step: float) ->
     return max(0.0, beta + step * (kl - info_budget))
 
 
+def psi_advantage(next_phi: torch.Tensor, next_psi: torch.Tensor, psi: torch.Tensor, omega: torch.Tensor, done: torch.Tensor, gamma: float) -> torch.Tensor:
+    """usf-ma's A_psi = [phi(s_{t+1}) + gamma psi(s_{t+1}) - psi(s_t)] . omega, no bootstrap at a terminal."""
+    keep = (~done).to(next_psi.dtype)[:, None]
+    return ((next_phi + gamma * keep * next_psi - psi) * omega).sum(dim=1)
+
+
 def pretrained_successor_loss(out: AgentOutput, actions: torch.Tensor, rewards: torch.Tensor, next_phi: torch.Tensor, next_psi: torch.Tensor, done: torch.Tensor, returns: torch.Tensor, sf_returns: torch.Tensor, weights: LossWeights, gamma: float, hybrid_lambda: float | None) -> LossTerms:
     """usf-ma (Algorithm 12) and, with ``hybrid_lambda``, usf-hybrid (Algorithm 13), on flattened samples.
 
@@ -115,9 +121,7 @@ def pretrained_successor_loss(out: AgentOutput, actions: torch.Tensor, rewards: 
     (weight `successor`, 0.1 here), the hybrid's value head the n-step return (weight `value`), and omega
     keeps regressing rewards on phi (Eq. 6.6).
     """
-    keep = (~done).to(next_psi.dtype)[:, None]
-    psi, omega = out.psi.detach(), out.omega.detach()
-    advantage = ((next_phi + gamma * keep * next_psi - psi) * omega).sum(dim=1)
+    advantage = psi_advantage(next_phi, next_psi, out.psi.detach(), out.omega.detach(), done, gamma)
     value = torch.zeros((), device=returns.device)
     if hybrid_lambda is not None:
         advantage = hybrid_lambda * advantage + (returns - out.value.detach())
