@@ -26,6 +26,7 @@ def test_every_command_explains_itself(command):
     result = usfnav(*command, "--help")
     assert result.returncode == 0 and "usage: usfnav" in result.stdout
     assert len(result.stdout.splitlines()) > 4
+    assert "(default: None)" not in " ".join(result.stdout.split())  # an option without a default says in its help what happens
 
 
 def test_info_summarises_a_generated_scene(tiny_path):
