@@ -1,5 +1,7 @@
 """Why usf-ma collapses (docs/agents.md): the scale of its advantage A_psi at the start of training, and of
-the reward that phi(s') . omega predicts, against the environment's real rewards.
+the reward that phi(s') . omega predicts, against the environment's real rewards; then, per training goal,
+that predicted reward over every state of the scene, split by whether Algorithm 11's expert paths ever
+step into the state (only those states constrain omega's reward regression).
 
     python docs/usf_ma_advantage.py --scenes scenes/tiny --pretrained runs/pretrained.pt [--rollouts 20]
 
@@ -15,6 +17,7 @@ import numpy as np
 import torch
 
 from common.agents.losses import psi_advantage
+from common.agents.pretrain import expert_transitions
 from common.env.vector import VectorNavigationEnv
 from common.scenes.format import load_scene, scene_paths
 from common.training.config import load_config
@@ -48,6 +51,27 @@ def advantage_scale(agent: str, scenes, pretrained: str, rollouts: int) -> dict[
             "real reward mean": r.mean().item()}
 
 
+def predicted_reward_by_coverage(scene, pretrained: str) -> list[str]:
+    config = load_config(None, {"agent": "usf-ma", "history": 1, "pretrained": pretrained})
+    net, tables = build_agent(config, [scene])
+    frames = torch.from_numpy(tables[0])
+    expert = expert_transitions([scene], [(0, g) for g in scene.training_goals], history=1)
+    lines = []
+    with torch.no_grad():
+        phi = net.autoencoder.phi(frames)
+        for goal in scene.training_goals:
+            predicted = (phi * net.omega_net(frames[[goal]])).sum(dim=1).numpy()
+            covered = np.zeros(len(predicted), dtype=bool)
+            covered[expert["next"][expert["goal"][:, 0] == goal, -1]] = True
+            covered[goal] = False
+            uncovered = ~covered
+            uncovered[goal] = False
+            lines.append(f"goal {goal:3d}: predicted {predicted[goal]:.2f} at the goal (real 1); off the goal, real -0.01:"
+                         f" on {covered.sum()} expert-path states mean {predicted[covered].mean():+.2f} sd {predicted[covered].std():.2f},"
+                         f" on {uncovered.sum()} states no expert path enters mean {predicted[uncovered].mean():+.2f} sd {predicted[uncovered].std():.2f} max {predicted[uncovered].max():.2f}")
+    return lines
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--scenes", required=True, help="folder of scene dumps with observations (one scene is used)")
@@ -60,6 +84,7 @@ def main() -> None:
     for agent in ("usf-ma", "usf-hybrid"):
         figures = advantage_scale(agent, scenes, args.pretrained, args.rollouts)
         print(f"{agent:10s} " + "  ".join(f"{k} {v:.4f}" for k, v in figures.items()))
+    print("\n".join(predicted_reward_by_coverage(scenes[0], args.pretrained)))
 
 
 if __name__ == "__main__":
