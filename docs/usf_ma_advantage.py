@@ -18,8 +18,9 @@ import torch
 
 from common.agents.losses import psi_advantage
 from common.agents.pretrain import expert_transitions
+from common.env.rules import REWARD_SCHEMES
 from common.env.vector import VectorNavigationEnv
-from common.scenes.format import load_scene, scene_paths
+from common.scenes.format import Scene, load_scene, scene_paths
 from common.training.config import load_config
 from common.training.rollout import RolloutCollector
 from common.training.state import build_agent
@@ -51,7 +52,9 @@ def advantage_scale(agent: str, scenes, pretrained: str, rollouts: int) -> dict[
             "real reward mean": r.mean().item()}
 
 
-def predicted_reward_by_coverage(scene, pretrained: str) -> list[str]:
+def predicted_reward_by_coverage(scene: Scene, pretrained: str) -> list[str]:
+    """Per training goal: phi(s) . omega(goal) over every state s, at the goal and elsewhere."""
+    reward = REWARD_SCHEMES["training"]
     config = load_config(None, {"agent": "usf-ma", "history": 1, "pretrained": pretrained})
     net, tables = build_agent(config, [scene])
     frames = torch.from_numpy(tables[0])
@@ -66,7 +69,7 @@ def predicted_reward_by_coverage(scene, pretrained: str) -> list[str]:
             covered[goal] = False
             uncovered = ~covered
             uncovered[goal] = False
-            lines.append(f"goal {goal:3d}: predicted {predicted[goal]:.2f} at the goal (real 1); off the goal, real -0.01:"
+            lines.append(f"goal {goal:3d}: predicted {predicted[goal]:.2f} at the goal (real {reward.goal:g}); off the goal, real {reward.step:g}:"
                          f" on {covered.sum()} expert-path states mean {predicted[covered].mean():+.2f} sd {predicted[covered].std():.2f},"
                          f" on {uncovered.sum()} states no expert path enters mean {predicted[uncovered].mean():+.2f} sd {predicted[uncovered].std():.2f} max {predicted[uncovered].max():.2f}")
     return lines
