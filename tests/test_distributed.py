@@ -15,7 +15,7 @@ import zenoh
 from common.agents.networks import build_network
 from common.scenes.format import load_scene
 from common.wire.messages import ModelSpec, decode_weights, pack
-from tests.service import Processes, connect_observer, free_endpoint, output, read_json, wait_for
+from tests.service import Processes, alive, connect_observer, free_endpoint, output, read_json, wait_for
 
 FAST = ["--set", "history=1", "--set", "status_seconds=1", "--set", "actor_envs=8"]
 # The agents issue's CI learning threshold (every training goal within 3x of its shortest path over its
@@ -36,14 +36,6 @@ def processes(tmp_path):
         yield started
     finally:
         started.close()
-
-
-def alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    return True
 
 
 @pytest.mark.parametrize("mode", ["gradients", "rollouts"])
