@@ -15,8 +15,8 @@ import signal
 import socket
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import torch
 import zenoh
@@ -49,8 +49,18 @@ class Stopped(Exception):
 
 
 class Actor:
-    def __init__(self, connect: list[str], envs: int | None = None, mode: str | None = None, run: str | None = None, name: str | None = None,
-                 scene_dirs: list[str] = (), by_value: bool = False, zenoh_base: str | None = None, log: Callable[[str], None] = print):
+    def __init__(
+        self,
+        connect: list[str],
+        envs: int | None = None,
+        mode: str | None = None,
+        run: str | None = None,
+        name: str | None = None,
+        scene_dirs: list[str] = (),
+        by_value: bool = False,
+        zenoh_base: str | None = None,
+        log: Callable[[str], None] = print,
+    ):
         self.connect, self.envs, self.mode, self.run_name = connect, envs, mode, run
         self.name = check_name("actor", name or f"{socket.gethostname()}-{os.getpid()}")
         self.scene_dirs, self.by_value, self.zenoh_base, self.log = list(scene_dirs), by_value, zenoh_base, log
@@ -91,7 +101,13 @@ class Actor:
     def find_run(self, session: zenoh.Session) -> str:
         attempt = 0
         while not self.stop.is_set():
-            runs = Keys.runs_from_learner_tokens([str(r.ok.key_expr) for r in session.liveliness().get(Keys.any_learner(), timeout=2.0) if r.ok is not None])
+            runs = Keys.runs_from_learner_tokens(
+                [
+                    str(r.ok.key_expr)
+                    for r in session.liveliness().get(Keys.any_learner(), timeout=2.0)
+                    if r.ok is not None
+                ]
+            )
             if len(runs) == 1:
                 return runs[0]
             if len(runs) > 1:
@@ -103,7 +119,15 @@ class Actor:
     def register(self, session: zenoh.Session, keys: Keys) -> dict:
         attempt = 0
         while not self.stop.is_set():
-            hello = pack("hello", keys.run, actor=self.name, mode=self.mode or "gradients", envs=self.envs or 1, host=socket.gethostname(), pid=os.getpid())
+            hello = pack(
+                "hello",
+                keys.run,
+                actor=self.name,
+                mode=self.mode or "gradients",
+                envs=self.envs or 1,
+                host=socket.gethostname(),
+                pid=os.getpid(),
+            )
             for reply in session.get(keys.hello, payload=hello, timeout=5.0):
                 if reply.ok is not None:
                     return unpack(reply.ok.payload.to_bytes(), "welcome", keys.run, 16 * 1024 * 1024)
@@ -131,14 +155,21 @@ class Actor:
                 found.setdefault(scene.content_hash, scene)
         missing = [s["name"] for s in listed if s["content_hash"] not in found]
         if missing:
-            raise ValueError(f"this host lacks the learner's scenes {', '.join(missing)} (same content); pass the folder that holds them with --scenes")
+            raise ValueError(
+                f"this host lacks the learner's scenes {', '.join(missing)} (same content); pass the folder that "
+                "holds them with --scenes"
+            )
         return [found[s["content_hash"]] for s in listed]
 
     def setup(self, welcome: dict) -> None:
         if self.welcome is not None:
-            same = welcome["config"]["agent"] == self.welcome["config"]["agent"] and [s["content_hash"] for s in welcome["scenes"]] == [s["content_hash"] for s in self.welcome["scenes"]]
+            same = welcome["config"]["agent"] == self.welcome["config"]["agent"] and [
+                s["content_hash"] for s in welcome["scenes"]
+            ] == [s["content_hash"] for s in self.welcome["scenes"]]
             if not same:
-                raise ValueError("the learner came back with another agent or other scenes; start a new actor for the new run")
+                raise ValueError(
+                    "the learner came back with another agent or other scenes; start a new actor for the new run"
+                )
             self.welcome = welcome
             self.join_dashboard(welcome.get("dashboard"))
             return
@@ -154,11 +185,23 @@ class Actor:
         self.device = pick_device(config.device)
         self.net, tables = build_agent(config, self.scenes, self.device)
         self.spec = ModelSpec(self.net)
-        self.env = VectorNavigationEnv(self.scenes, mine, history=config.history, max_episode_steps=config.max_episode_steps, time_limit_terminal=config.time_limit_terminal, input_tables=tables)
-        self.collector = RolloutCollector(self.env, self.net, config, self.device, seed=config.seed * 1000 + 100 + first, on_episode=self._on_episode)
+        self.env = VectorNavigationEnv(
+            self.scenes,
+            mine,
+            history=config.history,
+            max_episode_steps=config.max_episode_steps,
+            time_limit_terminal=config.time_limit_terminal,
+            input_tables=tables,
+        )
+        self.collector = RolloutCollector(
+            self.env, self.net, config, self.device, seed=config.seed * 1000 + 100 + first, on_episode=self._on_episode
+        )
         self.loss_weights = LossWeights(config.entropy, config.value_weight, config.successor_coef, config.info_budget)
         self.join_dashboard(welcome.get("dashboard"))
-        self.log(f"actor {self.name}: run {self.run_name}, {config.agent}, {self.envs} envs in {self.mode} mode{' (observations by value)' if self.by_value and self.mode == 'rollouts' else ''}")
+        self.log(
+            f"actor {self.name}: run {self.run_name}, {config.agent}, {self.envs} envs in {self.mode} "
+            f"mode{' (observations by value)' if self.by_value and self.mode == 'rollouts' else ''}"
+        )
 
     def join_dashboard(self, dashboard: dict | None) -> None:
         """Stream the traced environments to the learner's rerun server (again, if it moved)."""
@@ -167,13 +210,17 @@ class Actor:
             return
         if self.recorder is not None:
             self.collector.on_step = None
-            threading.Thread(target=self.recorder.close, daemon=True).start()  # a gone server's sink takes seconds to give up
+            threading.Thread(
+                target=self.recorder.close, daemon=True
+            ).start()  # a gone server's sink takes seconds to give up
             self.recorder = None
         self.dashboard_url = url
         if url is not None:
             self.recorder = actor_recorder(url, dashboard["recording_id"], self.connect, self.log)
             if self.recorder is not None:
-                self.collector.on_step = EnvTracer(self.recorder, self.env, self.scenes, self.name, self.config.trace_envs, self.config.image_every).step
+                self.collector.on_step = EnvTracer(
+                    self.recorder, self.env, self.scenes, self.name, self.config.trace_envs, self.config.image_every
+                ).step
 
     def _on_episode(self, scene: int, goal: int, length: int, shortest: int, reward: float, max_value: float) -> None:
         self.pending_episodes.append([scene, goal, length, shortest, reward, max_value])
@@ -194,7 +241,12 @@ class Actor:
             return False
         self.net.load_state_dict(weights["state"])
         self.consumed = weights["consumed"].get(self.name, 0)
-        self.version, self.incarnation, self.beta, self.weights_published = weights["version"], weights["incarnation"], weights["beta"], weights["published"]
+        self.version, self.incarnation, self.beta, self.weights_published = (
+            weights["version"],
+            weights["incarnation"],
+            weights["beta"],
+            weights["published"],
+        )
         return True
 
     def fetch_weights(self, session: zenoh.Session, keys: Keys) -> None:
@@ -230,10 +282,22 @@ class Actor:
                 waiting_since = 0.0
                 rollout = self.collector.collect(self.version)
                 if self.mode == "gradients":
-                    grads, loss = rollout_gradients(self.net, rollout, self.env.feature_table, self.config, self.loss_weights, self.beta)
+                    grads, loss = rollout_gradients(
+                        self.net, rollout, self.env.feature_table, self.config, self.loss_weights, self.beta
+                    )
                     named = {name: g for (name, _), g in zip(self.net.named_parameters(), grads) if g is not None}
                     kl = loss.kl.item() if loss.kl is not None else None
-                    payload = pack("gradient", keys.run, actor=self.name, incarnation=self.incarnation, version=self.version, frames=rollout.frames, kl=kl, losses=loss.scalars(), grads=named)
+                    payload = pack(
+                        "gradient",
+                        keys.run,
+                        actor=self.name,
+                        incarnation=self.incarnation,
+                        version=self.version,
+                        frames=rollout.frames,
+                        kl=kl,
+                        losses=loss.scalars(),
+                        grads=named,
+                    )
                 else:
                     if self.by_value:
                         rollout = rollout.by_value(self.env.feature_table)
@@ -264,7 +328,19 @@ class Actor:
     def send_stats(self, publisher: zenoh.Publisher, keys: Keys, fps: float) -> None:
         episodes, self.pending_episodes = self.pending_episodes, []
         latencies, self.pending_latencies = self.pending_latencies, []
-        publisher.put(pack("stats", keys.run, actor=self.name, frames=self.frames, frames_per_second=float(fps), bytes_sent=self.bytes_sent, version=max(self.version, 0), episodes=episodes, weight_latencies=latencies))
+        publisher.put(
+            pack(
+                "stats",
+                keys.run,
+                actor=self.name,
+                frames=self.frames,
+                frames_per_second=float(fps),
+                bytes_sent=self.bytes_sent,
+                version=max(self.version, 0),
+                episodes=episodes,
+                weight_latencies=latencies,
+            )
+        )
 
     # --- the whole life -------------------------------------------------------------------------------
     def run(self) -> int:
@@ -281,7 +357,10 @@ class Actor:
                 self.finished.set()
                 self.stop.set()
 
-            declared = [session.liveliness().declare_subscriber(keys.learner_alive, on_learner, history=True), session.declare_subscriber(keys.control, on_control)]  # noqa: F841  (kept: a dropped declaration is undeclared)
+            declared = [  # noqa: F841  (kept: a dropped declaration is undeclared)
+                session.liveliness().declare_subscriber(keys.learner_alive, on_learner, history=True),
+                session.declare_subscriber(keys.control, on_control),
+            ]
             weights_sub = session.declare_subscriber(keys.weights, RingChannel(1))
             token = None
             while not self.stop.is_set():
@@ -293,7 +372,9 @@ class Actor:
                 try:
                     self.act(session, keys, weights_sub)
                 except LearnerGone:
-                    self.log(f"actor {self.name}: the learner left at version {self.version}; waiting for it to come back")
+                    self.log(
+                        f"actor {self.name}: the learner left at version {self.version}; waiting for it to come back"
+                    )
             if self.finished.is_set():
                 self.log(f"actor {self.name}: the learner ended the run; {self.frames:,} frames acted")
             return self.frames
@@ -304,9 +385,18 @@ class Actor:
                 self.recorder.close(seconds=1.0)
 
 
-
-def run_actor(connect: list[str], envs: int | None = None, mode: str | None = None, run: str | None = None, name: str | None = None, scene_dirs: list[str] = (),
-              by_value: bool = False, zenoh_base: str | None = None, threads: int = 1, log: Callable[[str], None] = print) -> int:
+def run_actor(
+    connect: list[str],
+    envs: int | None = None,
+    mode: str | None = None,
+    run: str | None = None,
+    name: str | None = None,
+    scene_dirs: list[str] = (),
+    by_value: bool = False,
+    zenoh_base: str | None = None,
+    threads: int = 1,
+    log: Callable[[str], None] = print,
+) -> int:
     """Run one actor until the learner ends the run, SIGTERM or Ctrl-C; returns the frames it acted."""
     for endpoint in connect:
         check_endpoint(endpoint)

@@ -63,18 +63,45 @@ def attach_viewer(run: Path, folder: Path, stop: threading.Event) -> None:
 def measure_in_process(dashboard: bool, scene_dir: str, seconds: float, agent: str) -> float:
     scenes = [load_scene(p) for p in scene_paths(scene_dir)]
     tasks = [(i, g) for i, s in enumerate(scenes) for g in s.training_goals]
-    config = load_config(None, {"agent": agent, "workers": 2, "envs_per_worker": 16, "minutes": seconds / 60, "status_seconds": 1e9, "checkpoint_seconds": 1e9, "dashboard_port": 0, "dashboard": dashboard})
+    config = load_config(
+        None,
+        {
+            "agent": agent,
+            "workers": 2,
+            "envs_per_worker": 16,
+            "minutes": seconds / 60,
+            "status_seconds": 1e9,
+            "checkpoint_seconds": 1e9,
+            "dashboard_port": 0,
+            "dashboard": dashboard,
+        },
+    )
     with tempfile.TemporaryDirectory() as folder:
         HogwildTrainer(config, scenes, tasks, folder).run(log=lambda line: None)
         return steady_frames_per_second(Path(folder))
 
 
 def measure(configuration: str, scene_dir: str, seconds: float, actors: int, envs: int, agent: str) -> float:
-    config = load_config(None, {"agent": agent, "actor_envs": envs, "minutes": seconds / 60, "status_seconds": 1e9, "checkpoint_seconds": 1e9, "dashboard_port": 0, "dashboard": configuration != "dashboard = false"})
+    config = load_config(
+        None,
+        {
+            "agent": agent,
+            "actor_envs": envs,
+            "minutes": seconds / 60,
+            "status_seconds": 1e9,
+            "checkpoint_seconds": 1e9,
+            "dashboard_port": 0,
+            "dashboard": configuration != "dashboard = false",
+        },
+    )
     with tempfile.TemporaryDirectory() as folder:
         run = Path(folder) / "run"
         stop = threading.Event()
-        viewer = threading.Thread(target=attach_viewer, args=(run, Path(folder), stop)) if "viewer" in configuration else None
+        viewer = (
+            threading.Thread(target=attach_viewer, args=(run, Path(folder), stop))
+            if "viewer" in configuration
+            else None
+        )
         if viewer:
             viewer.start()
         try:
@@ -95,19 +122,35 @@ def main() -> None:
     started = time.perf_counter()
     for repeat in range(args.repeats):
         for configuration in CONFIGURATIONS:
-            results[configuration].append(measure(configuration, args.scenes, args.seconds, args.actors, args.envs, args.agent))
-            print(f"  run {repeat + 1}, launch, {configuration}: {results[configuration][-1]:,.0f} frames/s", flush=True)
+            results[configuration].append(
+                measure(configuration, args.scenes, args.seconds, args.actors, args.envs, args.agent)
+            )
+            print(
+                f"  run {repeat + 1}, launch, {configuration}: {results[configuration][-1]:,.0f} frames/s", flush=True
+            )
     for repeat in range(args.repeats):
         for configuration in CONFIGURATIONS[:2]:
-            local[f"train, {configuration}"].append(measure_in_process(configuration == "dashboard = true", args.scenes, args.seconds, args.agent))
-            print(f"  run {repeat + 1}, train, {configuration}: {local[f'train, {configuration}'][-1]:,.0f} frames/s", flush=True)
-    print(f"agent {args.agent}; launch: {args.actors} actors x {args.envs} envs, gradient mode; train: 2 workers x 16 envs; {args.seconds:.0f} s per run (first {WARM_UP_SECONDS:.0f} s left out), {args.repeats} runs each, {time.perf_counter() - started:.0f} s in all")
+            local[f"train, {configuration}"].append(
+                measure_in_process(configuration == "dashboard = true", args.scenes, args.seconds, args.agent)
+            )
+            print(
+                f"  run {repeat + 1}, train, {configuration}: {local[f'train, {configuration}'][-1]:,.0f} frames/s",
+                flush=True,
+            )
+    print(
+        f"agent {args.agent}; launch: {args.actors} actors x {args.envs} envs, gradient mode; train: 2 workers x 16 "
+        f"envs; {args.seconds:.0f} s per run (first {WARM_UP_SECONDS:.0f} s left out), {args.repeats} runs each, "
+        f"{time.perf_counter() - started:.0f} s in all"
+    )
     print(f"{'configuration':<44} {'frames/s (runs)':>24} {'mean':>8} {'ratio':>7} {'cost':>7}")
     for table in (results, local):
         base = float(np.mean(next(iter(table.values()))))
         for configuration, values in table.items():
             mean = float(np.mean(values))
-            print(f"{configuration:<44} {' / '.join(f'{v:,.0f}' for v in values):>24} {mean:>8,.0f} {mean / base:>6.3f}x {1 - mean / base:>6.1%}")
+            print(
+                f"{configuration:<44} {' / '.join(f'{v:,.0f}' for v in values):>24} {mean:>8,.0f} "
+                f"{mean / base:>6.3f}x {1 - mean / base:>6.1%}"
+            )
 
 
 if __name__ == "__main__":

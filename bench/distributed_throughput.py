@@ -29,7 +29,17 @@ from deploy.launch import launch  # noqa: E402
 
 
 def distributed(agent: str, scene_dir: str, seconds: float, actors: int, mode: str, envs: int) -> dict:
-    config = load_config(None, {"agent": agent, "mode": mode, "actor_envs": envs, "minutes": seconds / 60, "status_seconds": 1e9, "checkpoint_seconds": 1e9})
+    config = load_config(
+        None,
+        {
+            "agent": agent,
+            "mode": mode,
+            "actor_envs": envs,
+            "minutes": seconds / 60,
+            "status_seconds": 1e9,
+            "checkpoint_seconds": 1e9,
+        },
+    )
     with tempfile.TemporaryDirectory() as out:
         return launch(config, scene_dir, Path(out) / "run", actors, log=lambda line: None)
 
@@ -37,7 +47,9 @@ def distributed(agent: str, scene_dir: str, seconds: float, actors: int, mode: s
 def launch_arguments(description: str) -> argparse.ArgumentParser:
     """The options of the benchmarks that run `usfnav launch`."""
     parser = argparse.ArgumentParser(description=description, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--scenes", required=True, help="folder of scene dumps (the thesis preset for docs/benchmarks.md)")
+    parser.add_argument(
+        "--scenes", required=True, help="folder of scene dumps (the thesis preset for docs/benchmarks.md)"
+    )
     parser.add_argument("--agent", default="zhu")
     parser.add_argument("--seconds", type=float, default=60.0, help="training time per run")
     parser.add_argument("--actors", type=int, default=2, help="actor processes of the distributed runs")
@@ -49,11 +61,21 @@ def main() -> None:
     args = launch_arguments(__doc__).parse_args()
     scenes = [load_scene(p, check_consistency=False) for p in scene_paths(args.scenes)]
     tasks = [(i, g) for i, s in enumerate(scenes) for g in s.training_goals]
-    runs = {"in-process reference design": measure(args.agent, scenes, tasks, args.seconds, workers=len(tasks), envs_per_worker=1, tasks_per_worker=1)}
+    runs = {
+        "in-process reference design": measure(
+            args.agent, scenes, tasks, args.seconds, workers=len(tasks), envs_per_worker=1, tasks_per_worker=1
+        )
+    }
     for mode in ("gradients", "rollouts"):
         runs[f"launch, {mode} mode"] = distributed(args.agent, args.scenes, args.seconds, args.actors, mode, args.envs)
-    print(f"agent {args.agent}, {len(tasks)} tasks in {len(scenes)} scenes, {args.seconds:.0f} s each; distributed: {args.actors} actors x {args.envs} envs")
-    print(f"{'configuration':<30} {'frames/s':>9} {'ratio':>7} {'bytes/frame':>12} {'updates/s':>10} {'weights p50/p99 ms':>19} {'lag min/mean/max':>17}")
+    print(
+        f"agent {args.agent}, {len(tasks)} tasks in {len(scenes)} scenes, {args.seconds:.0f} s each; distributed: "
+        f"{args.actors} actors x {args.envs} envs"
+    )
+    print(
+        f"{'configuration':<30} {'frames/s':>9} {'ratio':>7} {'bytes/frame':>12} {'updates/s':>10} "
+        f"{'weights p50/p99 ms':>19} {'lag min/mean/max':>17}"
+    )
     base = runs["in-process reference design"]["frames_per_second"]
     for name, s in runs.items():
         fps = s["frames_per_second"]
@@ -63,7 +85,10 @@ def main() -> None:
         latency_text = f"{latency['p50']:.0f} / {latency['p99']:.0f}" if latency else "-"
         lag_text = f"{lag['min']:.0f}/{lag['mean']:.1f}/{lag['max']:.0f}" if lag and lag["mean"] is not None else "-"
         wire = f"{s['bytes_per_frame']:,.0f}" if "bytes_per_frame" in s else "-"
-        print(f"{name:<30} {fps:>9,.0f} {fps / base:>6.2f}x {wire:>12} {updates:>10,.1f} {latency_text:>19} {lag_text:>17}")
+        print(
+            f"{name:<30} {fps:>9,.0f} {fps / base:>6.2f}x {wire:>12} {updates:>10,.1f} {latency_text:>19} "
+            f"{lag_text:>17}"
+        )
 
 
 if __name__ == "__main__":

@@ -18,22 +18,30 @@ from common.training.hogwild import HogwildTrainer
 
 
 def measure(agent: str, scenes, tasks, seconds: float, **overrides) -> dict:
-    config = load_config(None, {"agent": agent, "minutes": seconds / 60, "status_seconds": 1e9, "checkpoint_seconds": 1e9, **overrides})
+    config = load_config(
+        None, {"agent": agent, "minutes": seconds / 60, "status_seconds": 1e9, "checkpoint_seconds": 1e9, **overrides}
+    )
     with tempfile.TemporaryDirectory() as out:
         return HogwildTrainer(config, scenes, tasks, out).run(log=lambda line: None)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--scenes", required=True, help="folder of scene dumps (the thesis preset for docs/benchmarks.md)")
+    parser.add_argument(
+        "--scenes", required=True, help="folder of scene dumps (the thesis preset for docs/benchmarks.md)"
+    )
     parser.add_argument("--agent", default="zhu")
     parser.add_argument("--seconds", type=float, default=60.0, help="training time per configuration")
     args = parser.parse_args()
     scenes = [load_scene(p, check_consistency=False) for p in scene_paths(args.scenes)]
     tasks = [(i, g) for i, s in enumerate(scenes) for g in s.training_goals]
     runs = {
-        "reference (1 task/worker, batch-1 acting)": measure(args.agent, scenes, tasks, args.seconds, workers=len(tasks), envs_per_worker=1, tasks_per_worker=1),
-        "batched (2 workers x 16 envs)": measure(args.agent, scenes, tasks, args.seconds, workers=2, envs_per_worker=16, tasks_per_worker=0),
+        "reference (1 task/worker, batch-1 acting)": measure(
+            args.agent, scenes, tasks, args.seconds, workers=len(tasks), envs_per_worker=1, tasks_per_worker=1
+        ),
+        "batched (2 workers x 16 envs)": measure(
+            args.agent, scenes, tasks, args.seconds, workers=2, envs_per_worker=16, tasks_per_worker=0
+        ),
     }
     base = None
     print(f"agent {args.agent}, {len(tasks)} tasks in {len(scenes)} scenes, {args.seconds:.0f} s each")

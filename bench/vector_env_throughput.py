@@ -42,7 +42,10 @@ def main() -> None:
         folder = args.scenes or build_preset("tiny", tmp, quiet=True)[0].parent
         scenes = [load_scene(p, check_consistency=False) for p in scene_paths(folder)]
     tasks = [(i, g) for i, s in enumerate(scenes) for g in s.training_goals]
-    print(f"scenes: {', '.join(s.name for s in scenes)} ({sum(s.num_states for s in scenes)} states, feature dim {scenes[0].feature_dim})")
+    print(
+        f"scenes: {', '.join(s.name for s in scenes)} ({sum(s.num_states for s in scenes)} states, feature dim "
+        f"{scenes[0].feature_dim})"
+    )
     print(f"{'B':>5} {'steps/s (ids)':>15} {'steps/s (+features)':>21} {'ids / B=1':>10}")
     base = None
     for batch in (1, 16, 256):

@@ -43,12 +43,19 @@ def describe(scene: Scene) -> list[str]:
         f"  name              {scene.name}" + (f" ({scene.attrs['room_type']})" if "room_type" in scene.attrs else ""),
         f"  states            {n} ({locations} locations x {len(rotations)} rotations)",
         f"  location extent   x {x.min():.2f} .. {x.max():.2f} m, z {z.min():.2f} .. {z.max():.2f} m",
-        f"  rotations         {', '.join(str(r) for r in rotations)} degrees" + ("" if set(rotations) == set(ROTATIONS) else f" (missing {sorted(set(ROTATIONS) - set(rotations))})"),
+        f"  rotations         {', '.join(str(r) for r in rotations)} degrees"
+        + ("" if set(rotations) == set(ROTATIONS) else f" (missing {sorted(set(ROTATIONS) - set(rotations))})"),
         f"  features          {tuple(scene.features.shape)} float32, extractor: {scene.feature_extractor}"
-        + ("" if "feature_extractor" in scene.attrs else " (no attribute; public dumps hold ImageNet ResNet-50 features)"),
+        + (
+            ""
+            if "feature_extractor" in scene.attrs
+            else " (no attribute; public dumps hold ImageNet ResNet-50 features)"
+        ),
         f"  graph             {int(moves.sum())} of {moves.size} moves possible ({1 - moves.mean():.0%} blocked)",
-        f"  reachability      {reachable_pairs:.1%} of ordered state pairs; longest shortest path {int(scene.distance.max())} steps",
-        f"  training goals    {' '.join(str(g) for g in scene.training_goals) if scene.training_goals else 'none stored'}",
+        f"  reachability      {reachable_pairs:.1%} of ordered state pairs; longest shortest path "
+        f"{int(scene.distance.max())} steps",
+        "  training goals    "
+        f"{' '.join(str(g) for g in scene.training_goals) if scene.training_goals else 'none stored'}",
         f"  content hash      {scene.content_hash}",
     ]
     if "generator" in scene.attrs:
@@ -77,7 +84,16 @@ def cmd_scenes_build(args) -> int:
     from common.scenes.build import build_preset
 
     start = time.perf_counter()
-    paths = build_preset(args.preset, args.out, args.seed, size=args.size, samples=args.feature_samples, extractor=args.extractor, weights=args.weights, jobs=args.jobs)
+    paths = build_preset(
+        args.preset,
+        args.out,
+        args.seed,
+        size=args.size,
+        samples=args.feature_samples,
+        extractor=args.extractor,
+        weights=args.weights,
+        jobs=args.jobs,
+    )
     for path in paths:
         scene = load_scene(path, check_consistency=False)
         print(f"wrote {path}: {scene.num_states} states, goals {list(scene.training_goals)}")
@@ -106,7 +122,10 @@ def cmd_scenes_preview(args) -> int:
         here = np.flatnonzero((scene.location == cell).all(axis=1))
         picks.append(int(here[k % len(here)]))
     frames = scene.observations(picks)
-    tiles = [Image.fromarray(f).resize((args.width, args.width * f.shape[0] // f.shape[1]), Image.Resampling.LANCZOS) for f in frames]
+    tiles = [
+        Image.fromarray(f).resize((args.width, args.width * f.shape[0] // f.shape[1]), Image.Resampling.LANCZOS)
+        for f in frames
+    ]
     columns = min(4, len(tiles))
     rows = -(-len(tiles) // columns)
     sheet = Image.new("RGB", (columns * tiles[0].width, rows * tiles[0].height))
@@ -130,9 +149,24 @@ def cmd_demo(args) -> int:
     for path in paths:
         print("\n".join(describe(load_scene(path))))
     # the tiny scene learns quickly at a higher rate and without frame stacking (docs/agents.md)
-    config = load_config(None, {"agent": "zhu", "history": 1, "lr": 0.002, "minutes": args.minutes, "target_ratio": 1.5, "seed": args.seed, "status_seconds": 10})
-    _print_summary(launch(config, str(out / "scenes"), out / "run", args.actors, log=lambda line: print(line, flush=True)))
-    print(f"the run's rerun recording: {out / 'run' / 'dashboard.rrd'}; open it with usfnav dashboard --run {out / 'run'}")
+    config = load_config(
+        None,
+        {
+            "agent": "zhu",
+            "history": 1,
+            "lr": 0.002,
+            "minutes": args.minutes,
+            "target_ratio": 1.5,
+            "seed": args.seed,
+            "status_seconds": 10,
+        },
+    )
+    _print_summary(
+        launch(config, str(out / "scenes"), out / "run", args.actors, log=lambda line: print(line, flush=True))
+    )
+    print(
+        f"the run's rerun recording: {out / 'run' / 'dashboard.rrd'}; open it with usfnav dashboard --run {out / 'run'}"
+    )
     return 0
 
 
@@ -163,14 +197,28 @@ def _run_config(args):
 
 
 def _print_summary(summary: dict) -> None:
-    print(f"done: {summary['frames']:,} frames in {summary['wall_seconds']:.0f} s ({summary['frames_per_second']:,.0f} frames/s), {summary['updates']:,} updates; checkpoint {summary['checkpoint']}")
+    print(
+        f"done: {summary['frames']:,} frames in {summary['wall_seconds']:.0f} s ({summary['frames_per_second']:,.0f} "
+        f"frames/s), {summary['updates']:,} updates; checkpoint {summary['checkpoint']}"
+    )
     if "policy_lag" in summary and summary["policy_lag"]["mean"] is not None:
         lag, latency = summary["policy_lag"], summary["weight_latency_ms"]
-        print(f"  policy lag min/mean/max {lag['min']:.0f}/{lag['mean']:.1f}/{lag['max']:.0f} versions; dropped {sum(summary['dropped'].values())}, rejected {sum(summary['rejected'].values())}; "
-              f"{summary['bytes_per_frame']:,.0f} bytes/frame received" + (f"; weights reach actors in {latency['p50']:.0f} ms (p50), {latency['p99']:.0f} ms (p99)" if latency else ""))
+        print(
+            f"  policy lag min/mean/max {lag['min']:.0f}/{lag['mean']:.1f}/{lag['max']:.0f} versions; dropped "
+            f"{sum(summary['dropped'].values())}, rejected {sum(summary['rejected'].values())}; "
+            f"{summary['bytes_per_frame']:,.0f} bytes/frame received"
+            + (
+                f"; weights reach actors in {latency['p50']:.0f} ms (p50), {latency['p99']:.0f} ms (p99)"
+                if latency
+                else ""
+            )
+        )
     for task in summary["tasks"]:
         if task["episodes"]:
-            print(f"  {task['scene']}:{task['goal']}  mean length {task['mean_length_last_100']:.1f} over {task['episodes']} episodes, shortest {task['mean_shortest_last_100']:.1f}")
+            print(
+                f"  {task['scene']}:{task['goal']}  mean length {task['mean_length_last_100']:.1f} over "
+                f"{task['episodes']} episodes, shortest {task['mean_shortest_last_100']:.1f}"
+            )
 
 
 def cmd_train(args) -> int:
@@ -182,7 +230,10 @@ def cmd_train(args) -> int:
     scenes = [load_scene(p) for p in scene_paths(args.scenes)]
     tasks = training_tasks(args.goals, scenes)
     trainer = HogwildTrainer(config, scenes, tasks, args.out, resume=args.resume)
-    print(f"training {config.agent} on {len(tasks)} tasks in {len(scenes)} scenes with {config.workers} workers x {config.envs_per_worker} envs; run folder {args.out}")
+    print(
+        f"training {config.agent} on {len(tasks)} tasks in {len(scenes)} scenes with {config.workers} workers x "
+        f"{config.envs_per_worker} envs; run folder {args.out}"
+    )
     _print_summary(trainer.run(log=lambda line: print(line, flush=True)))
     return 0
 
@@ -191,7 +242,17 @@ def cmd_learner(args) -> int:
     """The parameter-server learner: a Zenoh router that applies actors' updates and publishes weights."""
     from learner.parameter_server import run_learner
 
-    summary = run_learner(_run_config(args), args.scenes, args.out, args.goals, args.run, args.listen or [DEFAULT_ENDPOINT], args.resume, args.zenoh_config, log=lambda line: print(line, flush=True))
+    summary = run_learner(
+        _run_config(args),
+        args.scenes,
+        args.out,
+        args.goals,
+        args.run,
+        args.listen or [DEFAULT_ENDPOINT],
+        args.resume,
+        args.zenoh_config,
+        log=lambda line: print(line, flush=True),
+    )
     _print_summary(summary)
     return 0
 
@@ -200,7 +261,18 @@ def cmd_actor(args) -> int:
     """One actor: N tasks in the vector env, pushing gradients or rollouts to the learner."""
     from actor.worker import run_actor
 
-    run_actor(args.connect, args.envs, args.mode, args.run, args.name, args.scenes, args.by_value, args.zenoh_config, args.threads, log=lambda line: print(line, flush=True))
+    run_actor(
+        args.connect,
+        args.envs,
+        args.mode,
+        args.run,
+        args.name,
+        args.scenes,
+        args.by_value,
+        args.zenoh_config,
+        args.threads,
+        log=lambda line: print(line, flush=True),
+    )
     return 0
 
 
@@ -209,7 +281,19 @@ def cmd_launch(args) -> int:
     from deploy.launch import launch
 
     config = _run_config(args)
-    summary = launch(config, args.scenes, args.out, args.actors, args.goals, args.listen, args.run, args.resume, args.zenoh_config, dashboard=args.dashboard, log=lambda line: print(line, flush=True))
+    summary = launch(
+        config,
+        args.scenes,
+        args.out,
+        args.actors,
+        args.goals,
+        args.listen,
+        args.run,
+        args.resume,
+        args.zenoh_config,
+        dashboard=args.dashboard,
+        log=lambda line: print(line, flush=True),
+    )
     _print_summary(summary)
     return 0
 
@@ -242,7 +326,14 @@ def cmd_plot(args) -> int:
 
 
 def _zero_shot_options(args) -> dict:
-    return {"goals_per_scene": args.goals_per_scene, "episodes": args.episodes, "max_steps": args.max_steps, "greedy": args.greedy, "batch": args.batch, "seed": args.seed}
+    return {
+        "goals_per_scene": args.goals_per_scene,
+        "episodes": args.episodes,
+        "max_steps": args.max_steps,
+        "greedy": args.greedy,
+        "batch": args.batch,
+        "seed": args.seed,
+    }
 
 
 def cmd_eval_zero_shot(args) -> int:
@@ -253,7 +344,10 @@ def cmd_eval_zero_shot(args) -> int:
     start = time.perf_counter()
     summary, table = zero_shot(args.checkpoint, scenes, Path(args.out), **_zero_shot_options(args))
     print(table)
-    print(f"{summary['overall']['all']['episodes']:,} episodes in {time.perf_counter() - start:.0f} s; wrote episodes.csv, goals.csv, table.md and summary.json to {args.out}")
+    print(
+        f"{summary['overall']['all']['episodes']:,} episodes in {time.perf_counter() - start:.0f} s; wrote "
+        f"episodes.csv, goals.csv, table.md and summary.json to {args.out}"
+    )
     return 0
 
 
@@ -262,8 +356,18 @@ def cmd_report(args) -> int:
     from common.evaluation.report import report
 
     scenes = [load_scene(p) for p in scene_paths(args.scenes)]
-    path = report(args.checkpoints, scenes, args.out, _zero_shot_options(args), args.finetune_frames, args.trials, [d.strip() for d in args.distances.split(",")],
-                  args.finetune_per_agent, args.jobs, log=lambda line: print(line, flush=True))
+    path = report(
+        args.checkpoints,
+        scenes,
+        args.out,
+        _zero_shot_options(args),
+        args.finetune_frames,
+        args.trials,
+        [d.strip() for d in args.distances.split(",")],
+        args.finetune_per_agent,
+        args.jobs,
+        log=lambda line: print(line, flush=True),
+    )
     print(f"wrote {path}")
     return 0
 
@@ -273,7 +377,16 @@ def cmd_eval_finetune(args) -> int:
     from common.evaluation.finetune import finetune, plot_curves, read_curves
 
     scenes = [load_scene(p) for p in scene_paths(args.scenes)]
-    path = finetune(args.checkpoint, scenes, args.frames, args.out, args.trials, [d.strip() for d in args.distances.split(",")], _set_overrides(args.set), log=lambda line: print(line, flush=True))
+    path = finetune(
+        args.checkpoint,
+        scenes,
+        args.frames,
+        args.out,
+        args.trials,
+        [d.strip() for d in args.distances.split(",")],
+        _set_overrides(args.set),
+        log=lambda line: print(line, flush=True),
+    )
     plot = plot_curves(read_curves([path]), Path(args.out) / "finetune.png")
     print(f"wrote {path} and {plot}")
     return 0
@@ -298,7 +411,12 @@ def cmd_pretrain(args) -> int:
 
 
 def _add_run_options(parser: argparse.ArgumentParser, out: str, agent_required: bool) -> None:
-    parser.add_argument("--agent", required=agent_required, choices=AGENTS, help="which agent" + ("" if agent_required else " (default: the config's, else zhu)"))
+    parser.add_argument(
+        "--agent",
+        required=agent_required,
+        choices=AGENTS,
+        help="which agent" + ("" if agent_required else " (default: the config's, else zhu)"),
+    )
     parser.add_argument("--scenes", required=True, help="folder of scene dumps, or one file")
     parser.add_argument("--config", help="TOML file of hyperparameters (see deploy/configs/)")
     budget = parser.add_mutually_exclusive_group()
@@ -306,18 +424,38 @@ def _add_run_options(parser: argparse.ArgumentParser, out: str, agent_required: 
     budget.add_argument("--minutes", type=float, help="stop after this many minutes")
     parser.add_argument("--out", default=out, help="run folder")
     parser.add_argument("--goals", help="SCENE:STATE,... training goals (default: those stored in the scene files)")
-    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override one config value, e.g. --set envs_per_worker=16")
-    parser.add_argument("--resume", action="store_true", help="continue from RUN_DIR/checkpoint.pt (and its config.toml when no --config is given)")
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override one config value, e.g. --set envs_per_worker=16",
+    )
+    parser.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue from RUN_DIR/checkpoint.pt (and its config.toml when no --config is given)",
+    )
 
 
 def _add_service_options(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--listen", action="append", metavar="ENDPOINT", help=f"where the learner listens (repeatable; default {DEFAULT_ENDPOINT}, launch picks a free loopback port)")
+    parser.add_argument(
+        "--listen",
+        action="append",
+        metavar="ENDPOINT",
+        help=f"where the learner listens (repeatable; default {DEFAULT_ENDPOINT}, launch picks a free loopback port)",
+    )
     parser.add_argument("--run", help="run name, the key namespace (default: the run folder's name)")
     parser.add_argument("--zenoh-config", help="a Zenoh json5 config to start from (see deploy/zenoh/)")
 
 
 def _add_zero_shot_options(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--goals-per-scene", type=int, default=0, help="evaluate a random sample of this many goal states per scene (0: all)")
+    parser.add_argument(
+        "--goals-per-scene",
+        type=int,
+        default=0,
+        help="evaluate a random sample of this many goal states per scene (0: all)",
+    )
     parser.add_argument("--episodes", type=int, default=10, help="random starts per goal")
     parser.add_argument("--max-steps", type=int, default=500, help="step cap; reaching the goal within it is a success")
     parser.add_argument("--greedy", action="store_true", help="argmax actions instead of sampling")
@@ -336,61 +474,148 @@ class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
 
 def build_parser() -> argparse.ArgumentParser:
     fmt = _HelpFormatter
-    parser = argparse.ArgumentParser(prog="usfnav", description="Distributed deep RL for target-driven visual navigation (Universal Successor Features agents).", formatter_class=fmt)
+    parser = argparse.ArgumentParser(
+        prog="usfnav",
+        description="Distributed deep RL for target-driven visual navigation (Universal Successor Features agents).",
+        formatter_class=fmt,
+    )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    demo = sub.add_parser("demo", help="the main job: build the tiny preset and train on it with a local learner and actors", description=cmd_demo.__doc__, formatter_class=fmt)
+    demo = sub.add_parser(
+        "demo",
+        help="the main job: build the tiny preset and train on it with a local learner and actors",
+        description=cmd_demo.__doc__,
+        formatter_class=fmt,
+    )
     demo.add_argument("--out", default="runs/demo", help="folder for the scenes (OUT/scenes) and the run (OUT/run)")
     demo.add_argument("--seed", type=int, default=0, help="scene and training seed")
-    demo.add_argument("--minutes", type=float, default=3.0, help="training time (it stops earlier once every goal is within 1.5x of its shortest path)")
+    demo.add_argument(
+        "--minutes",
+        type=float,
+        default=3.0,
+        help="training time (it stops earlier once every goal is within 1.5x of its shortest path)",
+    )
     demo.add_argument("--actors", type=int, default=2, help="actor processes")
     demo.set_defaults(func=cmd_demo)
 
-    train = sub.add_parser("train", help="train an agent in one process (Hogwild worker threads)", description="Train an agent on scene dumps with Hogwild A3C workers in this process. Hyperparameters come from --config (TOML; see deploy/configs/) and --set overrides; the config, checkpoints (checkpoint.pt) and summary.json go to --out.", formatter_class=fmt)
+    train = sub.add_parser(
+        "train",
+        help="train an agent in one process (Hogwild worker threads)",
+        description="Train an agent on scene dumps with Hogwild A3C workers in this process. Hyperparameters come "
+        "from --config (TOML; see deploy/configs/) and --set overrides; the config, checkpoints "
+        "(checkpoint.pt) and summary.json go to --out.",
+        formatter_class=fmt,
+    )
     _add_run_options(train, "runs/train", agent_required=True)
     train.set_defaults(func=cmd_train)
 
-    learner = sub.add_parser("learner", help="the parameter-server learner of a distributed run (a Zenoh router)", description="Serve a distributed run: a Zenoh router listening on --listen that registers actors, applies their gradients (or learns from their rollouts) Hogwild-style with the shared RMSProp, and publishes versioned weights. Writes config.toml, learner.json (endpoint, run name), periodic checkpoints and summary.json to --out. See docs/protocol.md and deploy/README.md.", formatter_class=fmt)
+    learner = sub.add_parser(
+        "learner",
+        help="the parameter-server learner of a distributed run (a Zenoh router)",
+        description="Serve a distributed run: a Zenoh router listening on --listen that registers actors, applies "
+        "their gradients (or learns from their rollouts) Hogwild-style with the shared RMSProp, and "
+        "publishes versioned weights. Writes config.toml, learner.json (endpoint, run name), periodic "
+        "checkpoints and summary.json to --out. See docs/protocol.md and deploy/README.md.",
+        formatter_class=fmt,
+    )
     _add_run_options(learner, "runs/learner", agent_required=False)
     _add_service_options(learner)
     learner.set_defaults(func=cmd_learner)
 
-    actor = sub.add_parser("actor", help="an actor of a distributed run: acts in the env, pushes updates", description="Connect to a learner (retrying while it is away), register, fetch weights, and act in N tasks with batched inference, pushing gradients (distributed A3C) or rollouts. Survives learner restarts. The agent, scenes and tasks come from the learner; scene files are found by content at the learner's paths or in --scenes.", formatter_class=fmt)
-    actor.add_argument("--connect", action="append", required=True, metavar="ENDPOINT", help=f"the learner's endpoint, e.g. {DEFAULT_ENDPOINT} (repeatable)")
+    actor = sub.add_parser(
+        "actor",
+        help="an actor of a distributed run: acts in the env, pushes updates",
+        description="Connect to a learner (retrying while it is away), register, fetch weights, and act in N tasks "
+        "with batched inference, pushing gradients (distributed A3C) or rollouts. Survives learner "
+        "restarts. The agent, scenes and tasks come from the learner; scene files are found by content "
+        "at the learner's paths or in --scenes.",
+        formatter_class=fmt,
+    )
+    actor.add_argument(
+        "--connect",
+        action="append",
+        required=True,
+        metavar="ENDPOINT",
+        help=f"the learner's endpoint, e.g. {DEFAULT_ENDPOINT} (repeatable)",
+    )
     actor.add_argument("--envs", type=int, help="tasks stepped at once (default: the run's actor_envs)")
     actor.add_argument("--mode", choices=["gradients", "rollouts"], help="what to push (default: the run's mode)")
     actor.add_argument("--run", help="run name (default: the only run on the router)")
     actor.add_argument("--name", help="actor name (default: HOST-PID)")
-    actor.add_argument("--scenes", action="append", default=[], metavar="DIR", help="folder that holds the learner's scene files, when they are elsewhere on this host")
+    actor.add_argument(
+        "--scenes",
+        action="append",
+        default=[],
+        metavar="DIR",
+        help="folder that holds the learner's scene files, when they are elsewhere on this host",
+    )
     actor.add_argument("--by-value", action="store_true", help="rollouts carry feature vectors instead of state ids")
     actor.add_argument("--threads", type=int, default=1, help="torch threads")
     actor.add_argument("--zenoh-config", help="a Zenoh json5 config to start from (see deploy/zenoh/)")
     actor.set_defaults(func=cmd_actor)
 
-    launch = sub.add_parser("launch", help="the main job: a learner and N actor processes on this machine", description="Start a learner and N actors (spawned processes) on this machine and train until --frames, --minutes or the config's target; Ctrl-C stops everything cleanly. Prints and writes the same summary.json as usfnav train.", formatter_class=fmt)
+    launch = sub.add_parser(
+        "launch",
+        help="the main job: a learner and N actor processes on this machine",
+        description="Start a learner and N actors (spawned processes) on this machine and train until --frames, "
+        "--minutes or the config's target; Ctrl-C stops everything cleanly. Prints and writes the same "
+        "summary.json as usfnav train.",
+        formatter_class=fmt,
+    )
     _add_run_options(launch, "runs/launch", agent_required=False)
     _add_service_options(launch)
     launch.add_argument("--actors", type=int, default=2, help="actor processes")
     launch.add_argument("--envs", type=int, help="tasks per actor (config key actor_envs)")
     launch.add_argument("--mode", choices=["gradients", "rollouts"], help="what actors push (config key mode)")
-    launch.add_argument("--dashboard", action="store_true", help="also open the rerun dashboard for the run (usfnav dashboard --run OUT)")
+    launch.add_argument(
+        "--dashboard",
+        action="store_true",
+        help="also open the rerun dashboard for the run (usfnav dashboard --run OUT)",
+    )
     launch.set_defaults(func=cmd_launch)
 
-    board = sub.add_parser("dashboard", help="open the live rerun dashboard of a run, or a finished run's recording", description="Open the rerun viewer with the dashboard layout (scene maps with trajectories, what the traced agents see, per-goal curves, learner curves, the fleet). With --run, it connects to the run's live rerun server when the run is going (RUN/dashboard.json), else opens RUN/dashboard*.rrd. The native viewer opens where there is a display; elsewhere, or with --web, the web viewer is served on 127.0.0.1 and its address printed. Ctrl-C closes it. See docs/dashboard.md.", formatter_class=fmt)
+    board = sub.add_parser(
+        "dashboard",
+        help="open the live rerun dashboard of a run, or a finished run's recording",
+        description="Open the rerun viewer with the dashboard layout (scene maps with trajectories, what the traced "
+        "agents see, per-goal curves, learner curves, the fleet). With --run, it connects to the run's "
+        "live rerun server when the run is going (RUN/dashboard.json), else opens RUN/dashboard*.rrd. "
+        "The native viewer opens where there is a display; elsewhere, or with --web, the web viewer is "
+        "served on 127.0.0.1 and its address printed. Ctrl-C closes it. See docs/dashboard.md.",
+        formatter_class=fmt,
+    )
     where = board.add_mutually_exclusive_group(required=True)
     where.add_argument("--run", help="run folder of usfnav train, learner or launch")
-    where.add_argument("--connect", metavar="ENDPOINT", help="a rerun server: rerun+http://HOST:PORT/proxy or HOST:PORT")
-    board.add_argument("--web", action="store_true", help="serve the web viewer on 127.0.0.1 even where there is a display")
+    where.add_argument(
+        "--connect", metavar="ENDPOINT", help="a rerun server: rerun+http://HOST:PORT/proxy or HOST:PORT"
+    )
+    board.add_argument(
+        "--web", action="store_true", help="serve the web viewer on 127.0.0.1 even where there is a display"
+    )
     board.add_argument("--web-port", type=int, default=9090, help="the web viewer's HTTP port (a free one if taken)")
     board.set_defaults(func=cmd_dashboard)
 
-    plot = sub.add_parser("plot", help="draw a run's per-goal training curves as a PNG", description="Read RUN/metrics.jsonl and draw, per scene, the episode length (optimal dashed), episode reward and max value of each training goal against frames, like the thesis's Figs. 4.2 and 4.3.", formatter_class=fmt)
+    plot = sub.add_parser(
+        "plot",
+        help="draw a run's per-goal training curves as a PNG",
+        description="Read RUN/metrics.jsonl and draw, per scene, the episode length (optimal dashed), episode reward "
+        "and max value of each training goal against frames, like the thesis's Figs. 4.2 and 4.3.",
+        formatter_class=fmt,
+    )
     plot.add_argument("run", help="run folder")
     plot.add_argument("--out", help="PNG path (default: RUN/curves.png)")
     plot.add_argument("--smooth", type=int, default=20, help="mean over this many episodes")
     plot.set_defaults(func=cmd_plot)
 
-    pre = sub.add_parser("pretrain", help="pre-train phi and omega for usf-ma and usf-hybrid (Algorithm 11)", description="Collect every shortest path from every start to each training goal, then train the convolutional autoencoder (reconstruction + forward- + inverse-dynamics losses, Eq. 6.4) and the omega network (reward regression, Eq. 6.6) on them with Adam. usf-ma and usf-hybrid load the file: usfnav train --agent usf-ma --set pretrained=FILE.", formatter_class=fmt)
+    pre = sub.add_parser(
+        "pretrain",
+        help="pre-train phi and omega for usf-ma and usf-hybrid (Algorithm 11)",
+        description="Collect every shortest path from every start to each training goal, then train the "
+        "convolutional autoencoder (reconstruction + forward- + inverse-dynamics losses, Eq. 6.4) and "
+        "the omega network (reward regression, Eq. 6.6) on them with Adam. usf-ma and usf-hybrid load "
+        "the file: usfnav train --agent usf-ma --set pretrained=FILE.",
+        formatter_class=fmt,
+    )
     pre.add_argument("--scenes", required=True, help="folder of scene dumps with observations, or one file")
     pre.add_argument("--out", required=True, help="file to write (e.g. runs/pretrained.pt)")
     pre.add_argument("--goals", help="SCENE:STATE,... goals (default: those stored in the scene files)")
@@ -401,62 +626,165 @@ def build_parser() -> argparse.ArgumentParser:
     pre.add_argument("--seed", type=int, default=0)
     pre.set_defaults(func=cmd_pretrain)
 
-    evaluate = sub.add_parser("eval", help="evaluate a checkpoint with the thesis's protocols", description="Evaluations of trained checkpoints (SPEC section 6).", formatter_class=fmt)
+    evaluate = sub.add_parser(
+        "eval",
+        help="evaluate a checkpoint with the thesis's protocols",
+        description="Evaluations of trained checkpoints (SPEC section 6).",
+        formatter_class=fmt,
+    )
     eval_sub = evaluate.add_subparsers(dest="eval_command", required=True, metavar="PROTOCOL")
-    zero = eval_sub.add_parser("zero-shot", help="success rate, length, SPL and collisions on every goal state", description="Every state of every scene as a goal (or --goals-per-scene of them), --episodes random starts each (the same for every checkpoint at the same --seed), at most --max-steps steps, sampled actions unless --greedy. Batched: one forward pass acts for up to --batch episodes. Writes episodes.csv, goals.csv, table.md (laid out like the thesis's Table 7.1) and summary.json, with training goals reported apart from unseen ones.", formatter_class=fmt)
+    zero = eval_sub.add_parser(
+        "zero-shot",
+        help="success rate, length, SPL and collisions on every goal state",
+        description="Every state of every scene as a goal (or --goals-per-scene of them), --episodes random starts "
+        "each (the same for every checkpoint at the same --seed), at most --max-steps steps, sampled "
+        "actions unless --greedy. Batched: one forward pass acts for up to --batch episodes. Writes "
+        "episodes.csv, goals.csv, table.md (laid out like the thesis's Table 7.1) and summary.json, with "
+        "training goals reported apart from unseen ones.",
+        formatter_class=fmt,
+    )
     zero.add_argument("--checkpoint", required=True, help="checkpoint.pt of a run")
     zero.add_argument("--scenes", required=True, help="the scene dumps it was trained on (same content and order)")
     zero.add_argument("--out", default="runs/eval/zero-shot", help="output folder")
     _add_zero_shot_options(zero)
     zero.set_defaults(func=cmd_eval_zero_shot)
 
-    tune = eval_sub.add_parser("finetune", help="fine-tuning transfer to new goals at distance 1, 2, 4 and random", description="For each of --trials fixed seeds (the same for every agent) and each distance, pick a new goal that many steps from a training goal (or any new goal for 'random'), fine-tune a copy of the checkpoint on it for --frames frames with the in-process trainer, and log episode length against frames. Writes curves.csv and finetune.png (mean episode length against frames, one standard deviation shaded, one panel per distance, like the thesis's Fig. 7.3).", formatter_class=fmt)
+    tune = eval_sub.add_parser(
+        "finetune",
+        help="fine-tuning transfer to new goals at distance 1, 2, 4 and random",
+        description="For each of --trials fixed seeds (the same for every agent) and each distance, pick a new goal "
+        "that many steps from a training goal (or any new goal for 'random'), fine-tune a copy of the "
+        "checkpoint on it for --frames frames with the in-process trainer, and log episode length "
+        "against frames. Writes curves.csv and finetune.png (mean episode length against frames, one "
+        "standard deviation shaded, one panel per distance, like the thesis's Fig. 7.3).",
+        formatter_class=fmt,
+    )
     tune.add_argument("--checkpoint", required=True, help="checkpoint.pt of a run")
     tune.add_argument("--scenes", required=True, help="the scene dumps it was trained on")
     tune.add_argument("--out", default="runs/eval/finetune", help="output folder")
     tune.add_argument("--frames", type=int, default=200_000, help="fine-tuning frames per trial and distance")
     tune.add_argument("--trials", type=int, default=5, help="trials (fixed seeds)")
     tune.add_argument("--distances", default="1,2,4,random", help="comma-separated distances from the training goals")
-    tune.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a training setting for fine-tuning, e.g. --set envs_per_worker=16")
+    tune.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a training setting for fine-tuning, e.g. --set envs_per_worker=16",
+    )
     tune.set_defaults(func=cmd_eval_finetune)
 
-    rep = sub.add_parser("report", help="zero-shot and fine-tuning results of several checkpoints in one markdown report", description="Run (or collect, when OUT/<run>/<protocol>/ already holds results made with the same settings) the zero-shot protocol and the fine-tuning protocol for each checkpoint, then write OUT/report.md: per agent, the zero-shot figures as mean +- standard deviation over its checkpoints (seeds) next to a uniformly random policy on the same episodes, a success plot, each checkpoint's table, and the fine-tuning plot and table of all of them.", formatter_class=fmt)
-    rep.add_argument("checkpoints", nargs="+", metavar="CKPT", help="checkpoint.pt files (labelled by their run folder)")
+    rep = sub.add_parser(
+        "report",
+        help="zero-shot and fine-tuning results of several checkpoints in one markdown report",
+        description="Run (or collect, when OUT/<run>/<protocol>/ already holds results made with the same settings) "
+        "the zero-shot protocol and the fine-tuning protocol for each checkpoint, then write "
+        "OUT/report.md: per agent, the zero-shot figures as mean +- standard deviation over its "
+        "checkpoints (seeds) next to a uniformly random policy on the same episodes, a success plot, "
+        "each checkpoint's table, and the fine-tuning plot and table of all of them.",
+        formatter_class=fmt,
+    )
+    rep.add_argument(
+        "checkpoints", nargs="+", metavar="CKPT", help="checkpoint.pt files (labelled by their run folder)"
+    )
     rep.add_argument("--scenes", required=True, help="the scene dumps they were trained on")
     rep.add_argument("--out", default="runs/report", help="output folder")
     _add_zero_shot_options(rep)
-    rep.add_argument("--finetune-frames", type=int, default=200_000, help="fine-tuning frames per trial and distance (0: skip fine-tuning)")
+    rep.add_argument(
+        "--finetune-frames",
+        type=int,
+        default=200_000,
+        help="fine-tuning frames per trial and distance (0: skip fine-tuning)",
+    )
     rep.add_argument("--trials", type=int, default=5, help="fine-tuning trials (fixed seeds)")
     rep.add_argument("--distances", default="1,2,4,random", help="fine-tuning distances")
-    rep.add_argument("--finetune-per-agent", type=int, default=0, help="fine-tune only the first N checkpoints given of each agent (0: all); fine-tuning costs far more than zero-shot")
-    rep.add_argument("--jobs", type=int, default=1, help="protocol runs at a time, each in its own process with its share of the cores")
+    rep.add_argument(
+        "--finetune-per-agent",
+        type=int,
+        default=0,
+        help="fine-tune only the first N checkpoints given of each agent (0: all); fine-tuning costs far more than "
+        "zero-shot",
+    )
+    rep.add_argument(
+        "--jobs",
+        type=int,
+        default=1,
+        help="protocol runs at a time, each in its own process with its share of the cores",
+    )
     rep.set_defaults(func=cmd_report)
 
-    scenes = sub.add_parser("scenes", help="inspect, generate and featurise scene dumps", description="Scene dumps in the AI2-THOR HDF5 layout (one row per grid location and heading).", formatter_class=fmt)
+    scenes = sub.add_parser(
+        "scenes",
+        help="inspect, generate and featurise scene dumps",
+        description="Scene dumps in the AI2-THOR HDF5 layout (one row per grid location and heading).",
+        formatter_class=fmt,
+    )
     scenes_sub = scenes.add_subparsers(dest="scenes_command", required=True, metavar="SUBCOMMAND")
 
-    info = scenes_sub.add_parser("info", help="validate dumps and print what they hold", description="Validate each dump (keys, shapes, dtypes, index ranges) and print its states, extent, rotations, features, reachability and training goals. A bad file gets one line naming the file, key, expected and found value, and the exit code is 1.", formatter_class=fmt)
+    info = scenes_sub.add_parser(
+        "info",
+        help="validate dumps and print what they hold",
+        description="Validate each dump (keys, shapes, dtypes, index ranges) and print its states, extent, "
+        "rotations, features, reachability and training goals. A bad file gets one line naming the file, "
+        "key, expected and found value, and the exit code is 1.",
+        formatter_class=fmt,
+    )
     info.add_argument("files", nargs="+", metavar="FILE", help="scene .h5 files or folders of them")
     info.set_defaults(func=cmd_scenes_info)
 
-    build = scenes_sub.add_parser("build", help="generate furnished rooms rendered with MuJoCo", description="Generate procedural rooms (bathroom, bedroom, kitchen, living room) on a 0.5 m grid, render every state headless with MuJoCo (MUJOCO_GL=egl by default; osmesa also works) and write dumps in the public layout. The same seed gives identical files.", formatter_class=fmt)
-    build.add_argument("--preset", choices=["tiny", "thesis"], required=True, help="tiny: one scene of at most 64 states for tests; thesis: four scenes of 180, 408, 468 and 676 states (within 5%%)")
+    build = scenes_sub.add_parser(
+        "build",
+        help="generate furnished rooms rendered with MuJoCo",
+        description="Generate procedural rooms (bathroom, bedroom, kitchen, living room) on a 0.5 m grid, render "
+        "every state headless with MuJoCo (MUJOCO_GL=egl by default; osmesa also works) and write dumps "
+        "in the public layout. The same seed gives identical files.",
+        formatter_class=fmt,
+    )
+    build.add_argument(
+        "--preset",
+        choices=["tiny", "thesis"],
+        required=True,
+        help="tiny: one scene of at most 64 states for tests; thesis: four scenes of 180, 408, 468 and 676 states "
+        "(within 5%%)",
+    )
     build.add_argument("--out", required=True, help="output folder")
     build.add_argument("--seed", type=int, default=0, help="generator seed")
     build.add_argument("--size", type=_size, default=(300, 400), metavar="HxW", help="observation size in pixels")
-    build.add_argument("--feature-samples", type=int, default=1, help="features per state; samples after the first are rendered at a Gaussian offset of the camera (the public dumps hold 10)")
-    build.add_argument("--extractor", choices=EXTRACTORS, default=DEFAULT_EXTRACTOR, help="what writes resnet_feature (see docs/scenes.md)")
+    build.add_argument(
+        "--feature-samples",
+        type=int,
+        default=1,
+        help="features per state; samples after the first are rendered at a Gaussian offset of the camera (the "
+        "public dumps hold 10)",
+    )
+    build.add_argument(
+        "--extractor",
+        choices=EXTRACTORS,
+        default=DEFAULT_EXTRACTOR,
+        help="what writes resnet_feature (see docs/scenes.md)",
+    )
     build.add_argument("--weights", help="local ResNet-50 ImageNet weights for --extractor resnet50")
     build.add_argument("--jobs", type=int, default=None, help="render processes (default: number of cores, at most 4)")
     build.set_defaults(func=cmd_scenes_build)
 
-    feats = scenes_sub.add_parser("features", help="recompute resnet_feature from a dump's observations", description="Replace a dump's resnet_feature with another extractor's output (one sample per state) and record the extractor in the file's attributes.", formatter_class=fmt)
+    feats = scenes_sub.add_parser(
+        "features",
+        help="recompute resnet_feature from a dump's observations",
+        description="Replace a dump's resnet_feature with another extractor's output (one sample per state) and "
+        "record the extractor in the file's attributes.",
+        formatter_class=fmt,
+    )
     feats.add_argument("files", nargs="+", metavar="FILE", help="scene .h5 files or folders of them")
     feats.add_argument("--extractor", choices=EXTRACTORS, default=DEFAULT_EXTRACTOR, help="feature extractor")
     feats.add_argument("--weights", help="local ResNet-50 ImageNet weights for --extractor resnet50")
     feats.set_defaults(func=cmd_scenes_features)
 
-    preview = scenes_sub.add_parser("preview", help="save a contact sheet of a dump's first-person frames", description="Save a PNG of first-person frames from evenly spread states, cycling through headings.", formatter_class=fmt)
+    preview = scenes_sub.add_parser(
+        "preview",
+        help="save a contact sheet of a dump's first-person frames",
+        description="Save a PNG of first-person frames from evenly spread states, cycling through headings.",
+        formatter_class=fmt,
+    )
     preview.add_argument("file", help="scene .h5 file")
     preview.add_argument("--out", required=True, help="PNG path")
     preview.add_argument("--count", type=int, default=8, help="number of frames")

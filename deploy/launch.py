@@ -12,8 +12,8 @@ import json
 import multiprocessing
 import socket
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 from common.dashboard.telemetry import SERVER_FILE
 from common.dashboard.viewer import has_display, start_viewer, stop_process
@@ -30,13 +30,34 @@ def free_loopback_endpoint() -> str:
         return f"tcp/127.0.0.1:{probe.getsockname()[1]}"
 
 
-def _learner_process(config: dict, scene_dir: str, out: str, goals: str | None, run: str | None, listen: list[str], resume: bool, zenoh_base: str | None) -> None:
+def _learner_process(
+    config: dict,
+    scene_dir: str,
+    out: str,
+    goals: str | None,
+    run: str | None,
+    listen: list[str],
+    resume: bool,
+    zenoh_base: str | None,
+) -> None:
     from learner.parameter_server import run_learner
 
-    run_learner(load_config(None, config), scene_dir, out, goals, run, listen, resume, zenoh_base, log=lambda line: print(line, flush=True))
+    run_learner(
+        load_config(None, config),
+        scene_dir,
+        out,
+        goals,
+        run,
+        listen,
+        resume,
+        zenoh_base,
+        log=lambda line: print(line, flush=True),
+    )
 
 
-def _actor_process(connect: list[str], envs: int, mode: str, run: str | None, name: str, zenoh_base: str | None) -> None:
+def _actor_process(
+    connect: list[str], envs: int, mode: str, run: str | None, name: str, zenoh_base: str | None
+) -> None:
     from actor.worker import run_actor
 
     run_actor(connect, envs, mode, run, name, zenoh_base=zenoh_base, log=lambda line: print(line, flush=True))
@@ -63,8 +84,19 @@ def open_dashboard(out: Path, learner: multiprocessing.Process, log: Callable[[s
     return start_viewer(out, None, None, log=log)
 
 
-def launch(config: TrainConfig, scene_dir: str, out: str | Path, actors: int, goals: str | None = None, listen: str | None = None, run: str | None = None,
-           resume: bool = False, zenoh_base: str | None = None, dashboard: bool = False, log: Callable[[str], None] = print) -> dict:
+def launch(
+    config: TrainConfig,
+    scene_dir: str,
+    out: str | Path,
+    actors: int,
+    goals: str | None = None,
+    listen: str | None = None,
+    run: str | None = None,
+    resume: bool = False,
+    zenoh_base: str | None = None,
+    dashboard: bool = False,
+    log: Callable[[str], None] = print,
+) -> dict:
     """Run the learner and `actors` actors until the learner ends the run; returns its summary.
     With `dashboard`, the rerun viewer opens for the run too."""
     if actors < 1:
@@ -77,9 +109,23 @@ def launch(config: TrainConfig, scene_dir: str, out: str | Path, actors: int, go
     (out / "summary.json").unlink(missing_ok=True)
     (out / SERVER_FILE).unlink(missing_ok=True)
     context = multiprocessing.get_context("spawn")
-    learner = context.Process(target=_learner_process, args=(config.to_dict(), scene_dir, str(out), goals, run, [endpoint], resume, zenoh_base), name="learner")
-    fleet = [context.Process(target=_actor_process, args=([endpoint], config.actor_envs, config.mode, run, f"actor-{i}", zenoh_base), name=f"actor-{i}") for i in range(actors)]
-    log(f"launch: learner on {endpoint}, run {run}, {actors} actors x {config.actor_envs} envs in {config.mode} mode; run folder {out}")
+    learner = context.Process(
+        target=_learner_process,
+        args=(config.to_dict(), scene_dir, str(out), goals, run, [endpoint], resume, zenoh_base),
+        name="learner",
+    )
+    fleet = [
+        context.Process(
+            target=_actor_process,
+            args=([endpoint], config.actor_envs, config.mode, run, f"actor-{i}", zenoh_base),
+            name=f"actor-{i}",
+        )
+        for i in range(actors)
+    ]
+    log(
+        f"launch: learner on {endpoint}, run {run}, {actors} actors x {config.actor_envs} envs in {config.mode} "
+        f"mode; run folder {out}"
+    )
     started = time.perf_counter()
     learner.start()
     for process in fleet:
@@ -100,5 +146,8 @@ def launch(config: TrainConfig, scene_dir: str, out: str | Path, actors: int, go
             log(f"launch: the run's recording stays in {out}; reopen it with usfnav dashboard --run {out}")
     summary_path = out / "summary.json"
     if learner.exitcode != 0 or not summary_path.is_file():
-        raise RuntimeError(f"the learner exited with code {learner.exitcode} after {time.perf_counter() - started:.0f} s; see its messages above")
+        raise RuntimeError(
+            f"the learner exited with code {learner.exitcode} after {time.perf_counter() - started:.0f} s; see its "
+            "messages above"
+        )
     return json.loads(summary_path.read_text())

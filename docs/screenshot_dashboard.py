@@ -33,7 +33,12 @@ SIZE = (1600, 1000)
 
 
 def usfnav(*args: str, log: Path) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "common.cli", *args], stdout=open(log, "w"), stderr=subprocess.STDOUT, start_new_session=True)
+    return subprocess.Popen(
+        [sys.executable, "-m", "common.cli", *args],
+        stdout=open(log, "w"),
+        stderr=subprocess.STDOUT,
+        start_new_session=True,
+    )
 
 
 def wait_until(condition, seconds: float, what: str):
@@ -69,7 +74,9 @@ async def capture(debugger: str, page: str, out: Path, settle: float, limit: flo
                 if message.get("id") == counter:
                     return message.get("result", {})
 
-        await call("Emulation.setDeviceMetricsOverride", width=SIZE[0], height=SIZE[1], deviceScaleFactor=1, mobile=False)
+        await call(
+            "Emulation.setDeviceMetricsOverride", width=SIZE[0], height=SIZE[1], deviceScaleFactor=1, mobile=False
+        )
         await call("Page.navigate", url=page)
         started = time.monotonic()
         await asyncio.sleep(settle)
@@ -96,23 +103,70 @@ def main() -> None:
         folder = Path(folder)
         run = folder / "run"
         try:
-            launch = usfnav("launch", "--scenes", args.scenes, "--out", str(run), "--actors", str(args.actors), "--minutes", "30", "--set", "dashboard_port=0", log=folder / "launch.log")
+            launch = usfnav(
+                "launch",
+                "--scenes",
+                args.scenes,
+                "--out",
+                str(run),
+                "--actors",
+                str(args.actors),
+                "--minutes",
+                "30",
+                "--set",
+                "dashboard_port=0",
+                log=folder / "launch.log",
+            )
             started.append(launch)
             wait_until(lambda: (run / SERVER_FILE).is_file(), 120, "the run's dashboard")
             time.sleep(args.into_run)
             web_port, debug_port = port_or_free("127.0.0.1", 0), port_or_free("127.0.0.1", 0)
-            viewer = usfnav("dashboard", "--run", str(run), "--web", "--web-port", str(web_port), log=folder / "dashboard.log")
+            viewer = usfnav(
+                "dashboard", "--run", str(run), "--web", "--web-port", str(web_port), log=folder / "dashboard.log"
+            )
             started.append(viewer)
-            page = wait_until(lambda: "web viewer at " in (text := (folder / "dashboard.log").read_text()) and text.split("web viewer at ")[1].split()[0], 60, "the viewer's address")
+            page = wait_until(
+                lambda: (
+                    "web viewer at " in (text := (folder / "dashboard.log").read_text())
+                    and text.split("web viewer at ")[1].split()[0]
+                ),
+                60,
+                "the viewer's address",
+            )
             wait_until(lambda: answers(page), 60, "the web viewer")
-            browser = subprocess.Popen([args.chromium, "--headless=new", "--no-sandbox", f"--remote-debugging-port={debug_port}", "--remote-debugging-address=127.0.0.1", f"--user-data-dir={folder / 'chromium'}",
-                                        f"--window-size={SIZE[0]},{SIZE[1]}", "--no-first-run", "--no-default-browser-check", "--disable-dev-shm-usage", "about:blank"],
-                                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+            browser = subprocess.Popen(
+                [
+                    args.chromium,
+                    "--headless=new",
+                    "--no-sandbox",
+                    f"--remote-debugging-port={debug_port}",
+                    "--remote-debugging-address=127.0.0.1",
+                    f"--user-data-dir={folder / 'chromium'}",
+                    f"--window-size={SIZE[0]},{SIZE[1]}",
+                    "--no-first-run",
+                    "--no-default-browser-check",
+                    "--disable-dev-shm-usage",
+                    "about:blank",
+                ],
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.DEVNULL,
+                start_new_session=True,
+            )
             started.append(browser)
-            tabs = wait_until(lambda: answers(f"http://127.0.0.1:{debug_port}/json") and json.load(urllib.request.urlopen(f"http://127.0.0.1:{debug_port}/json")), 60, "Chromium's DevTools")
+            tabs = wait_until(
+                lambda: (
+                    answers(f"http://127.0.0.1:{debug_port}/json")
+                    and json.load(urllib.request.urlopen(f"http://127.0.0.1:{debug_port}/json"))
+                ),
+                60,
+                "Chromium's DevTools",
+            )
             debugger = next(t["webSocketDebuggerUrl"] for t in tabs if t["type"] == "page")
             asyncio.run(capture(debugger, page, Path(args.out), settle=20, limit=150))
-            print(f"wrote {args.out} ({Path(args.out).stat().st_size:,} bytes) at {args.into_run:.0f} s into a run on {args.scenes}")
+            print(
+                f"wrote {args.out} ({Path(args.out).stat().st_size:,} bytes) at {args.into_run:.0f} s into a run on "
+                f"{args.scenes}"
+            )
         finally:
             for process in reversed(started):
                 if process.poll() is None:

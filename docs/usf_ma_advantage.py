@@ -27,10 +27,14 @@ from common.training.state import build_agent
 
 
 def advantage_scale(agent: str, scenes, pretrained: str, rollouts: int) -> dict[str, float]:
-    config = load_config(None, {"agent": agent, "history": 1, "workers": 1, "envs_per_worker": 32, "pretrained": pretrained})
+    config = load_config(
+        None, {"agent": agent, "history": 1, "workers": 1, "envs_per_worker": 32, "pretrained": pretrained}
+    )
     net, tables = build_agent(config, scenes)
     tasks = [(s, g) for s, scene in enumerate(scenes) for g in scene.training_goals]
-    env = VectorNavigationEnv(scenes, [tasks[k % len(tasks)] for k in range(config.envs_per_worker)], history=1, input_tables=tables)
+    env = VectorNavigationEnv(
+        scenes, [tasks[k % len(tasks)] for k in range(config.envs_per_worker)], history=1, input_tables=tables
+    )
     collector = RolloutCollector(env, net, config, torch.device("cpu"), seed=0, on_episode=lambda *args, **kwargs: None)
     advantages, predicted, rewards, steps_only = [], [], [], []
     for _ in range(rollouts):
@@ -48,8 +52,12 @@ def advantage_scale(agent: str, scenes, pretrained: str, rollouts: int) -> dict[
         steps_only.append(~done)
     a, p, r, mid = torch.cat(advantages), torch.cat(predicted), torch.cat(rewards), torch.cat(steps_only)
     # away from the goal every real reward is the same step penalty, so any spread there is prediction noise
-    return {"A_psi sd": a.std().item(), "predicted reward sd, non-goal steps": p[mid].std().item(), "real reward sd, non-goal steps": r[mid].std().item(),
-            "real reward mean": r.mean().item()}
+    return {
+        "A_psi sd": a.std().item(),
+        "predicted reward sd, non-goal steps": p[mid].std().item(),
+        "real reward sd, non-goal steps": r[mid].std().item(),
+        "real reward mean": r.mean().item(),
+    }
 
 
 def predicted_reward_by_coverage(scene: Scene, pretrained: str) -> list[str]:
@@ -69,9 +77,14 @@ def predicted_reward_by_coverage(scene: Scene, pretrained: str) -> list[str]:
             covered[goal] = False
             uncovered = ~covered
             uncovered[goal] = False
-            lines.append(f"goal {goal:3d}: predicted {predicted[goal]:.2f} at the goal (real {reward.goal:g}); off the goal, real {reward.step:g}:"
-                         f" on {covered.sum()} expert-path states mean {predicted[covered].mean():+.2f} sd {predicted[covered].std():.2f},"
-                         f" on {uncovered.sum()} states no expert path enters mean {predicted[uncovered].mean():+.2f} sd {predicted[uncovered].std():.2f} max {predicted[uncovered].max():.2f}")
+            lines.append(
+                f"goal {goal:3d}: predicted {predicted[goal]:.2f} at the goal (real {reward.goal:g}); off the goal, "
+                f"real {reward.step:g}:"
+                f" on {covered.sum()} expert-path states mean {predicted[covered].mean():+.2f} sd "
+                f"{predicted[covered].std():.2f},"
+                f" on {uncovered.sum()} states no expert path enters mean {predicted[uncovered].mean():+.2f} sd "
+                f"{predicted[uncovered].std():.2f} max {predicted[uncovered].max():.2f}"
+            )
     return lines
 
 

@@ -24,8 +24,8 @@ import signal
 import socket
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 import torch
@@ -38,7 +38,15 @@ from common.training.config import TrainConfig, training_tasks
 from common.training.rollout import Rollout, rollout_gradients
 from common.training.state import TrainingState
 from common.wire.keys import Keys, default_run_name
-from common.wire.messages import ModelSpec, ProtocolError, decode_gradient, decode_hello, decode_rollout, decode_stats, pack
+from common.wire.messages import (
+    ModelSpec,
+    ProtocolError,
+    decode_gradient,
+    decode_hello,
+    decode_rollout,
+    decode_stats,
+    pack,
+)
 from common.wire.session import DEFAULT_ENDPOINT, check_endpoint, endpoint_host, zenoh_config
 
 LAG_WINDOW = 1000
@@ -47,7 +55,13 @@ REJECTIONS_LOGGED_PER_SENDER = 5
 
 class ActorRecord:
     def __init__(self, index: int, hello: dict):
-        self.index, self.host, self.pid, self.mode, self.envs = index, hello["host"], hello["pid"], hello["mode"], hello["envs"]
+        self.index, self.host, self.pid, self.mode, self.envs = (
+            index,
+            hello["host"],
+            hello["pid"],
+            hello["mode"],
+            hello["envs"],
+        )
         self.joined = self.last_seen = time.time()
         self.alive = True
         self.frames = 0
@@ -57,8 +71,16 @@ class ActorRecord:
     def describe(self) -> dict:
         lags = list(self.lags)
         return {
-            "index": self.index, "host": self.host, "pid": self.pid, "mode": self.mode, "envs": self.envs, "alive": self.alive,
-            "joined": self.joined, "last_seen": self.last_seen, "frames": self.frames, "frames_per_second": self.frames_per_second,
+            "index": self.index,
+            "host": self.host,
+            "pid": self.pid,
+            "mode": self.mode,
+            "envs": self.envs,
+            "alive": self.alive,
+            "joined": self.joined,
+            "last_seen": self.last_seen,
+            "frames": self.frames,
+            "frames_per_second": self.frames_per_second,
             "lag": _spread(lags),
         }
 
@@ -71,7 +93,15 @@ def _spread(values) -> dict:
 
 
 class ParameterServer(TrainingState):
-    def __init__(self, *args, run: str, listen: list[str], zenoh_base: str | None = None, scene_paths: list[str] | None = None, **kwargs):
+    def __init__(
+        self,
+        *args,
+        run: str,
+        listen: list[str],
+        zenoh_base: str | None = None,
+        scene_paths: list[str] | None = None,
+        **kwargs,
+    ):
         super().__init__(*args, **kwargs)
         self.keys = Keys(run)
         self.listen = listen
@@ -80,7 +110,9 @@ class ParameterServer(TrainingState):
         self.incarnation = secrets.token_hex(6)  # a restarted learner is a new incarnation: older updates are stale
         self.spec = ModelSpec(self.net)
         self.parameter_names = [name for name, _ in self.net.named_parameters()]
-        table_env = VectorNavigationEnv(self.scenes, self.tasks[:1], history=self.config.history, input_tables=self.input_tables)
+        table_env = VectorNavigationEnv(
+            self.scenes, self.tasks[:1], history=self.config.history, input_tables=self.input_tables
+        )
         self.feature_table, self.num_states = table_env.feature_table, int(table_env.offsets[-1])
         self.update_queue: queue.Queue = queue.Queue(self.config.queue_size)
         self.book_queue: queue.Queue = queue.Queue(4096)
@@ -154,13 +186,28 @@ class ParameterServer(TrainingState):
             index = record.index if record else len(self.actors)
             self.actors[hello["actor"]] = ActorRecord(index, hello) if record is None else record
             self.actors[hello["actor"]].alive = True
-        scenes = [{"name": s.name, "content_hash": s.content_hash, "states": s.num_states, "path": path} for s, path in zip(self.scenes, self.scene_paths)]
+        scenes = [
+            {"name": s.name, "content_hash": s.content_hash, "states": s.num_states, "path": path}
+            for s, path in zip(self.scenes, self.scene_paths)
+        ]
         telemetry = self.telemetry
         dashboard = None
         if telemetry is not None and telemetry.url:
             dashboard = {"url": telemetry.url, "recording_id": telemetry.recording_id}
-            telemetry.add_views([view_entity(hello["actor"], i) for i in range(min(self.config.trace_envs, hello["envs"]))])
-        return pack("welcome", self.keys.run, incarnation=self.incarnation, actor_index=index, config=self.config.to_dict(), scenes=scenes, tasks=[list(t) for t in self.tasks], version=self.updates, dashboard=dashboard)
+            telemetry.add_views(
+                [view_entity(hello["actor"], i) for i in range(min(self.config.trace_envs, hello["envs"]))]
+            )
+        return pack(
+            "welcome",
+            self.keys.run,
+            incarnation=self.incarnation,
+            actor_index=index,
+            config=self.config.to_dict(),
+            scenes=scenes,
+            tasks=[list(t) for t in self.tasks],
+            version=self.updates,
+            dashboard=dashboard,
+        )
 
     # --- rejecting and dropping -----------------------------------------------------------------
     def reject(self, kind: str, key: str, error: Exception) -> None:
@@ -214,7 +261,14 @@ class ParameterServer(TrainingState):
                     if kind == "gradients":
                         self._apply_gradient(decode_gradient(payload, self.keys.run, self.spec))
                     else:
-                        decoded = decode_rollout(payload, self.keys.run, self.num_states, len(self.scenes), self.config.history, self.feature_table.shape[1])
+                        decoded = decode_rollout(
+                            payload,
+                            self.keys.run,
+                            self.num_states,
+                            len(self.scenes),
+                            self.config.history,
+                            self.feature_table.shape[1],
+                        )
                         if self.admit(decoded):
                             rollouts.append(decoded["rollout"])
                 except ProtocolError as exc:
@@ -240,7 +294,9 @@ class ParameterServer(TrainingState):
             by_length[(r.actions.shape[0], r.by_reference)].append(r)
         for group in by_length.values():
             rollout = Rollout.concatenate(group)
-            grads, loss = rollout_gradients(local, rollout, self.feature_table, self.config, self.weights, self.beta, self.config.vtrace)
+            grads, loss = rollout_gradients(
+                local, rollout, self.feature_table, self.config, self.weights, self.beta, self.config.vtrace
+            )
             self.apply_update(grads, rollout.frames, loss.kl.item() if loss.kl is not None else None)
             self.latest_losses = loss.scalars()
 
@@ -249,12 +305,23 @@ class ParameterServer(TrainingState):
         version = self.updates
         state = {k: v.detach().float().cpu() for k, v in self.net.state_dict().items()}
         self.weights_version = version
-        return pack("weights", self.keys.run, incarnation=self.incarnation, version=version, beta=float(self.beta), published=time.time(), consumed=dict(self.consumed), state=state)
+        return pack(
+            "weights",
+            self.keys.run,
+            incarnation=self.incarnation,
+            version=version,
+            beta=float(self.beta),
+            published=time.time(),
+            consumed=dict(self.consumed),
+            state=state,
+        )
 
     def _publisher(self, publisher: zenoh.Publisher) -> None:
         consumed = 0
         while not self.stop.wait(self.config.weights_seconds):
-            if self.updates != self.weights_version or sum(self.consumed.values()) != consumed:  # new weights, or credit to return
+            if (
+                self.updates != self.weights_version or sum(self.consumed.values()) != consumed
+            ):  # new weights, or credit to return
                 consumed = sum(self.consumed.values())
                 self.weights_blob = self.encode_weights()
                 publisher.put(self.weights_blob)
@@ -276,9 +343,15 @@ class ParameterServer(TrainingState):
                 with self.lock:
                     record = self.actors.get(stats["actor"])
                     if record is not None:
-                        record.frames, record.frames_per_second, record.last_seen = stats["frames"], stats["frames_per_second"], time.time()
+                        record.frames, record.frames_per_second, record.last_seen = (
+                            stats["frames"],
+                            stats["frames_per_second"],
+                            time.time(),
+                        )
                 if record is None:
-                    self.reject("stats", key, ProtocolError(f"actor {stats['actor']!r} never registered with this learner"))
+                    self.reject(
+                        "stats", key, ProtocolError(f"actor {stats['actor']!r} never registered with this learner")
+                    )
                     continue
                 for episode in stats["episodes"]:
                     self.record_episode(*episode)
@@ -307,22 +380,38 @@ class ParameterServer(TrainingState):
         with self.lock:
             actors = {name: r.describe() for name, r in self.actors.items()}
         return {
-            "incarnation": self.incarnation, "version": self.updates, "frames": self.frames, "updates": self.updates, "beta": float(self.beta),
-            "actors": actors, "policy_lag": self.policy_lag(), "rejected": dict(self.rejected), "rejections": list(self.rejections),
-            "dropped": dict(self.dropped), "frames_dropped": self.frames_dropped, "bytes_received": dict(self.bytes_received),
-            "queue_depth": self.update_queue.qsize(), "losses": dict(self.latest_losses),
+            "incarnation": self.incarnation,
+            "version": self.updates,
+            "frames": self.frames,
+            "updates": self.updates,
+            "beta": float(self.beta),
+            "actors": actors,
+            "policy_lag": self.policy_lag(),
+            "rejected": dict(self.rejected),
+            "rejections": list(self.rejections),
+            "dropped": dict(self.dropped),
+            "frames_dropped": self.frames_dropped,
+            "bytes_received": dict(self.bytes_received),
+            "queue_depth": self.update_queue.qsize(),
+            "losses": dict(self.latest_losses),
         }
 
     def metrics(self, fps: float, ups: float, seconds: float) -> dict[str, float | None]:
         values = super().metrics(fps, ups, seconds)
         received = sum(self.bytes_received.values())
         lag = self.policy_lag()
-        values.update({
-            "throughput/bytes_per_second": (received - self.bytes_at_last_metrics) / seconds,
-            "policy_lag/min": lag["min"], "policy_lag/mean": lag["mean"], "policy_lag/max": lag["max"],
-            "dropped/stale": self.dropped["stale"], "dropped/queue_full": self.dropped["queue full"], "dropped/previous_learner": self.dropped["previous learner"],
-            "dropped/rejected": sum(self.rejected.values()),
-        })
+        values.update(
+            {
+                "throughput/bytes_per_second": (received - self.bytes_at_last_metrics) / seconds,
+                "policy_lag/min": lag["min"],
+                "policy_lag/mean": lag["mean"],
+                "policy_lag/max": lag["max"],
+                "dropped/stale": self.dropped["stale"],
+                "dropped/queue_full": self.dropped["queue full"],
+                "dropped/previous_learner": self.dropped["previous learner"],
+                "dropped/rejected": sum(self.rejected.values()),
+            }
+        )
         self.bytes_at_last_metrics = received
         return values
 
@@ -330,7 +419,15 @@ class ParameterServer(TrainingState):
         super().log_metrics(fps, ups, seconds)
         now = time.time()
         with self.lock:
-            actors = {name: {"frames_per_second": r.frames_per_second if r.alive else 0.0, "last_seen_seconds": now - r.last_seen, "alive": r.alive, "frames": r.frames} for name, r in self.actors.items()}
+            actors = {
+                name: {
+                    "frames_per_second": r.frames_per_second if r.alive else 0.0,
+                    "last_seen_seconds": now - r.last_seen,
+                    "alive": r.alive,
+                    "frames": r.frames,
+                }
+                for name, r in self.actors.items()
+            }
         self.telemetry.fleet(sum(a["alive"] for a in actors.values()), actors, self.times())
 
     def status_parts(self) -> list[str]:
@@ -347,20 +444,28 @@ class ParameterServer(TrainingState):
         summary = super().summary(wall, fps, checkpoint)
         received = sum(self.bytes_received.values())
         latencies = np.array(self.weight_latencies) * 1000 if self.weight_latencies else None
-        summary.update({
-            "mode": self.config.mode,
-            "run": self.keys.run,
-            "version": self.updates,
-            "updates_per_second": summary["updates"] / wall if wall else 0.0,
-            "policy_lag": self.policy_lag(),
-            "dropped": dict(self.dropped),
-            "frames_dropped": self.frames_dropped,
-            "rejected": dict(self.rejected),
-            "bytes_received": dict(self.bytes_received),
-            "bytes_per_frame": received / max(self.frames + self.frames_dropped, 1),
-            "weight_latency_ms": None if latencies is None else {"p50": float(np.percentile(latencies, 50)), "p99": float(np.percentile(latencies, 99)), "samples": int(latencies.size)},
-            "actors": {name: r.describe() for name, r in self.actors.items()},
-        })
+        summary.update(
+            {
+                "mode": self.config.mode,
+                "run": self.keys.run,
+                "version": self.updates,
+                "updates_per_second": summary["updates"] / wall if wall else 0.0,
+                "policy_lag": self.policy_lag(),
+                "dropped": dict(self.dropped),
+                "frames_dropped": self.frames_dropped,
+                "rejected": dict(self.rejected),
+                "bytes_received": dict(self.bytes_received),
+                "bytes_per_frame": received / max(self.frames + self.frames_dropped, 1),
+                "weight_latency_ms": None
+                if latencies is None
+                else {
+                    "p50": float(np.percentile(latencies, 50)),
+                    "p99": float(np.percentile(latencies, 99)),
+                    "samples": int(latencies.size),
+                },
+                "actors": {name: r.describe() for name, r in self.actors.items()},
+            }
+        )
         return summary
 
     # --- the run --------------------------------------------------------------------------------------
@@ -382,20 +487,33 @@ class ParameterServer(TrainingState):
         threads: list[threading.Thread] = []
         try:
             self.open_telemetry(self.keys.run, endpoint_interface(self.listen[0]), save_remote=True, log=self.log)
-            declared = [session.liveliness().declare_token(self.keys.learner_alive)]  # kept: a dropped declaration is undeclared
+            declared = [
+                session.liveliness().declare_token(self.keys.learner_alive)
+            ]  # kept: a dropped declaration is undeclared
             for key, kind in ((self.keys.gradients_all, "gradients"), (self.keys.rollouts_all, "rollouts")):
                 declared.append(session.declare_subscriber(key, self._on_update(kind)))
             declared.append(session.declare_subscriber(self.keys.stats_all, self._on_stats))
-            declared.append(session.liveliness().declare_subscriber(self.keys.actors_alive, self._on_liveliness, history=True))
+            declared.append(
+                session.liveliness().declare_subscriber(self.keys.actors_alive, self._on_liveliness, history=True)
+            )
             for key in (self.keys.hello, self.keys.weights_query, self.keys.status):
                 declared.append(session.declare_queryable(key, self._on_query))
             publisher = session.declare_publisher(self.keys.weights, congestion_control=zenoh.CongestionControl.DROP)
-            threads = [threading.Thread(target=self._guard, args=(self._applier, i), name=f"applier-{i}", daemon=True) for i in range(cfg.appliers)]
-            threads += [threading.Thread(target=self._guard, args=(self._publisher, publisher), name="publisher", daemon=True), threading.Thread(target=self._guard, args=(self._bookkeeper,), name="bookkeeper", daemon=True)]
+            threads = [
+                threading.Thread(target=self._guard, args=(self._applier, i), name=f"applier-{i}", daemon=True)
+                for i in range(cfg.appliers)
+            ]
+            threads += [
+                threading.Thread(target=self._guard, args=(self._publisher, publisher), name="publisher", daemon=True),
+                threading.Thread(target=self._guard, args=(self._bookkeeper,), name="bookkeeper", daemon=True),
+            ]
             for t in threads:
                 t.start()
             self._write_ready_file()
-            self.log(f"learner: run {self.keys.run} ({cfg.agent}, {len(self.tasks)} tasks) listening on {', '.join(self.listen)}, version {self.updates}, incarnation {self.incarnation}")
+            self.log(
+                f"learner: run {self.keys.run} ({cfg.agent}, {len(self.tasks)} tasks) listening on "
+                f"{', '.join(self.listen)}, version {self.updates}, incarnation {self.incarnation}"
+            )
             start_frames, start = self.frames, time.perf_counter()
             try:
                 self.monitor(self.log, start)
@@ -423,7 +541,14 @@ class ParameterServer(TrainingState):
             self.stop.set()
 
     def _write_ready_file(self) -> None:
-        ready = {"run": self.keys.run, "endpoints": self.listen, "pid": os.getpid(), "host": socket.gethostname(), "incarnation": self.incarnation, "version": self.updates}
+        ready = {
+            "run": self.keys.run,
+            "endpoints": self.listen,
+            "pid": os.getpid(),
+            "host": socket.gethostname(),
+            "incarnation": self.incarnation,
+            "version": self.updates,
+        }
         partial = self.out / "learner.json.partial"
         partial.write_text(json.dumps(ready, indent=2))
         os.replace(partial, self.out / "learner.json")
@@ -435,8 +560,17 @@ def endpoint_interface(endpoint: str) -> str:
     return socket.gethostbyname(host) if host and ":" not in host and not host.replace(".", "").isdigit() else host
 
 
-def run_learner(config: TrainConfig, scene_dir: str, out: str | Path, goals: str | None = None, run: str | None = None, listen: list[str] = (DEFAULT_ENDPOINT,),
-                resume: bool = False, zenoh_base: str | None = None, log: Callable[[str], None] = print) -> dict:
+def run_learner(
+    config: TrainConfig,
+    scene_dir: str,
+    out: str | Path,
+    goals: str | None = None,
+    run: str | None = None,
+    listen: list[str] = (DEFAULT_ENDPOINT,),
+    resume: bool = False,
+    zenoh_base: str | None = None,
+    log: Callable[[str], None] = print,
+) -> dict:
     """Load the scenes, restore the checkpoint with --resume, and serve until the run ends. SIGTERM and
     SIGINT end it cleanly: the appliers stop, a checkpoint and summary.json are written."""
     paths = scene_paths(scene_dir)
@@ -446,7 +580,17 @@ def run_learner(config: TrainConfig, scene_dir: str, out: str | Path, goals: str
         raise ValueError(f"--resume: no checkpoint at {Path(out) / 'checkpoint.pt'}")
     for endpoint in listen:
         check_endpoint(endpoint)
-    server = ParameterServer(config, scenes, tasks, out, resume=resume, run=run or default_run_name(out), listen=list(listen), zenoh_base=zenoh_base, scene_paths=[str(Path(p).resolve()) for p in paths])
+    server = ParameterServer(
+        config,
+        scenes,
+        tasks,
+        out,
+        resume=resume,
+        run=run or default_run_name(out),
+        listen=list(listen),
+        zenoh_base=zenoh_base,
+        scene_paths=[str(Path(p).resolve()) for p in paths],
+    )
 
     def on_signal(signum, frame):
         if not server.stop.is_set():

@@ -27,7 +27,9 @@ GRID_CELLS = [(x, z) for x in range(4) for z in range(3) if (x, z) != (1, 1)] + 
 HEADINGS = {0: (0, 1), 90: (1, 0), 180: (0, -1), 270: (-1, 0)}
 
 
-def public_layout_arrays(cells: list[tuple[int, int]] = GRID_CELLS, frame: tuple[int, int] = (300, 400)) -> dict[str, np.ndarray]:
+def public_layout_arrays(
+    cells: list[tuple[int, int]] = GRID_CELLS, frame: tuple[int, int] = (300, 400)
+) -> dict[str, np.ndarray]:
     """A scene built by hand as the public dumps store it: graph with -1, spd with -1 and 1000."""
     states = [(cell, r) for cell in cells for r in (0, 90, 180, 270)]
     index = {s: i for i, s in enumerate(states)}

@@ -37,7 +37,13 @@ class Processes:
     def start(self, name: str, *args: str, prefix: tuple[str, ...] = ()) -> subprocess.Popen:
         log = open(self.folder / f"{name}.log", "a")
         env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-        process = subprocess.Popen([*prefix, sys.executable, "-m", "common.cli", *args], stdout=log, stderr=subprocess.STDOUT, start_new_session=True, env=env)
+        process = subprocess.Popen(
+            [*prefix, sys.executable, "-m", "common.cli", *args],
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+            env=env,
+        )
         process.log_path = self.folder / f"{name}.log"
         self.running.append(process)
         return process

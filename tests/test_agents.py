@@ -7,8 +7,8 @@ import torch
 
 from common.agents.losses import LossWeights, a3c_loss, discounted_returns, dual_ascent_beta, successor_returns
 from common.agents.networks import AGENTS, FRAME_INPUT_AGENTS, PRETRAINED_AGENTS, build_network
-from common.agents.pretrain import OmegaNetwork, StateAutoencoder
 from common.agents.optim import SharedRMSProp, annealed_lr, clip_per_tensor
+from common.agents.pretrain import OmegaNetwork, StateAutoencoder
 from common.training.checkpoint import load_checkpoint, save_checkpoint
 
 GAMMA = 0.9
@@ -116,7 +116,11 @@ def test_learning_rate_anneals_linearly_to_zero():
 
 
 def random_pretrained(history: int) -> dict:
-    return {"history": history, "autoencoder": StateAutoencoder(history).state_dict(), "omega": OmegaNetwork(history).state_dict()}
+    return {
+        "history": history,
+        "autoencoder": StateAutoencoder(history).state_dict(),
+        "omega": OmegaNetwork(history).state_dict(),
+    }
 
 
 @pytest.mark.parametrize("agent", AGENTS)
@@ -130,7 +134,9 @@ def test_checkpoint_round_trip_gives_identical_outputs(agent, tmp_path):
     out = net(state, goal, scene)
     out.logits.sum().backward()
     opt.step([p.grad for p in net.parameters()], lr=1e-3)
-    path = save_checkpoint(tmp_path / "ckpt.pt", {"model": net.state_dict(), "optimizer": opt.state_dict(), "beta": 0.25, "frames": 7})
+    path = save_checkpoint(
+        tmp_path / "ckpt.pt", {"model": net.state_dict(), "optimizer": opt.state_dict(), "beta": 0.25, "frames": 7}
+    )
     loaded = load_checkpoint(path)
     assert torch.load(path, weights_only=True)["frames"] == 7
     twin = build_network(agent, dim, 2, 2, random_pretrained(2) if pretrained else None).eval()
@@ -150,9 +156,21 @@ def test_usf_ma_advantage_is_the_successor_td_error_through_omega():
     from common.agents.networks import AgentOutput
 
     omega = torch.tensor([[1.0, 2.0]])
-    out = AgentOutput(torch.zeros(1, 4, requires_grad=True), torch.tensor([0.5]), torch.tensor([[1.0, 1.0]]), None, None, omega)
+    out = AgentOutput(
+        torch.zeros(1, 4, requires_grad=True), torch.tensor([0.5]), torch.tensor([[1.0, 1.0]]), None, None, omega
+    )
     next_phi, next_psi = torch.tensor([[0.5, 0.0]]), torch.tensor([[2.0, 1.0]])
-    args = (out, torch.tensor([0]), torch.tensor([0.0]), next_phi, next_psi, torch.tensor([False]), torch.tensor([3.0]), torch.tensor([[0.0, 0.0]]), LossWeights(entropy=0.0, value=0.5, successor=0.1))
+    args = (
+        out,
+        torch.tensor([0]),
+        torch.tensor([0.0]),
+        next_phi,
+        next_psi,
+        torch.tensor([False]),
+        torch.tensor([3.0]),
+        torch.tensor([[0.0, 0.0]]),
+        LossWeights(entropy=0.0, value=0.5, successor=0.1),
+    )
     # A_psi = ([0.5, 0] + 0.9 [2, 1] - [1, 1]) . [1, 2] = 1.3 - 0.2 = 1.1; log pi(a) = log 1/4
     ma = pretrained_successor_loss(*args, gamma=0.9, hybrid_lambda=None)
     torch.testing.assert_close(ma.policy, -torch.log(torch.tensor(0.25)) * 1.1)

@@ -14,7 +14,26 @@ from PIL import Image
 
 from common.scenes.format import load_scene
 
-COMMANDS = [[], ["demo"], ["train"], ["pretrain"], ["learner"], ["actor"], ["launch"], ["eval"], ["eval", "zero-shot"], ["eval", "finetune"], ["report"], ["dashboard"], ["plot"], ["scenes"], ["scenes", "info"], ["scenes", "build"], ["scenes", "features"], ["scenes", "preview"]]
+COMMANDS = [
+    [],
+    ["demo"],
+    ["train"],
+    ["pretrain"],
+    ["learner"],
+    ["actor"],
+    ["launch"],
+    ["eval"],
+    ["eval", "zero-shot"],
+    ["eval", "finetune"],
+    ["report"],
+    ["dashboard"],
+    ["plot"],
+    ["scenes"],
+    ["scenes", "info"],
+    ["scenes", "build"],
+    ["scenes", "features"],
+    ["scenes", "preview"],
+]
 
 
 def usfnav(*args: str, timeout: int = 300) -> subprocess.CompletedProcess:
@@ -26,7 +45,9 @@ def test_every_command_explains_itself(command):
     result = usfnav(*command, "--help")
     assert result.returncode == 0 and "usage: usfnav" in result.stdout
     assert len(result.stdout.splitlines()) > 4
-    assert "(default: None)" not in " ".join(result.stdout.split())  # an option without a default says in its help what happens
+    assert "(default: None)" not in " ".join(
+        result.stdout.split()
+    )  # an option without a default says in its help what happens
 
 
 def test_info_summarises_a_generated_scene(tiny_path):
@@ -52,7 +73,9 @@ def test_resnet50_without_weights_fails_clearly(tiny_path, tmp_path):
     result = usfnav("scenes", "features", str(tiny_path), "--extractor", "resnet50")
     assert result.returncode == 2 and "Traceback" not in result.stderr
     assert "--weights PATH" in result.stderr
-    missing = usfnav("scenes", "features", str(tiny_path), "--extractor", "resnet50", "--weights", str(tmp_path / "none.pth"))
+    missing = usfnav(
+        "scenes", "features", str(tiny_path), "--extractor", "resnet50", "--weights", str(tmp_path / "none.pth")
+    )
     assert missing.returncode == 2 and "does not exist" in missing.stderr
     fake = tmp_path / "resnet50.pth"
     fake.write_bytes(b"not weights")
@@ -82,7 +105,9 @@ def test_main_job_trains_with_a_local_learner_and_actors(tmp_path):
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert summary["updates"] > 0 and set(summary["actors"]) == {"actor-0", "actor-1"}
     assert "policy lag min/mean/max" in result.stdout and f"checkpoint {summary['checkpoint']}" in result.stdout
-    assert (tmp_path / "run" / "dashboard.rrd").stat().st_size > 0 and f"usfnav dashboard --run {tmp_path / 'run'}" in result.stdout
+    assert (
+        tmp_path / "run" / "dashboard.rrd"
+    ).stat().st_size > 0 and f"usfnav dashboard --run {tmp_path / 'run'}" in result.stdout
 
 
 def test_bad_input_gets_a_message_not_a_traceback(tmp_path):

@@ -21,7 +21,23 @@ from common.dashboard.telemetry import actor_recorder
 from common.scenes.format import load_scene
 from tests.service import output, wait_for
 
-LAUNCH = ("--dashboard", "--actors", "2", "--envs", "8", "--set", "history=1", "--set", "dashboard_port=0", "--set", "trace_envs=2", "--set", "image_every=5", "--set", "status_seconds=5")
+LAUNCH = (
+    "--dashboard",
+    "--actors",
+    "2",
+    "--envs",
+    "8",
+    "--set",
+    "history=1",
+    "--set",
+    "dashboard_port=0",
+    "--set",
+    "trace_envs=2",
+    "--set",
+    "image_every=5",
+    "--set",
+    "status_seconds=5",
+)
 
 
 def recording_rows(path: Path) -> dict[str, list[dict]]:
@@ -33,7 +49,9 @@ def recording_rows(path: Path) -> dict[str, list[dict]]:
         columns = {}
         for name in batch.schema.names:
             column = batch.column(name)
-            columns[name] = column.cast("int64").to_pylist() if str(column.type).startswith("timestamp") else column.to_pylist()
+            columns[name] = (
+                column.cast("int64").to_pylist() if str(column.type).startswith("timestamp") else column.to_pylist()
+            )
         for i, row_id in enumerate(columns["rerun.controls.RowId"]):
             rows[chunk.entity_path].setdefault(row_id, {}).update({name: values[i] for name, values in columns.items()})
     return {entity: [by_id[k] for k in sorted(by_id)] for entity, by_id in rows.items()}
@@ -60,7 +78,9 @@ def launched_run(tiny_dir, tmp_path_factory):
     folder = tmp_path_factory.mktemp("dashboard")
     processes = Processes(folder)
     try:
-        launch = processes.start("launch", "launch", "--scenes", str(tiny_dir), "--out", str(folder / "run"), "--frames", "25000", *LAUNCH)
+        launch = processes.start(
+            "launch", "launch", "--scenes", str(tiny_dir), "--out", str(folder / "run"), "--frames", "25000", *LAUNCH
+        )
         assert launch.wait(timeout=300) == 0, output(launch)[-3000:]
     finally:
         processes.close()
@@ -82,7 +102,7 @@ def test_recording_of_a_launch_holds_trajectories_curves_and_fleet(launched_run,
     traced = {entity.split("/episode/")[0] for entity in episodes}
     assert traced == {f"/map/{scene.name}/agents/actor-{a}/env{e}" for a in (0, 1) for e in (0, 1)}
     checked = 0
-    for entity, entity_rows in episodes.items():
+    for entity_rows in episodes.values():
         for row in entity_rows:
             states, actions, goal = row["states"], row["actions"], row["goal"][0]
             (strip,) = row["LineStrips2D:strips"]
@@ -105,15 +125,30 @@ def test_recording_of_a_launch_holds_trajectories_curves_and_fleet(launched_run,
         logged = [m for m in metrics if m["kind"] == "episode" and m["goal"] == goal]
         assert logged, f"no episode of goal {goal} finished"
         assert sorted(series(rows, f"/curves/length/{scene.name}/goal_{goal}")) == sorted(m["length"] for m in logged)
-        assert sorted(series(rows, f"/curves/length/{scene.name}/goal_{goal}/optimal")) == sorted(m["shortest"] for m in logged)
-        assert len(series(rows, f"/curves/reward/{scene.name}/goal_{goal}")) == len(series(rows, f"/curves/max_value/{scene.name}/goal_{goal}")) == len(logged)
+        assert sorted(series(rows, f"/curves/length/{scene.name}/goal_{goal}/optimal")) == sorted(
+            m["shortest"] for m in logged
+        )
+        assert (
+            len(series(rows, f"/curves/reward/{scene.name}/goal_{goal}"))
+            == len(series(rows, f"/curves/max_value/{scene.name}/goal_{goal}"))
+            == len(logged)
+        )
     # the fleet: both actors' frames/s and last-seen times, the alive count, the joins
     for actor in ("actor-0", "actor-1"):
-        assert max(series(rows, f"/fleet/frames_per_second/{actor}")) > 0 and series(rows, f"/fleet/last_seen_seconds/{actor}")
+        assert max(series(rows, f"/fleet/frames_per_second/{actor}")) > 0 and series(
+            rows, f"/fleet/last_seen_seconds/{actor}"
+        )
     assert max(series(rows, "/fleet/actors_alive")) == 2
     events = [r["TextLog:text"][0] for r in rows["/fleet/events"]]
     assert any("actor-0 joined" in e for e in events) and any("actor-1 joined" in e for e in events)
-    for curve in ("loss/policy", "entropy", "throughput/frames_per_second", "policy_lag/mean", "dropped/stale", "throughput/bytes_per_second"):
+    for curve in (
+        "loss/policy",
+        "entropy",
+        "throughput/frames_per_second",
+        "policy_lag/mean",
+        "dropped/stale",
+        "throughput/bytes_per_second",
+    ):
         assert series(rows, f"/learner/{curve}"), curve
     assert {m["kind"] for m in metrics} >= {"episode", "learner", "fleet", "event"}
 
@@ -149,10 +184,18 @@ def test_dashboard_serves_a_finished_run_on_loopback(launched_run, tmp_path):
         # Ctrl-C, and a service manager's SIGTERM: either ends the rerun viewer process it started too
         for stop in (signal.SIGINT, signal.SIGTERM):
             port = port_or_free("127.0.0.1", 0)
-            viewer = processes.start(f"dashboard-{stop.name}", "dashboard", "--run", str(run), "--web", "--web-port", str(port))
-            address = wait_for(lambda: "web viewer at" in output(viewer) and output(viewer).split("web viewer at ")[1].split()[0], 30, "the viewer's address")
+            viewer = processes.start(
+                f"dashboard-{stop.name}", "dashboard", "--run", str(run), "--web", "--web-port", str(port)
+            )
+            address = wait_for(
+                lambda viewer=viewer: (
+                    "web viewer at" in output(viewer) and output(viewer).split("web viewer at ")[1].split()[0]
+                ),
+                30,
+                "the viewer's address",
+            )
             assert address.startswith(f"http://127.0.0.1:{port}/")
-            page = wait_for(lambda: _get(address), 30, "the web viewer to answer")
+            page = wait_for(lambda address=address: _get(address), 30, "the web viewer to answer")
             assert b"rerun" in page.lower()
             rerun_viewers = child_pids(viewer.pid)
             assert rerun_viewers
@@ -202,7 +245,12 @@ def test_scene_map_finds_obstacles_and_walls(public_dump):
     assert len(scene_map.walls()) == 14 + 4 + 4
     # the image: one pixel per cell, +z up, so the island (x 6, z 6) is in the top row; cell centres
     image = scene_map.image()
-    assert image.shape == (9, 9, 3) and (image[1, 7] == FREE).all() and (image[6, 2] == OBSTACLE).all() and (image[0, 0] == OUTSIDE).all()
+    assert (
+        image.shape == (9, 9, 3)
+        and (image[1, 7] == FREE).all()
+        and (image[6, 2] == OBSTACLE).all()
+        and (image[0, 0] == OUTSIDE).all()
+    )
     np.testing.assert_allclose(scene_map.to_map(np.array([[3.0, 3.0], [0.0, 0.0]])), [[7.5, 1.5], [1.5, 7.5]])
 
 

@@ -41,7 +41,29 @@ def processes(tmp_path):
 @pytest.mark.parametrize("mode", ["gradients", "rollouts"])
 def test_launch_learns_the_tiny_scene_through_the_distributed_path(mode, tiny_dir, tmp_path, processes):
     run = tmp_path / "run"
-    launch = processes.start("launch", "launch", "--scenes", str(tiny_dir), "--out", str(run), "--actors", "2", "--mode", mode, "--minutes", "7", "--envs", "16", "--set", "history=1", "--set", "target_ratio=3", "--set", "status_seconds=10", *LEARNING[mode])
+    launch = processes.start(
+        "launch",
+        "launch",
+        "--scenes",
+        str(tiny_dir),
+        "--out",
+        str(run),
+        "--actors",
+        "2",
+        "--mode",
+        mode,
+        "--minutes",
+        "7",
+        "--envs",
+        "16",
+        "--set",
+        "history=1",
+        "--set",
+        "target_ratio=3",
+        "--set",
+        "status_seconds=10",
+        *LEARNING[mode],
+    )
     assert launch.wait(timeout=600) == 0, output(launch)[-3000:]
     summary = json.loads((run / "summary.json").read_text())
     print(output(launch)[-1500:])
@@ -54,7 +76,20 @@ def test_launch_learns_the_tiny_scene_through_the_distributed_path(mode, tiny_di
 
 
 def start_learner(processes, tiny_dir, run, endpoint, *extra):
-    return processes.start("learner", "learner", "--scenes", str(tiny_dir), "--out", str(run), "--listen", endpoint, "--run", "faults", *FAST, *extra)
+    return processes.start(
+        "learner",
+        "learner",
+        "--scenes",
+        str(tiny_dir),
+        "--out",
+        str(run),
+        "--listen",
+        endpoint,
+        "--run",
+        "faults",
+        *FAST,
+        *extra,
+    )
 
 
 def test_actor_killed_with_sigkill_then_a_restarted_actor_rejoins(tiny_dir, tmp_path, processes):
@@ -64,7 +99,11 @@ def test_actor_killed_with_sigkill_then_a_restarted_actor_rejoins(tiny_dir, tmp_
     try:
         doomed = processes.start("a0", "actor", "--connect", endpoint, "--name", "a0")
         processes.start("a1", "actor", "--connect", endpoint, "--name", "a1")
-        wait_for(lambda: (s := observer.status()) and all(s["actors"].get(a, {}).get("frames", 0) > 0 for a in ("a0", "a1")), 90, "both actors to report frames")
+        wait_for(
+            lambda: (s := observer.status()) and all(s["actors"].get(a, {}).get("frames", 0) > 0 for a in ("a0", "a1")),
+            90,
+            "both actors to report frames",
+        )
         doomed.send_signal(signal.SIGKILL)
         doomed.wait(timeout=10)
         wait_for(lambda: not observer.status()["actors"]["a0"]["alive"], 20, "the learner to see a0 leave")
@@ -73,7 +112,11 @@ def test_actor_killed_with_sigkill_then_a_restarted_actor_rejoins(tiny_dir, tmp_
         assert learner.poll() is None
         processes.start("a0-again", "actor", "--connect", endpoint, "--name", "a0")
         frames = observer.status()["actors"]["a0"]["frames"]
-        wait_for(lambda: (s := observer.status())["actors"]["a0"]["alive"] and s["actors"]["a0"]["frames"] != frames, 90, "the restarted actor to rejoin and act")
+        wait_for(
+            lambda: (s := observer.status())["actors"]["a0"]["alive"] and s["actors"]["a0"]["frames"] != frames,
+            90,
+            "the restarted actor to rejoin and act",
+        )
         assert "actor a0 left" in output(learner) and output(learner).count("actor a0 joined") == 2
     finally:
         observer.close()
@@ -86,7 +129,15 @@ def test_learner_killed_with_sigkill_then_resumed_while_actors_keep_running(tiny
     observer = connect_observer(endpoint, "faults")
     try:
         wait_for(lambda: (s := observer.status()) and s["updates"] > 30, 90, "some updates")
-        saved = wait_for(lambda: (p := run / "checkpoint.pt").is_file() and torch.load(p, weights_only=True)["updates"] > 0 and torch.load(p, weights_only=True), 30, "a checkpoint")
+        saved = wait_for(
+            lambda: (
+                (p := run / "checkpoint.pt").is_file()
+                and torch.load(p, weights_only=True)["updates"] > 0
+                and torch.load(p, weights_only=True)
+            ),
+            30,
+            "a checkpoint",
+        )
         before = observer.status()
         first.send_signal(signal.SIGKILL)
         first.wait(timeout=10)
@@ -94,10 +145,20 @@ def test_learner_killed_with_sigkill_then_resumed_while_actors_keep_running(tiny
         assert at_kill >= saved["updates"]
 
         second = start_learner(processes, tiny_dir, run, endpoint, "--minutes", "5", "--resume")
-        wait_for(lambda: (s := observer.status()) and s["incarnation"] != before["incarnation"], 90, "the resumed learner")
+        wait_for(
+            lambda: (s := observer.status()) and s["incarnation"] != before["incarnation"], 90, "the resumed learner"
+        )
         resumed = observer.status()
         assert resumed["version"] >= at_kill  # it starts from the checkpoint's version, not from 0
-        wait_for(lambda: (s := observer.status()) and s["updates"] > resumed["updates"] + 30 and all(s["actors"].get(a, {}).get("alive") for a in ("a0", "a1")), 90, "both original actors to train the resumed learner")
+        wait_for(
+            lambda: (
+                (s := observer.status())
+                and s["updates"] > resumed["updates"] + 30
+                and all(s["actors"].get(a, {}).get("alive") for a in ("a0", "a1"))
+            ),
+            90,
+            "both original actors to train the resumed learner",
+        )
         assert all(actor.poll() is None for actor in actors)  # never restarted
         assert all("learner left" in output(actor) for actor in actors)
         later = observer.status()
@@ -112,10 +173,26 @@ def test_learner_killed_with_sigkill_then_resumed_while_actors_keep_running(tiny
 
 def test_bad_messages_are_rejected_counted_and_never_applied(tiny_dir, tmp_path, processes):
     endpoint = free_endpoint()
-    learner = start_learner(processes, tiny_dir, tmp_path / "run", endpoint, "--minutes", "5", "--set", "max_policy_lag=0")
+    learner = start_learner(
+        processes, tiny_dir, tmp_path / "run", endpoint, "--minutes", "5", "--set", "max_policy_lag=0"
+    )
     observer = connect_observer(endpoint, "faults")
     try:
-        weights_payload = wait_for(lambda: observer.session and next((r.ok.payload.to_bytes() for r in observer.session.get(observer.keys.weights_query, timeout=3) if r.ok is not None), None), 30, "weights")
+        weights_payload = wait_for(
+            lambda: (
+                observer.session
+                and next(
+                    (
+                        r.ok.payload.to_bytes()
+                        for r in observer.session.get(observer.keys.weights_query, timeout=3)
+                        if r.ok is not None
+                    ),
+                    None,
+                )
+            ),
+            30,
+            "weights",
+        )
         scenes = [load_scene(p) for p in sorted(tiny_dir.glob("*.h5"))]
         net = build_network("zhu", scenes[0].feature_dim, 1, len(scenes))
         spec = ModelSpec(net)
@@ -123,44 +200,121 @@ def test_bad_messages_are_rejected_counted_and_never_applied(tiny_dir, tmp_path,
         name, param = next(iter(net.named_parameters()))
 
         def gradient(grads, version=weights["version"]):
-            return pack("gradient", "faults", actor="evil", incarnation=weights["incarnation"], version=version, frames=10, kl=None, losses={}, grads=grads)
+            return pack(
+                "gradient",
+                "faults",
+                actor="evil",
+                incarnation=weights["incarnation"],
+                version=version,
+                frames=10,
+                kl=None,
+                losses={},
+                grads=grads,
+            )
 
         def send(key: str, payload: bytes) -> None:
-            observer.session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)  # as actors send: never dropped on the way
+            observer.session.put(
+                key, payload, congestion_control=zenoh.CongestionControl.BLOCK
+            )  # as actors send: never dropped on the way
 
         nan = {name: torch.full_like(param, float("nan"))}
         good = gradient({n: torch.full_like(p, 0.01) for n, p in net.named_parameters()})
         rollout_fields = dict(actor="evil", incarnation=weights["incarnation"], version=weights["version"])
         stats_fields = dict(actor="evil", frames=1, frames_per_second=1.0, bytes_sent=1, version=0, weight_latencies=[])
         bad = {
-            observer.keys.gradients("evil"): [b"\x93not-msgpack\xc1", good[: len(good) // 2], good + pack("gradient", "faults", padding=b"x" * (spec.parameter_bytes + 2 * 1024 * 1024)), gradient({name: torch.zeros(2, 3)}), gradient(nan)],
-            observer.keys.rollouts("evil"): [b"\xc1", pack("rollout", "faults", **rollout_fields)[:-3], pack("rollout", "faults", **rollout_fields, padding=b"x" * (65 * 1024 * 1024)), pack("rollout", "faults", **rollout_fields, states={"dtype": "<i4", "shape": [2], "data": b"\0" * 8}), pack("rollout", "faults", **rollout_fields, states={"dtype": "<f4", "shape": [1, 1, 1, scenes[0].feature_dim], "data": b"\xff\xff\xff\x7f" * scenes[0].feature_dim})],
-            observer.keys.stats("evil"): [b"\xc1", pack("stats", "faults", **stats_fields, episodes=[])[:-2], pack("stats", "faults", **stats_fields, episodes=[[0, 1, 2, 3, 4.0, 5.0]] * 60_000), pack("stats", "faults", **stats_fields, episodes=[[0, 1, 2]]), pack("stats", "faults", **stats_fields, episodes=[[0, 1, 2, 3, float("nan"), 5.0]])],
+            observer.keys.gradients("evil"): [
+                b"\x93not-msgpack\xc1",
+                good[: len(good) // 2],
+                good + pack("gradient", "faults", padding=b"x" * (spec.parameter_bytes + 2 * 1024 * 1024)),
+                gradient({name: torch.zeros(2, 3)}),
+                gradient(nan),
+            ],
+            observer.keys.rollouts("evil"): [
+                b"\xc1",
+                pack("rollout", "faults", **rollout_fields)[:-3],
+                pack("rollout", "faults", **rollout_fields, padding=b"x" * (65 * 1024 * 1024)),
+                pack("rollout", "faults", **rollout_fields, states={"dtype": "<i4", "shape": [2], "data": b"\0" * 8}),
+                pack(
+                    "rollout",
+                    "faults",
+                    **rollout_fields,
+                    states={
+                        "dtype": "<f4",
+                        "shape": [1, 1, 1, scenes[0].feature_dim],
+                        "data": b"\xff\xff\xff\x7f" * scenes[0].feature_dim,
+                    },
+                ),
+            ],
+            observer.keys.stats("evil"): [
+                b"\xc1",
+                pack("stats", "faults", **stats_fields, episodes=[])[:-2],
+                pack("stats", "faults", **stats_fields, episodes=[[0, 1, 2, 3, 4.0, 5.0]] * 60_000),
+                pack("stats", "faults", **stats_fields, episodes=[[0, 1, 2]]),
+                pack("stats", "faults", **stats_fields, episodes=[[0, 1, 2, 3, float("nan"), 5.0]]),
+            ],
         }
         for key, payloads in bad.items():
             for payload in payloads:
                 send(key, payload)
-        hello_rejected = [r.err for r in observer.session.get(observer.keys.hello, payload=b"\xc1", timeout=3) if r.err is not None]
-        expected = {"gradients": 5, "rollouts": 5, "stats": 5, "hello": 1}  # each of the five kinds of damage, on every key
-        status = wait_for(lambda: (s := observer.status()) and s["rejected"] == expected and s, 30, f"rejections {expected}")
+        hello_rejected = [
+            r.err for r in observer.session.get(observer.keys.hello, payload=b"\xc1", timeout=3) if r.err is not None
+        ]
+        expected = {
+            "gradients": 5,
+            "rollouts": 5,
+            "stats": 5,
+            "hello": 1,
+        }  # each of the five kinds of damage, on every key
+        status = wait_for(
+            lambda: (s := observer.status()) and s["rejected"] == expected and s, 30, f"rejections {expected}"
+        )
         assert hello_rejected and status["updates"] == 0 and status["version"] == weights["version"]
         reasons = " ".join(r["reason"] for r in status["rejections"])
         for reason in ("malformed", "oversized", "shape", "NaN", "incomplete"):
             assert reason in reasons, reason
-        after = decode_weights(next(r.ok.payload.to_bytes() for r in observer.session.get(observer.keys.weights_query, timeout=3) if r.ok is not None), "faults", spec)
+        after = decode_weights(
+            next(
+                r.ok.payload.to_bytes()
+                for r in observer.session.get(observer.keys.weights_query, timeout=3)
+                if r.ok is not None
+            ),
+            "faults",
+            spec,
+        )
         assert all(torch.equal(after["state"][k], v) for k, v in weights["state"].items())  # bit for bit
         assert learner.poll() is None and "rejected a gradients message from evil" in output(learner)
 
         send(observer.keys.gradients("evil"), good)
-        wait_for(lambda: "never registered" in " ".join(r["reason"] for r in observer.status()["rejections"]), 20, "an unregistered sender to be refused")
+        wait_for(
+            lambda: "never registered" in " ".join(r["reason"] for r in observer.status()["rejections"]),
+            20,
+            "an unregistered sender to be refused",
+        )
         hello = pack("hello", "faults", actor="evil", mode="gradients", envs=1, host="test", pid=os.getpid())
         assert any(r.ok is not None for r in observer.session.get(observer.keys.hello, payload=hello, timeout=5))
         send(observer.keys.gradients("evil"), good)  # registered, the learner applies good updates
         wait_for(lambda: observer.status()["updates"] == 1, 20, "the good gradient to be applied")
         # the same gradient is now one version behind, beyond max_policy_lag=0; one from a previous learner too
         send(observer.keys.gradients("evil"), good)
-        send(observer.keys.gradients("evil"), pack("gradient", "faults", actor="evil", incarnation="gone", version=0, frames=10, kl=None, losses={}, grads={name: torch.zeros_like(param)}))
-        status = wait_for(lambda: (s := observer.status())["dropped"] == {"stale": 1, "previous learner": 1} and s, 20, "the stale updates to be dropped")
+        send(
+            observer.keys.gradients("evil"),
+            pack(
+                "gradient",
+                "faults",
+                actor="evil",
+                incarnation="gone",
+                version=0,
+                frames=10,
+                kl=None,
+                losses={},
+                grads={name: torch.zeros_like(param)},
+            ),
+        )
+        status = wait_for(
+            lambda: (s := observer.status())["dropped"] == {"stale": 1, "previous learner": 1} and s,
+            20,
+            "the stale updates to be dropped",
+        )
         assert status["updates"] == 1 and status["frames_dropped"] == 10 and status["policy_lag"]["max"] == 1
     finally:
         observer.close()
@@ -168,11 +322,17 @@ def test_bad_messages_are_rejected_counted_and_never_applied(tiny_dir, tmp_path,
 
 def test_ctrl_c_stops_launch_cleanly_and_reaps_every_child(tiny_dir, tmp_path, processes):
     run = tmp_path / "run"
-    launch = processes.start("launch", "launch", "--scenes", str(tiny_dir), "--out", str(run), "--actors", "2", "--minutes", "5", *FAST)
+    launch = processes.start(
+        "launch", "launch", "--scenes", str(tiny_dir), "--out", str(run), "--actors", "2", "--minutes", "5", *FAST
+    )
     ready = wait_for(lambda: read_json(run / "learner.json"), 60, "the learner")
     observer = connect_observer(ready["endpoints"][0], ready["run"])
     try:
-        status = wait_for(lambda: (s := observer.status()) and len(s["actors"]) == 2 and s["updates"] > 5 and s, 90, "two actors training")
+        status = wait_for(
+            lambda: (s := observer.status()) and len(s["actors"]) == 2 and s["updates"] > 5 and s,
+            90,
+            "two actors training",
+        )
     finally:
         observer.close()
     pids = [ready["pid"], *(a["pid"] for a in status["actors"].values())]
@@ -191,7 +351,11 @@ def test_actor_waits_for_a_learner_that_is_not_there_yet(tiny_dir, tmp_path, pro
     wait_for(lambda: "no learner at" in output(actor), 30, "the actor to report it is waiting")
     start_learner(processes, tiny_dir, tmp_path / "run", endpoint, "--frames", "3000")
     wait_for(lambda: actor.poll() is not None, 120, "the actor to train and exit with the run")
-    assert actor.returncode == 0 and "the learner ended the run" in output(actor) and "observations by value" in output(actor)
+    assert (
+        actor.returncode == 0
+        and "the learner ended the run" in output(actor)
+        and "observations by value" in output(actor)
+    )
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert summary["frames"] >= 3000 and summary["rejected"] == {}
     assert summary["bytes_per_frame"] > 4 * 2304  # feature vectors, not ids, crossed the wire
@@ -201,9 +365,18 @@ def test_bad_command_lines_fail_with_one_line(tiny_dir, tmp_path):
     cases = [
         (["actor", "--connect", "127.0.0.1:7447"], "expected PROTOCOL/ADDRESS:PORT"),
         (["learner", "--scenes", str(tiny_dir), "--out", str(tmp_path / "r"), "--resume"], "no checkpoint"),
-        (["launch", "--scenes", str(tiny_dir), "--out", str(tmp_path / "r"), "--actors", "0"], "--actors must be at least 1"),
-        (["learner", "--scenes", str(tiny_dir), "--out", str(tmp_path / "r"), "--set", "mode=telepathy"], "mode must be gradients or rollouts"),
+        (
+            ["launch", "--scenes", str(tiny_dir), "--out", str(tmp_path / "r"), "--actors", "0"],
+            "--actors must be at least 1",
+        ),
+        (
+            ["learner", "--scenes", str(tiny_dir), "--out", str(tmp_path / "r"), "--set", "mode=telepathy"],
+            "mode must be gradients or rollouts",
+        ),
     ]
     for args, message in cases:
         result = subprocess.run(["python", "-m", "common.cli", *args], capture_output=True, text=True, timeout=60)
-        assert result.returncode == 2 and message in result.stderr and "Traceback" not in result.stderr, (args, result.stderr)
+        assert result.returncode == 2 and message in result.stderr and "Traceback" not in result.stderr, (
+            args,
+            result.stderr,
+        )

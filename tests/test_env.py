@@ -110,7 +110,7 @@ def test_expert_inside_the_env_terminates_after_spd_steps(tiny_path):
         env = NavigationEnv(tiny_path, goal)
         for start in np.flatnonzero(scene.distance[:, goal] > 0):
             env.reset(options={"start": int(start)})
-            for step in range(1, 100):
+            for step in range(1, 100):  # noqa: B007  (read after the loop)
                 *_, terminated, _, info = env.step(env.expert_action())
                 if terminated:
                     break
@@ -144,7 +144,12 @@ def public_like_tiny(tmp_path_factory, public_arrays, tiny_path):
 
 
 @settings(max_examples=25, deadline=None)
-@given(seed=st.integers(0, 2**31), actions=st.lists(st.lists(st.integers(0, 3), min_size=6, max_size=6), min_size=1, max_size=120), limit=st.sampled_from([None, 7]), terminal=st.booleans())
+@given(
+    seed=st.integers(0, 2**31),
+    actions=st.lists(st.lists(st.integers(0, 3), min_size=6, max_size=6), min_size=1, max_size=120),
+    limit=st.sampled_from([None, 7]),
+    terminal=st.booleans(),
+)
 def test_vector_env_agrees_with_single_envs_step_for_step(tiny_path, public_like_tiny, seed, actions, limit, terminal):
     paths = [tiny_path, public_like_tiny]
     scenes = [load_scene(p) for p in paths]

@@ -20,7 +20,9 @@ from common.scenes.format import load_scene
 def test_the_expert_reaches_every_goal_on_a_shortest_path(tiny_path):
     scene = load_scene(tiny_path)
     goals = [(0, g) for g in range(scene.num_states)]
-    episodes = run_episodes([scene], expert_policy, episode_plan([scene], goals, 10, seed=0), set(), history=1, progress=False)
+    episodes = run_episodes(
+        [scene], expert_policy, episode_plan([scene], goals, 10, seed=0), set(), history=1, progress=False
+    )
     summary = summarise(episodes)["overall"]["all"]
     assert summary["episodes"] == 10 * scene.num_states and summary["goals"] == scene.num_states
     assert summary["success_rate"] == 1.0 and summary["spl"] == 1.0 and summary["collisions_per_episode"] == 0.0
@@ -32,13 +34,28 @@ def test_a_random_policy_matches_an_independent_monte_carlo_estimate(tiny_path):
     the single gymnasium env's, with a 30-step cap so that success is neither rare nor certain."""
     scene = load_scene(tiny_path)
     goals, per_goal, cap = [(0, g) for g in (0, 7, 19, 33)], 100, 30
-    episodes = run_episodes([scene], random_policy(seed=1), episode_plan([scene], goals, per_goal, seed=2), set(), history=1, max_steps=cap, progress=False)
+    episodes = run_episodes(
+        [scene],
+        random_policy(seed=1),
+        episode_plan([scene], goals, per_goal, seed=2),
+        set(),
+        history=1,
+        max_steps=cap,
+        progress=False,
+    )
     evaluated = np.mean([e.success for e in episodes])
 
     rng = np.random.default_rng(3)
     successes = []
     for _, goal in goals:
-        env = gym.make("usfnav/Navigation-v0", scene_path=str(tiny_path), goal=goal, history=1, max_episode_steps=cap, time_limit_terminal=False)
+        env = gym.make(
+            "usfnav/Navigation-v0",
+            scene_path=str(tiny_path),
+            goal=goal,
+            history=1,
+            max_episode_steps=cap,
+            time_limit_terminal=False,
+        )
         for episode in range(per_goal):
             env.reset(seed=10_000 * goal + episode)
             while True:
@@ -62,14 +79,45 @@ def usfnav(*args: str) -> subprocess.CompletedProcess:
 @pytest.fixture(scope="module")
 def checkpoint(tiny_dir, tmp_path_factory):
     run = tmp_path_factory.mktemp("run")
-    trained = usfnav("train", "--agent", "sfdp", "--scenes", str(tiny_dir), "--frames", "400", "--out", str(run), "--set", "history=1", "--set", "envs_per_worker=4")
+    trained = usfnav(
+        "train",
+        "--agent",
+        "sfdp",
+        "--scenes",
+        str(tiny_dir),
+        "--frames",
+        "400",
+        "--out",
+        str(run),
+        "--set",
+        "history=1",
+        "--set",
+        "envs_per_worker=4",
+    )
     assert trained.returncode == 0, trained.stderr
     return run / "checkpoint.pt"
 
 
 def test_zero_shot_command_on_a_checkpoint(checkpoint, tiny_dir, tmp_path):
     out = tmp_path / "eval"
-    result = usfnav("eval", "zero-shot", "--checkpoint", str(checkpoint), "--scenes", str(tiny_dir), "--out", str(out), "--goals-per-scene", "6", "--episodes", "3", "--max-steps", "50", "--batch", "7")
+    result = usfnav(
+        "eval",
+        "zero-shot",
+        "--checkpoint",
+        str(checkpoint),
+        "--scenes",
+        str(tiny_dir),
+        "--out",
+        str(out),
+        "--goals-per-scene",
+        "6",
+        "--episodes",
+        "3",
+        "--max-steps",
+        "50",
+        "--batch",
+        "7",
+    )
     assert result.returncode == 0, result.stderr
     assert "zero-shot episodes" in result.stderr  # progress bar
     with open(out / "goals.csv") as f:
@@ -91,7 +139,9 @@ def test_zero_shot_refuses_other_scenes(checkpoint, tmp_path):
 
     other = tmp_path / "other"
     build_preset("tiny", other, seed=5, quiet=True)
-    result = usfnav("eval", "zero-shot", "--checkpoint", str(checkpoint), "--scenes", str(other), "--out", str(tmp_path / "e"))
+    result = usfnav(
+        "eval", "zero-shot", "--checkpoint", str(checkpoint), "--scenes", str(other), "--out", str(tmp_path / "e")
+    )
     assert result.returncode == 2 and "was trained on the scenes" in result.stderr and "Traceback" not in result.stderr
 
 
@@ -106,19 +156,54 @@ def test_finetuning_near_a_trained_goal_lowers_its_episode_length(tiny_dir, tmp_
     scenes = [load_scene(p) for p in sorted(tiny_dir.glob("*.h5"))]
     tasks = [(0, g) for g in scenes[0].training_goals]
     # the learning tests' settings, trained for 40 s: about halfway to 3x the shortest path on this scene
-    config = load_config(None, {"agent": "zhu", "history": 1, "workers": 1, "envs_per_worker": 32, "lr": 0.002, "minutes": 40 / 60, "status_seconds": 1e9})
+    config = load_config(
+        None,
+        {
+            "agent": "zhu",
+            "history": 1,
+            "workers": 1,
+            "envs_per_worker": 32,
+            "lr": 0.002,
+            "minutes": 40 / 60,
+            "status_seconds": 1e9,
+        },
+    )
     HogwildTrainer(config, scenes, tasks, tmp_path / "run").run(log=lambda line: None)
-    curves = read_curves([finetune(tmp_path / "run" / "checkpoint.pt", scenes, 60_000, tmp_path / "tune", trials=1, distances=["1"], log=print)])
+    curves = read_curves(
+        [
+            finetune(
+                tmp_path / "run" / "checkpoint.pt",
+                scenes,
+                60_000,
+                tmp_path / "tune",
+                trials=1,
+                distances=["1"],
+                log=print,
+            )
+        ]
+    )
     assert {r["distance"] for r in curves} == {"1"} and len(curves) >= 200
     goal, near = int(curves[0]["goal"]), int(curves[0]["from_goal"])
     assert goal not in scenes[0].training_goals and scenes[0].distance[near, goal] == 1
 
     def mean_length(checkpoint) -> float:
         policy, _, tables = load_policy(checkpoint, scenes, greedy=False, seed=0)
-        episodes = run_episodes(scenes, policy, episode_plan(scenes, [(0, goal)], 400, seed=5), set(), history=1, max_steps=5000, input_tables=tables, progress=False)
+        episodes = run_episodes(
+            scenes,
+            policy,
+            episode_plan(scenes, [(0, goal)], 400, seed=5),
+            set(),
+            history=1,
+            max_steps=5000,
+            input_tables=tables,
+            progress=False,
+        )
         return float(np.mean([e.length for e in episodes]))
 
-    before, after = mean_length(tmp_path / "run" / "checkpoint.pt"), mean_length(tmp_path / "tune" / "runs" / "trial0-d1" / "checkpoint.pt")
+    before, after = (
+        mean_length(tmp_path / "run" / "checkpoint.pt"),
+        mean_length(tmp_path / "tune" / "runs" / "trial0-d1" / "checkpoint.pt"),
+    )
     print(f"mean episode length on goal {goal}: {before:.2f} before fine-tuning, {after:.2f} after")
     assert after < before
 
@@ -127,7 +212,26 @@ def test_finetune_command_writes_curves_and_a_plot(checkpoint, tiny_dir, tmp_pat
     from PIL import Image
 
     out = tmp_path / "tune"
-    result = usfnav("eval", "finetune", "--checkpoint", str(checkpoint), "--scenes", str(tiny_dir), "--out", str(out), "--frames", "1500", "--trials", "2", "--distances", "1,random", "--set", "envs_per_worker=4", "--set", "workers=1")
+    result = usfnav(
+        "eval",
+        "finetune",
+        "--checkpoint",
+        str(checkpoint),
+        "--scenes",
+        str(tiny_dir),
+        "--out",
+        str(out),
+        "--frames",
+        "1500",
+        "--trials",
+        "2",
+        "--distances",
+        "1,random",
+        "--set",
+        "envs_per_worker=4",
+        "--set",
+        "workers=1",
+    )
     assert result.returncode == 0, result.stderr
     with open(out / "curves.csv") as f:
         rows = list(csv.DictReader(f))
@@ -135,7 +239,18 @@ def test_finetune_command_writes_curves_and_a_plot(checkpoint, tiny_dir, tmp_pat
     assert all(r["agent"] == "sfdp" for r in rows)
     with Image.open(out / "finetune.png") as image:
         assert image.width > 600
-    bad = usfnav("eval", "finetune", "--checkpoint", str(checkpoint), "--scenes", str(tiny_dir), "--out", str(out), "--distances", "3")
+    bad = usfnav(
+        "eval",
+        "finetune",
+        "--checkpoint",
+        str(checkpoint),
+        "--scenes",
+        str(tiny_dir),
+        "--out",
+        str(out),
+        "--distances",
+        "3",
+    )
     assert bad.returncode == 2 and "--distances" in bad.stderr
 
 
@@ -146,26 +261,62 @@ def test_report_runs_then_collects_several_checkpoints(checkpoint, tiny_dir, tmp
     second.parent.mkdir()
     shutil.copy(checkpoint, second)
     out = tmp_path / "report"
-    args = ["report", str(checkpoint), str(second), "--scenes", str(tiny_dir), "--out", str(out), "--goals-per-scene", "4", "--episodes", "2", "--max-steps", "40",
-            "--finetune-frames", "600", "--trials", "1", "--distances", "1", "--finetune-per-agent", "1", "--jobs", "2"]
+    args = [
+        "report",
+        str(checkpoint),
+        str(second),
+        "--scenes",
+        str(tiny_dir),
+        "--out",
+        str(out),
+        "--goals-per-scene",
+        "4",
+        "--episodes",
+        "2",
+        "--max-steps",
+        "40",
+        "--finetune-frames",
+        "600",
+        "--trials",
+        "1",
+        "--distances",
+        "1",
+        "--finetune-per-agent",
+        "1",
+        "--jobs",
+        "2",
+    ]
     first = usfnav(*args)
     assert first.returncode == 0, first.stderr
     text = (out / "report.md").read_text()
-    assert text.count("\n| success, training goals |") == 2 and "(second-run)" in text and "![fine-tuning](finetune.png)" in text
+    assert (
+        text.count("\n| success, training goals |") == 2
+        and "(second-run)" in text
+        and "![fine-tuning](finetune.png)" in text
+    )
     # a 4-goal sample still holds the 5 training goals, so both splits are reported
-    training = [json.loads((out / label / "zero-shot" / "summary.json").read_text())["overall"]["training"] for label in (checkpoint.parent.name, "second-run")]
+    training = [
+        json.loads((out / label / "zero-shot" / "summary.json").read_text())["overall"]["training"]
+        for label in (checkpoint.parent.name, "second-run")
+    ]
     assert all(t is not None and t["goals"] == 5 for t in training)
     # the same weights twice: one agent row, over 2 checkpoints, with no spread; the random floor on the same episodes
     agent_row = next(line for line in text.splitlines() if line.startswith("| sfdp | 2 |"))
     assert agent_row.count("± 0.0") >= 4
     floor = json.loads((out / "random" / "zero-shot" / "summary.json").read_text())["overall"]["all"]
     assert "| scene | sfdp | random policy |" in text and "| tiny_living_room | " in text
-    assert "| random policy | 1 |" in text and floor["episodes"] == json.loads((out / "second-run" / "zero-shot" / "summary.json").read_text())["overall"]["all"]["episodes"]
+    assert (
+        "| random policy | 1 |" in text
+        and floor["episodes"]
+        == json.loads((out / "second-run" / "zero-shot" / "summary.json").read_text())["overall"]["all"]["episodes"]
+    )
     # the training table reads the summary.json beside a checkpoint; the copied one has none
     training = text.split("## Training")[1].split("## Zero-shot")[0]
     assert f"| {checkpoint.parent.name} | sfdp |" in training and "second-run" not in training
     # --finetune-per-agent 1: only the first sfdp checkpoint is fine-tuned
-    assert (out / checkpoint.parent.name / "finetune" / "curves.csv").is_file() and not (out / "second-run" / "finetune").exists()
+    assert (out / checkpoint.parent.name / "finetune" / "curves.csv").is_file() and not (
+        out / "second-run" / "finetune"
+    ).exists()
     assert (out / "finetune.png").is_file() and (out / "zero_shot.png").is_file()
     again = usfnav(*args)
     assert again.returncode == 0 and again.stdout.count("collecting the") == 3 and "protocol runs" not in again.stdout

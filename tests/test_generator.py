@@ -85,7 +85,24 @@ def test_graph_follows_the_floor_plan():
 
 
 def test_build_command_line(tmp_path):
-    result = subprocess.run([sys.executable, "-m", "common.cli", "scenes", "build", "--preset", "tiny", "--out", str(tmp_path), "--size", "60x80"], capture_output=True, text=True, timeout=300)
+    result = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "common.cli",
+            "scenes",
+            "build",
+            "--preset",
+            "tiny",
+            "--out",
+            str(tmp_path),
+            "--size",
+            "60x80",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert result.returncode == 0, result.stderr
     assert "built preset 'tiny'" in result.stdout
     assert "rendering tiny" in result.stderr  # the progress bar

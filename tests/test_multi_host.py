@@ -62,11 +62,38 @@ def test_learner_and_actors_in_separate_network_namespaces(two_hosts, tiny_dir, 
     run = tmp_path / "run"
     try:
         learner = processes.start(
-            "learner", "learner", "--scenes", str(tiny_dir), "--out", str(run), "--listen", f"tcp/{LEARNER_ADDRESS}:7447", "--zenoh-config", config,
-            "--frames", "4000", "--set", "history=1", "--set", "status_seconds=1", prefix=("ip", "netns", "exec", learner_ns),
+            "learner",
+            "learner",
+            "--scenes",
+            str(tiny_dir),
+            "--out",
+            str(run),
+            "--listen",
+            f"tcp/{LEARNER_ADDRESS}:7447",
+            "--zenoh-config",
+            config,
+            "--frames",
+            "4000",
+            "--set",
+            "history=1",
+            "--set",
+            "status_seconds=1",
+            prefix=("ip", "netns", "exec", learner_ns),
         )
         actors = [
-            processes.start(f"a{i}", "actor", "--connect", f"tcp/{LEARNER_ADDRESS}:7447", "--zenoh-config", config, "--name", f"remote-{i}", "--envs", "8", prefix=("ip", "netns", "exec", actor_ns))
+            processes.start(
+                f"a{i}",
+                "actor",
+                "--connect",
+                f"tcp/{LEARNER_ADDRESS}:7447",
+                "--zenoh-config",
+                config,
+                "--name",
+                f"remote-{i}",
+                "--envs",
+                "8",
+                prefix=("ip", "netns", "exec", actor_ns),
+            )
             for i in range(2)
         ]
         assert learner.wait(timeout=240) == 0, output(learner)[-3000:]
@@ -74,7 +101,14 @@ def test_learner_and_actors_in_separate_network_namespaces(two_hosts, tiny_dir, 
             assert actor.wait(timeout=60) == 0, output(actor)[-2000:]
         summary = json.loads((run / "summary.json").read_text())
         assert summary["frames"] >= 4000 and set(summary["actors"]) == {"remote-0", "remote-1"}
-        received = int(subprocess.run(["ip", "netns", "exec", learner_ns, "cat", f"/sys/class/net/{learner_link}/statistics/rx_bytes"], capture_output=True, text=True, timeout=20).stdout)
+        received = int(
+            subprocess.run(
+                ["ip", "netns", "exec", learner_ns, "cat", f"/sys/class/net/{learner_link}/statistics/rx_bytes"],
+                capture_output=True,
+                text=True,
+                timeout=20,
+            ).stdout
+        )
         assert received >= summary["bytes_received"]["gradients"] > 0  # the gradients crossed the veth link
         assert all(a["host"] == os.uname().nodename for a in summary["actors"].values())
         wait_for(lambda: all("the learner ended the run" in output(a) for a in actors), 10, "actors to log the end")
@@ -83,6 +117,8 @@ def test_learner_and_actors_in_separate_network_namespaces(two_hosts, tiny_dir, 
 
         entities = {chunk.entity_path for chunk in RrdReader(str(run / "dashboard.rrd")).stream().to_chunks()}
         for name in ("remote-0", "remote-1"):
-            assert any(e.startswith("/map/") and f"/agents/{name}/env0/current" in e for e in entities), sorted(entities)[:20]
+            assert any(e.startswith("/map/") and f"/agents/{name}/env0/current" in e for e in entities), sorted(
+                entities
+            )[:20]
     finally:
         processes.close()

@@ -11,7 +11,17 @@ from common.agents.losses import discounted_returns, vtrace_targets
 from common.agents.networks import build_network
 from common.training.rollout import Rollout
 from common.wire.keys import Keys
-from common.wire.messages import ModelSpec, ProtocolError, decode_gradient, decode_hello, decode_rollout, decode_stats, decode_weights, encode_rollout, pack
+from common.wire.messages import (
+    ModelSpec,
+    ProtocolError,
+    decode_gradient,
+    decode_hello,
+    decode_rollout,
+    decode_stats,
+    decode_weights,
+    encode_rollout,
+    pack,
+)
 
 RUN = "test-run"
 
@@ -21,7 +31,15 @@ def small_net():
 
 
 def gradient_message(net, **changes) -> dict:
-    fields = {"actor": "a0", "incarnation": "i0", "version": 3, "frames": 80, "kl": None, "losses": {"loss": 1.0}, "grads": {n: torch.full_like(p, 0.5) for n, p in net.named_parameters()}}
+    fields = {
+        "actor": "a0",
+        "incarnation": "i0",
+        "version": 3,
+        "frames": 80,
+        "kl": None,
+        "losses": {"loss": 1.0},
+        "grads": {n: torch.full_like(p, 0.5) for n, p in net.named_parameters()},
+    }
     fields.update(changes)
     return fields
 
@@ -30,9 +48,17 @@ def rollout(steps=5, envs=3, history=2) -> Rollout:
     rng = np.random.default_rng(0)
     ids = lambda *shape: rng.integers(0, 40, (*shape, history))  # noqa: E731
     return Rollout(
-        states=ids(steps, envs), next_states=ids(steps, envs), last_states=ids(envs), goals=ids(envs), scene_index=np.array([0, 1, 1][:envs]),
-        actions=rng.integers(0, 4, (steps, envs)), rewards=rng.normal(size=(steps, envs)).astype(np.float32), terminated=rng.random((steps, envs)) < 0.2,
-        truncated=np.zeros((steps, envs), bool), behaviour_logits=rng.normal(size=(steps, envs, 4)).astype(np.float32), version=7,
+        states=ids(steps, envs),
+        next_states=ids(steps, envs),
+        last_states=ids(envs),
+        goals=ids(envs),
+        scene_index=np.array([0, 1, 1][:envs]),
+        actions=rng.integers(0, 4, (steps, envs)),
+        rewards=rng.normal(size=(steps, envs)).astype(np.float32),
+        terminated=rng.random((steps, envs)) < 0.2,
+        truncated=np.zeros((steps, envs), bool),
+        behaviour_logits=rng.normal(size=(steps, envs, 4)).astype(np.float32),
+        version=7,
     )
 
 
@@ -50,7 +76,9 @@ def test_gradient_round_trip_and_rejections():
     cases = {
         "not msgpack": b"\xc1\xff\x00garbage",
         "incomplete": pack("gradient", RUN, **gradient_message(net))[:-100],
-        "oversized": pack("gradient", RUN, **gradient_message(net), padding=b"x" * (spec.parameter_bytes + 2 * 1024 * 1024)),
+        "oversized": pack(
+            "gradient", RUN, **gradient_message(net), padding=b"x" * (spec.parameter_bytes + 2 * 1024 * 1024)
+        ),
         "shape": pack("gradient", RUN, **gradient_message(net, grads={name: torch.zeros(3, 3)})),
         "NaN": pack("gradient", RUN, **nan),
         "dtype": pack("gradient", RUN, **gradient_message(net, grads={name: param.detach().double()})),
@@ -72,7 +100,18 @@ def test_rollout_by_reference_and_by_value():
     payload = encode_rollout(original, RUN, "a0", "i0")
     assert len(payload) / original.frames < 1024  # by reference: well under 1 KB per frame
     back = decode_rollout(payload, RUN, num_states=40, num_scenes=2, history=2, feature_dim=8)["rollout"]
-    for field in ("states", "next_states", "last_states", "goals", "scene_index", "actions", "rewards", "terminated", "truncated", "behaviour_logits"):
+    for field in (
+        "states",
+        "next_states",
+        "last_states",
+        "goals",
+        "scene_index",
+        "actions",
+        "rewards",
+        "terminated",
+        "truncated",
+        "behaviour_logits",
+    ):
         np.testing.assert_array_equal(getattr(back, field), getattr(original, field))
     assert back.version == 7 and back.by_reference
 
@@ -93,13 +132,31 @@ def test_weights_stats_and_hello_are_checked():
     net = small_net()
     spec = ModelSpec(net)
     state = net.state_dict()
-    weights = decode_weights(pack("weights", RUN, incarnation="i0", version=5, beta=0.0, published=1.0, consumed={"a0": 2}, state=state), RUN, spec)
+    weights = decode_weights(
+        pack("weights", RUN, incarnation="i0", version=5, beta=0.0, published=1.0, consumed={"a0": 2}, state=state),
+        RUN,
+        spec,
+    )
     assert weights["consumed"] == {"a0": 2} and all(torch.equal(weights["state"][k], v) for k, v in state.items())
     partial = dict(list(state.items())[:2])
     with pytest.raises(ProtocolError, match="of the model's"):
-        decode_weights(pack("weights", RUN, incarnation="i0", version=5, beta=0.0, published=1.0, consumed={}, state=partial), RUN, spec)
+        decode_weights(
+            pack("weights", RUN, incarnation="i0", version=5, beta=0.0, published=1.0, consumed={}, state=partial),
+            RUN,
+            spec,
+        )
 
-    stats = pack("stats", RUN, actor="a0", frames=10, frames_per_second=5.0, bytes_sent=100, version=1, episodes=[[0, 3, 7, 4, 9.3, 1.5]], weight_latencies=[0.01])
+    stats = pack(
+        "stats",
+        RUN,
+        actor="a0",
+        frames=10,
+        frames_per_second=5.0,
+        bytes_sent=100,
+        version=1,
+        episodes=[[0, 3, 7, 4, 9.3, 1.5]],
+        weight_latencies=[0.01],
+    )
     assert decode_stats(stats, RUN, num_scenes=1)["episodes"] == [(0, 3, 7, 4, 9.3, 1.5)]
     with pytest.raises(ProtocolError, match="episodes"):
         decode_stats(stats, RUN, num_scenes=0)
@@ -116,6 +173,7 @@ def test_run_and_actor_names_are_key_safe():
 
 def numpy_vtrace(behaviour, target, actions, rewards, discounts, values, bootstrap):
     """IMPALA's recursion, written out step by step."""
+
     def log_softmax(x):
         return x - np.log(np.exp(x - x.max(-1, keepdims=True)).sum(-1, keepdims=True)) - x.max(-1, keepdims=True)
 
@@ -145,12 +203,16 @@ def test_vtrace_matches_the_reference_and_reduces_to_n_step_returns_on_policy():
     discounts = (0.99 * ~done).astype(np.float32)
     values, bootstrap = rng.normal(size=(steps, envs)).astype(np.float32), rng.normal(size=envs).astype(np.float32)
     t = torch.from_numpy
-    vs, advantage = vtrace_targets(t(behaviour), t(target), t(actions), t(rewards), t(discounts), t(values), t(bootstrap))
+    vs, advantage = vtrace_targets(
+        t(behaviour), t(target), t(actions), t(rewards), t(discounts), t(values), t(bootstrap)
+    )
     want_vs, want_advantage = numpy_vtrace(behaviour, target, actions, rewards, discounts, values, bootstrap)
     np.testing.assert_allclose(vs.numpy(), want_vs, rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(advantage.numpy(), want_advantage, rtol=1e-5, atol=1e-5)
 
-    on_vs, on_advantage = vtrace_targets(t(target), t(target), t(actions), t(rewards), t(discounts), t(values), t(bootstrap))
+    on_vs, on_advantage = vtrace_targets(
+        t(target), t(target), t(actions), t(rewards), t(discounts), t(values), t(bootstrap)
+    )
     returns = discounted_returns(t(rewards), t(done), t(bootstrap), 0.99)
     torch.testing.assert_close(on_vs, returns)
     torch.testing.assert_close(on_advantage, returns - t(values))

@@ -37,7 +37,9 @@ def test_two_dimensional_features_are_accepted(tmp_path, public_arrays):
 
 
 def test_reference_training_goals_are_known_for_real_scene_names(tmp_path, public_arrays):
-    assert load_scene(write_dump(tmp_path / "bathroom_02.h5", public_arrays)).training_goals == ()  # 48 states: not the real one
+    assert (
+        load_scene(write_dump(tmp_path / "bathroom_02.h5", public_arrays)).training_goals == ()
+    )  # 48 states: not the real one
     real_sized = public_layout_arrays(cells=[(x, z) for x in range(9) for z in range(5)], frame=(3, 4))  # 180 states
     scene = load_scene(write_dump(tmp_path / "bathroom_02.h5", real_sized))
     assert scene.num_states == 180
@@ -96,15 +98,40 @@ BROKEN = {
     "graph index too large": (_graph_out_of_range, (), "graph", "state ids in [-1,"),
     "graph index below -1": (_graph_below_minus_one, (), "graph", "entry -2"),
     "graph of fractions": (_float_graph, (), "graph", "non-integer"),
-    "spd not square": (lambda a: dict(a, shortest_path_distance=a["shortest_path_distance"][:, :-1]), (), "shortest_path_distance", "shape ("),
+    "spd not square": (
+        lambda a: dict(a, shortest_path_distance=a["shortest_path_distance"][:, :-1]),
+        (),
+        "shortest_path_distance",
+        "shape (",
+    ),
     "spd negative steps": (_bad_spd_value, (), "shortest_path_distance", "entry -7"),
     "rotation of 45": (_rotation_45, (), "rotation", "{0, 90, 180, 270}"),
     "location of 3 columns": (lambda a: dict(a, location=np.zeros((len(a["rotation"]), 3))), (), "location", "shape ("),
-    "features 4-d": (lambda a: dict(a, resnet_feature=a["resnet_feature"][..., None]), (), "resnet_feature", "K, D) or ("),
-    "features integer": (lambda a: dict(a, resnet_feature=a["resnet_feature"].astype(np.int32)), (), "resnet_feature", "float dtype"),
+    "features 4-d": (
+        lambda a: dict(a, resnet_feature=a["resnet_feature"][..., None]),
+        (),
+        "resnet_feature",
+        "K, D) or (",
+    ),
+    "features integer": (
+        lambda a: dict(a, resnet_feature=a["resnet_feature"].astype(np.int32)),
+        (),
+        "resnet_feature",
+        "float dtype",
+    ),
     "features NaN": (_nan_features, (), "resnet_feature", "finite"),
-    "features of another N": (lambda a: dict(a, resnet_feature=a["resnet_feature"][:-1]), (), "resnet_feature", "shape ("),
-    "observation float": (lambda a: dict(a, observation=a["observation"][:, :8, :8].astype(np.float32)), (), "observation", "uint8"),
+    "features of another N": (
+        lambda a: dict(a, resnet_feature=a["resnet_feature"][:-1]),
+        (),
+        "resnet_feature",
+        "shape (",
+    ),
+    "observation float": (
+        lambda a: dict(a, observation=a["observation"][:, :8, :8].astype(np.float32)),
+        (),
+        "observation",
+        "uint8",
+    ),
     "observation grey": (lambda a: dict(a, observation=a["observation"][..., 0]), (), "observation", ", H, W, 3)"),
 }
 

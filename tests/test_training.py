@@ -36,9 +36,14 @@ def test_train_writes_config_checkpoint_and_summary_then_resumes(tiny_dir, tmp_p
     assert {"frames_per_second", "updates", "wall_seconds", "tasks"} <= set(summary)
     goals = load_scene(next(tiny_dir.glob("*.h5"))).training_goals
     assert [t["goal"] for t in summary["tasks"]] == list(goals)
-    assert all({"mean_length_last_100", "mean_shortest_last_100", "mean_reward_last_100", "mean_max_value_last_100"} <= set(t) for t in summary["tasks"])
+    assert all(
+        {"mean_length_last_100", "mean_shortest_last_100", "mean_reward_last_100", "mean_max_value_last_100"} <= set(t)
+        for t in summary["tasks"]
+    )
 
-    again = usfnav("train", "--agent", "vusfa", "--scenes", str(tiny_dir), "--frames", "3000", "--out", str(run), "--resume", *FAST)
+    again = usfnav(
+        "train", "--agent", "vusfa", "--scenes", str(tiny_dir), "--frames", "3000", "--out", str(run), "--resume", *FAST
+    )
     assert again.returncode == 0, again.stderr
     resumed = torch.load(run / "checkpoint.pt", weights_only=True)
     assert resumed["frames"] >= 3000 and resumed["updates"] > checkpoint["updates"]
@@ -48,10 +53,29 @@ def test_train_writes_config_checkpoint_and_summary_then_resumes(tiny_dir, tmp_p
 def test_goals_on_the_command_line_and_bad_input(tiny_dir, tmp_path):
     bad = usfnav("train", "--agent", "zhu", "--scenes", str(tiny_dir), "--goals", "kitchen:3", "--out", str(tmp_path))
     assert bad.returncode == 2 and "SCENE:STATE" in bad.stderr and "Traceback" not in bad.stderr
-    unknown = usfnav("train", "--agent", "zhu", "--scenes", str(tiny_dir), "--set", "learning_rate=1", "--out", str(tmp_path))
+    unknown = usfnav(
+        "train", "--agent", "zhu", "--scenes", str(tiny_dir), "--set", "learning_rate=1", "--out", str(tmp_path)
+    )
     assert unknown.returncode == 2 and "unknown config keys: learning_rate" in unknown.stderr
     # short episodes cut by truncation exercise the bootstrap from the state an episode stopped in
-    ok = usfnav("train", "--agent", "sfdp", "--scenes", str(tiny_dir), "--goals", "tiny_living_room:3", "--frames", "600", "--out", str(tmp_path / "one"), "--set", "max_episode_steps=8", "--set", "time_limit_terminal=false", *FAST)
+    ok = usfnav(
+        "train",
+        "--agent",
+        "sfdp",
+        "--scenes",
+        str(tiny_dir),
+        "--goals",
+        "tiny_living_room:3",
+        "--frames",
+        "600",
+        "--out",
+        str(tmp_path / "one"),
+        "--set",
+        "max_episode_steps=8",
+        "--set",
+        "time_limit_terminal=false",
+        *FAST,
+    )
     assert ok.returncode == 0, ok.stderr
     assert [t["goal"] for t in json.loads((tmp_path / "one" / "summary.json").read_text())["tasks"]] == [3]
 
@@ -69,15 +93,55 @@ def train_side_by_side(agents: list[str], tiny_dir, out, ratio: float, minutes: 
     try:
         for agent, run in runs.items():
             run.mkdir(parents=True)
-            settings = ["history=1", "workers=1", "envs_per_worker=32", f"lr={LEARNING_RATES[agent]}", f"target_ratio={ratio}", "status_seconds=30", "dashboard_port=0"]
+            settings = [
+                "history=1",
+                "workers=1",
+                "envs_per_worker=32",
+                f"lr={LEARNING_RATES[agent]}",
+                f"target_ratio={ratio}",
+                "status_seconds=30",
+                "dashboard_port=0",
+            ]
             if agent in PRETRAINED_AGENTS:
                 pretrained = out / "pretrained.pt"
                 if not pretrained.exists():
-                    assert usfnav("pretrain", "--scenes", str(tiny_dir), "--out", str(pretrained), "--history", "1", "--steps", "300", timeout=3600).returncode == 0  # docs/agents.md: losses at 0.001 to 0.04 by then
+                    assert (
+                        usfnav(
+                            "pretrain",
+                            "--scenes",
+                            str(tiny_dir),
+                            "--out",
+                            str(pretrained),
+                            "--history",
+                            "1",
+                            "--steps",
+                            "300",
+                            timeout=3600,
+                        ).returncode
+                        == 0
+                    )  # docs/agents.md: losses at 0.001 to 0.04 by then
                 settings.append(f"pretrained={pretrained}")
-            command = [sys.executable, "-m", "common.cli", "train", "--agent", agent, "--scenes", str(tiny_dir), "--minutes", str(minutes), "--out", str(run)]
+            command = [
+                sys.executable,
+                "-m",
+                "common.cli",
+                "train",
+                "--agent",
+                agent,
+                "--scenes",
+                str(tiny_dir),
+                "--minutes",
+                str(minutes),
+                "--out",
+                str(run),
+            ]
             with open(run / "train.log", "w") as log:
-                processes[agent] = subprocess.Popen(command + [arg for item in settings for arg in ("--set", item)], stdout=log, stderr=subprocess.STDOUT, env=env)
+                processes[agent] = subprocess.Popen(
+                    command + [arg for item in settings for arg in ("--set", item)],
+                    stdout=log,
+                    stderr=subprocess.STDOUT,
+                    env=env,
+                )
         for agent, process in processes.items():
             assert process.wait(timeout=minutes * 60 + 300) == 0, (runs[agent] / "train.log").read_text()[-3000:]
     finally:
@@ -87,7 +151,11 @@ def train_side_by_side(agents: list[str], tiny_dir, out, ratio: float, minutes: 
                 process.wait()
     summaries = {agent: json.loads((run / "summary.json").read_text()) for agent, run in runs.items()}
     for agent, summary in summaries.items():
-        print(agent, f"{summary['frames']:,} frames in {summary['wall_seconds']:.0f} s;", ", ".join(f"{t['mean_length_last_100']:.1f}/{t['mean_shortest_last_100']:.1f}" for t in summary["tasks"]))
+        print(
+            agent,
+            f"{summary['frames']:,} frames in {summary['wall_seconds']:.0f} s;",
+            ", ".join(f"{t['mean_length_last_100']:.1f}/{t['mean_shortest_last_100']:.1f}" for t in summary["tasks"]),
+        )
         for task in summary["tasks"]:
             assert task["episodes"] >= 100, (agent, task)
             assert task["mean_length_last_100"] <= ratio * task["mean_shortest_last_100"], (agent, task)
@@ -104,7 +172,9 @@ def test_zhu_sfdp_and_vusfa_learn_the_tiny_scene(tiny_dir, tmp_path):
 
 # usf-ma is the agent of Ma et al. that the thesis could not train (section 6.1.3, Fig. 6.7); here too its
 # policy collapses within 100k frames (docs/agents.md), so reaching 1.5x would be news: strict xfail.
-NOT_CONVERGING = pytest.mark.xfail(strict=True, raises=AssertionError, reason="thesis 6.1.3: A3C with A_psi alone does not converge")
+NOT_CONVERGING = pytest.mark.xfail(
+    strict=True, raises=AssertionError, reason="thesis 6.1.3: A3C with A_psi alone does not converge"
+)
 
 
 @pytest.mark.slow
@@ -115,7 +185,19 @@ def test_agent_reaches_one_and_a_half_times_the_shortest_path(agent, tiny_dir, t
 
 def test_pretraining_feeds_usf_ma_and_usf_hybrid(tiny_dir, tmp_path):
     pretrained = tmp_path / "pretrained.pt"
-    result = usfnav("pretrain", "--scenes", str(tiny_dir), "--out", str(pretrained), "--history", "1", "--steps", "40", "--batch", "16")
+    result = usfnav(
+        "pretrain",
+        "--scenes",
+        str(tiny_dir),
+        "--out",
+        str(pretrained),
+        "--history",
+        "1",
+        "--steps",
+        "40",
+        "--batch",
+        "16",
+    )
     assert result.returncode == 0, result.stderr
     assert "pretraining phi and omega" in result.stderr  # progress bar
     saved = torch.load(pretrained, weights_only=True)
@@ -124,12 +206,29 @@ def test_pretraining_feeds_usf_ma_and_usf_hybrid(tiny_dir, tmp_path):
         assert saved["final_losses"][key] < saved["first_losses"][key], key  # it learned something
     for agent in ("usf-ma", "usf-hybrid"):
         run = tmp_path / agent
-        trained = usfnav("train", "--agent", agent, "--scenes", str(tiny_dir), "--frames", "200", "--out", str(run), "--set", f"pretrained={pretrained}", *FAST)
+        trained = usfnav(
+            "train",
+            "--agent",
+            agent,
+            "--scenes",
+            str(tiny_dir),
+            "--frames",
+            "200",
+            "--out",
+            str(run),
+            "--set",
+            f"pretrained={pretrained}",
+            *FAST,
+        )
         assert trained.returncode == 0, trained.stderr
         state = torch.load(run / "checkpoint.pt", weights_only=True)
         # phi is frozen: the autoencoder's weights are exactly the pre-trained ones
         for key, value in saved["autoencoder"].items():
             torch.testing.assert_close(state["model"][f"autoencoder.{key}"], value, rtol=0, atol=0)
-        assert any(not torch.equal(state["model"][f"omega_net.{k}"], v) for k, v in saved["omega"].items())  # omega keeps learning
-    missing = usfnav("train", "--agent", "usf-ma", "--scenes", str(tiny_dir), "--frames", "100", "--out", str(tmp_path / "x"), *FAST)
+        assert any(
+            not torch.equal(state["model"][f"omega_net.{k}"], v) for k, v in saved["omega"].items()
+        )  # omega keeps learning
+    missing = usfnav(
+        "train", "--agent", "usf-ma", "--scenes", str(tiny_dir), "--frames", "100", "--out", str(tmp_path / "x"), *FAST
+    )
     assert missing.returncode == 2 and "usfnav pretrain" in missing.stderr

@@ -22,7 +22,9 @@ class LossWeights:
     info_budget: float = 0.2  # I_c of the variational bottleneck
 
 
-def discounted_returns(rewards: torch.Tensor, done: torch.Tensor, bootstrap: torch.Tensor, gamma: float) -> torch.Tensor:
+def discounted_returns(
+    rewards: torch.Tensor, done: torch.Tensor, bootstrap: torch.Tensor, gamma: float
+) -> torch.Tensor:
     """n-step returns R_t = r_t + gamma R_{t+1}, cut where an episode ended; (T, B, ...) in, same out.
 
     ``done[t]`` marks that the step from t ended the episode (goal or time-limit terminal), so nothing
@@ -38,16 +40,30 @@ def discounted_returns(rewards: torch.Tensor, done: torch.Tensor, bootstrap: tor
     return returns
 
 
-def successor_returns(next_phi: torch.Tensor, done: torch.Tensor, bootstrap_psi: torch.Tensor, gamma: float) -> torch.Tensor:
+def successor_returns(
+    next_phi: torch.Tensor, done: torch.Tensor, bootstrap_psi: torch.Tensor, gamma: float
+) -> torch.Tensor:
     """R_psi(t) = phi(s_{t+1}) + gamma R_psi(t+1): phi of the next state, the goal's included at a terminal."""
     return discounted_returns(next_phi, done, bootstrap_psi, gamma)
 
 
-def vtrace_targets(behaviour_logits: torch.Tensor, target_logits: torch.Tensor, actions: torch.Tensor, rewards: torch.Tensor, discounts: torch.Tensor, values: torch.Tensor, bootstrap: torch.Tensor, rho_bar: float = 1.0, c_bar: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
+def vtrace_targets(
+    behaviour_logits: torch.Tensor,
+    target_logits: torch.Tensor,
+    actions: torch.Tensor,
+    rewards: torch.Tensor,
+    discounts: torch.Tensor,
+    values: torch.Tensor,
+    bootstrap: torch.Tensor,
+    rho_bar: float = 1.0,
+    c_bar: float = 1.0,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """V-trace (Espeholt et al. 2018, Eq. 1) for (T, B) rollouts: the value targets v_s and the policy
     advantages rho_s (r_s + gamma v_{s+1} - V(x_s)). ``discounts`` is gamma where the episode goes on and 0
     where it ended. On-policy (equal logits) both reduce to the n-step return and R - V."""
-    log_rho = F.log_softmax(target_logits, -1).gather(-1, actions[..., None]).squeeze(-1) - F.log_softmax(behaviour_logits, -1).gather(-1, actions[..., None]).squeeze(-1)
+    log_rho = F.log_softmax(target_logits, -1).gather(-1, actions[..., None]).squeeze(-1) - F.log_softmax(
+        behaviour_logits, -1
+    ).gather(-1, actions[..., None]).squeeze(-1)
     rho = log_rho.exp()
     clipped_rho, c = rho.clamp(max=rho_bar), rho.clamp(max=c_bar)
     next_values = torch.cat([values[1:], bootstrap[None]], dim=0)
@@ -72,20 +88,36 @@ class LossTerms:
     kl: torch.Tensor | None
 
     def scalars(self) -> dict[str, float]:
-        out = {"loss": self.total.item(), "policy_loss": self.policy.item(), "value_loss": self.value.item(), "entropy": self.entropy.item(), "sf_loss": self.successor.item()}
+        out = {
+            "loss": self.total.item(),
+            "policy_loss": self.policy.item(),
+            "value_loss": self.value.item(),
+            "entropy": self.entropy.item(),
+            "sf_loss": self.successor.item(),
+        }
         if self.kl is not None:
             out["kl"] = self.kl.item()
         return out
 
 
-def policy_loss(logits: torch.Tensor, actions: torch.Tensor, advantage: torch.Tensor, entropy_weight: float) -> tuple[torch.Tensor, torch.Tensor]:
+def policy_loss(
+    logits: torch.Tensor, actions: torch.Tensor, advantage: torch.Tensor, entropy_weight: float
+) -> tuple[torch.Tensor, torch.Tensor]:
     """-sum[log pi(a) * advantage + entropy_weight * H(pi)], and the per-sample entropy."""
     log_probs = F.log_softmax(logits, dim=1)
     entropy = -(log_probs.exp() * log_probs).sum(dim=1)
     return -(log_probs.gather(1, actions[:, None]).squeeze(1) * advantage + entropy_weight * entropy).sum(), entropy
 
 
-def a3c_loss(out: AgentOutput, actions: torch.Tensor, returns: torch.Tensor, weights: LossWeights, sf_returns: torch.Tensor | None = None, beta: float = 0.0, advantage: torch.Tensor | None = None) -> LossTerms:
+def a3c_loss(
+    out: AgentOutput,
+    actions: torch.Tensor,
+    returns: torch.Tensor,
+    weights: LossWeights,
+    sf_returns: torch.Tensor | None = None,
+    beta: float = 0.0,
+    advantage: torch.Tensor | None = None,
+) -> LossTerms:
     """The combined loss on flattened (T*B) samples: policy with entropy, value, SF regression, bottleneck.
 
     The policy's advantage is R - V unless one is given (V-trace's importance-weighted one)."""
@@ -107,13 +139,32 @@ def dual_ascent_beta(beta: float, kl: float, info_budget: float, step: float) ->
     return max(0.0, beta + step * (kl - info_budget))
 
 
-def psi_advantage(next_phi: torch.Tensor, next_psi: torch.Tensor, psi: torch.Tensor, omega: torch.Tensor, done: torch.Tensor, gamma: float) -> torch.Tensor:
+def psi_advantage(
+    next_phi: torch.Tensor,
+    next_psi: torch.Tensor,
+    psi: torch.Tensor,
+    omega: torch.Tensor,
+    done: torch.Tensor,
+    gamma: float,
+) -> torch.Tensor:
     """usf-ma's A_psi = [phi(s_{t+1}) + gamma psi(s_{t+1}) - psi(s_t)] . omega, no bootstrap at a terminal."""
     keep = (~done).to(next_psi.dtype)[:, None]
     return ((next_phi + gamma * keep * next_psi - psi) * omega).sum(dim=1)
 
 
-def pretrained_successor_loss(out: AgentOutput, actions: torch.Tensor, rewards: torch.Tensor, next_phi: torch.Tensor, next_psi: torch.Tensor, done: torch.Tensor, returns: torch.Tensor, sf_returns: torch.Tensor, weights: LossWeights, gamma: float, hybrid_lambda: float | None) -> LossTerms:
+def pretrained_successor_loss(
+    out: AgentOutput,
+    actions: torch.Tensor,
+    rewards: torch.Tensor,
+    next_phi: torch.Tensor,
+    next_psi: torch.Tensor,
+    done: torch.Tensor,
+    returns: torch.Tensor,
+    sf_returns: torch.Tensor,
+    weights: LossWeights,
+    gamma: float,
+    hybrid_lambda: float | None,
+) -> LossTerms:
     """usf-ma (Algorithm 12) and, with ``hybrid_lambda``, usf-hybrid (Algorithm 13), on flattened samples.
 
     A_psi = [phi(s_{t+1}) + gamma psi(s_{t+1}) - psi(s_t)] . omega, the successor-feature TD error seen

@@ -99,12 +99,17 @@ def init_uniform(module: nn.Module) -> nn.Module:
 
 def conv_tower(channels: int) -> nn.Sequential:
     """Stacked 110x110 frames -> 3200 values: the CNN agents' convolutions (8x8/4 32, 4x4/2 64, 3x3/2 128)."""
-    return init_uniform(nn.Sequential(
-        nn.Conv2d(channels, 32, 8, 4), nn.LeakyReLU(0.2),
-        nn.Conv2d(32, 64, 4, 2), nn.LeakyReLU(0.2),
-        nn.Conv2d(64, 128, 3, 2), nn.LeakyReLU(0.2),
-        nn.Flatten(),
-    ))
+    return init_uniform(
+        nn.Sequential(
+            nn.Conv2d(channels, 32, 8, 4),
+            nn.LeakyReLU(0.2),
+            nn.Conv2d(32, 64, 4, 2),
+            nn.LeakyReLU(0.2),
+            nn.Conv2d(64, 128, 3, 2),
+            nn.LeakyReLU(0.2),
+            nn.Flatten(),
+        )
+    )
 
 
 class ZhuCNN(Zhu):
@@ -113,7 +118,9 @@ class ZhuCNN(Zhu):
     def __init__(self, feature_dim: int, history: int, num_scenes: int, side: int = 110):
         super().__init__(1, 1, num_scenes)
         if feature_dim != side * side:
-            raise ValueError(f"zhu-cnn reads {side}x{side} grey frames ({side * side} values), the input table has {feature_dim}")
+            raise ValueError(
+                f"zhu-cnn reads {side}x{side} grey frames ({side * side} values), the input table has {feature_dim}"
+            )
         self.side = side
         self.conv = conv_tower(history)
         with torch.no_grad():
@@ -245,9 +252,15 @@ class PretrainedSuccessor(nn.Module):
         from common.agents.pretrain import OmegaNetwork, StateAutoencoder
 
         if pretrained is None:
-            raise ValueError("usf-ma and usf-hybrid need a pre-trained phi and omega: run `usfnav pretrain` and pass --set pretrained=FILE")
+            raise ValueError(
+                "usf-ma and usf-hybrid need a pre-trained phi and omega: run `usfnav pretrain` and pass --set "
+                "pretrained=FILE"
+            )
         if pretrained["history"] != history:
-            raise ValueError(f"the pre-trained representation stacks {pretrained['history']} frames, the config asks for history {history}")
+            raise ValueError(
+                f"the pre-trained representation stacks {pretrained['history']} frames, the config asks for history "
+                f"{history}"
+            )
         self.autoencoder = StateAutoencoder(history, int(math.isqrt(feature_dim)))
         self.autoencoder.load_state_dict(pretrained["autoencoder"])
         self.autoencoder.requires_grad_(False)
@@ -269,7 +282,9 @@ class PretrainedSuccessor(nn.Module):
         return AgentOutput(logits, value, psi, phi_state, None, omega)
 
 
-def build_network(agent: str, feature_dim: int, history: int, num_scenes: int, pretrained: dict | None = None) -> nn.Module:
+def build_network(
+    agent: str, feature_dim: int, history: int, num_scenes: int, pretrained: dict | None = None
+) -> nn.Module:
     """The network of an agent, by its name; `pretrained` is what `usfnav pretrain` saved."""
     if agent == "zhu":
         return Zhu(feature_dim, history, num_scenes)

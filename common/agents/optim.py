@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Iterable
+from collections.abc import Iterable
 
 import torch
 
@@ -19,7 +19,7 @@ class SharedRMSProp:
         self.alpha, self.eps = alpha, eps
         self.square_avg = [torch.ones_like(p) for p in self.params]
 
-    def share_memory(self) -> "SharedRMSProp":
+    def share_memory(self) -> SharedRMSProp:
         for s in self.square_avg:
             s.share_memory_()
         return self

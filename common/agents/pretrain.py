@@ -20,6 +20,7 @@ from common.env.expert import ShortestPathExpert
 from common.env.rules import REWARD_SCHEMES
 from common.scenes.format import Scene
 
+
 class StateAutoencoder(nn.Module):
     def __init__(self, history: int, side: int = 110):
         super().__init__()
@@ -27,13 +28,21 @@ class StateAutoencoder(nn.Module):
             raise ValueError("the autoencoder is laid out for 110x110 frames")
         self.history, self.side = history, side
         self.encoder = init_uniform(nn.Sequential(conv_tower(history), nn.Linear(3200, HIDDEN)))
-        self.decoder = init_uniform(nn.Sequential(
-            nn.Linear(HIDDEN, 3200), nn.LeakyReLU(0.2), nn.Unflatten(1, (128, 5, 5)),
-            nn.ConvTranspose2d(128, 64, 3, 2, output_padding=1), nn.LeakyReLU(0.2),
-            nn.ConvTranspose2d(64, 32, 4, 2), nn.LeakyReLU(0.2),
-            nn.ConvTranspose2d(32, history, 8, 4, output_padding=2),
-        ))
-        self.forward_model = init_uniform(nn.Sequential(nn.Linear(HIDDEN + 4, HIDDEN), nn.ReLU(), nn.Linear(HIDDEN, HIDDEN)))
+        self.decoder = init_uniform(
+            nn.Sequential(
+                nn.Linear(HIDDEN, 3200),
+                nn.LeakyReLU(0.2),
+                nn.Unflatten(1, (128, 5, 5)),
+                nn.ConvTranspose2d(128, 64, 3, 2, output_padding=1),
+                nn.LeakyReLU(0.2),
+                nn.ConvTranspose2d(64, 32, 4, 2),
+                nn.LeakyReLU(0.2),
+                nn.ConvTranspose2d(32, history, 8, 4, output_padding=2),
+            )
+        )
+        self.forward_model = init_uniform(
+            nn.Sequential(nn.Linear(HIDDEN + 4, HIDDEN), nn.ReLU(), nn.Linear(HIDDEN, HIDDEN))
+        )
         self.inverse_model = init_uniform(nn.Sequential(nn.Linear(2 * HIDDEN, HIDDEN), nn.ReLU(), nn.Linear(HIDDEN, 4)))
 
     def phi(self, frames: torch.Tensor) -> torch.Tensor:
@@ -59,7 +68,9 @@ class OmegaNetwork(nn.Module):
     def __init__(self, history: int, side: int = 110):
         super().__init__()
         self.history, self.side = history, side
-        self.net = init_uniform(nn.Sequential(conv_tower(history), nn.Linear(3200, HIDDEN), nn.ReLU(), nn.Linear(HIDDEN, HIDDEN)))
+        self.net = init_uniform(
+            nn.Sequential(conv_tower(history), nn.Linear(3200, HIDDEN), nn.ReLU(), nn.Linear(HIDDEN, HIDDEN))
+        )
 
     def forward(self, goal_frames: torch.Tensor) -> torch.Tensor:
         return self.net(goal_frames.view(goal_frames.shape[0], self.history, self.side, self.side))
@@ -89,7 +100,18 @@ def expert_transitions(scenes: list[Scene], tasks: list[tuple[int, int]], histor
     return {k: np.asarray(v) for k, v in rows.items()}
 
 
-def pretrain(scenes: list[Scene], tasks: list[tuple[int, int]], tables: list[np.ndarray], history: int, steps: int, batch: int = 64, lr: float = 1e-3, seed: int = 0, device: str = "cpu", quiet: bool = False) -> dict:
+def pretrain(
+    scenes: list[Scene],
+    tasks: list[tuple[int, int]],
+    tables: list[np.ndarray],
+    history: int,
+    steps: int,
+    batch: int = 64,
+    lr: float = 1e-3,
+    seed: int = 0,
+    device: str = "cpu",
+    quiet: bool = False,
+) -> dict:
     """Train the autoencoder (Eq. 6.4) and omega (Eq. 6.6) on expert rollouts; returns a checkpoint dict."""
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
@@ -100,7 +122,7 @@ def pretrain(scenes: list[Scene], tasks: list[tuple[int, int]], tables: list[np.
     optimiser = torch.optim.Adam(list(autoencoder.parameters()) + list(omega.parameters()), lr=lr)
     gather = lambda key, idx: table[torch.from_numpy(data[key][idx] + offsets[data["scene"][idx]][:, None]).to(device)]  # noqa: E731
     history_of_losses = []
-    for step in tqdm(range(steps), desc="pretraining phi and omega", unit="step", disable=quiet):
+    for _ in tqdm(range(steps), desc="pretraining phi and omega", unit="step", disable=quiet):
         idx = rng.integers(len(data["action"]), size=batch)
         state, next_state, goal = gather("state", idx), gather("next", idx), gather("goal", idx)
         action = torch.from_numpy(data["action"][idx]).to(device)

@@ -11,12 +11,16 @@ Entities:
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import rerun.blueprint as rrb
 
 CURVES = ("length", "reward", "max_value")
-CURVE_TITLES = {"length": "Episode length (thin: optimal)", "reward": "Episode reward", "max_value": "Max value per episode"}
+CURVE_TITLES = {
+    "length": "Episode length (thin: optimal)",
+    "reward": "Episode reward",
+    "max_value": "Max value per episode",
+}
 FLEET_EVENTS = "/fleet/events"
 
 
@@ -28,9 +32,30 @@ def dashboard_blueprint(scenes: Sequence[str], views: Sequence[str] = (), vusfa:
     """Maps and first-person views on top; per-goal curves, learner curves and the fleet below.
     `views` are the `/view/...` entities of traced environments known so far."""
     maps = rrb.Tabs(*[rrb.Spatial2DView(origin=f"/map/{scene}", name=f"Map: {scene}") for scene in scenes], name="Maps")
-    seen = [rrb.Horizontal(rrb.Spatial2DView(origin=f"{view}/observation", name=f"{view.removeprefix('/view/')} sees"), rrb.Spatial2DView(origin=f"{view}/goal", name="its goal"), name=view.removeprefix("/view/")) for view in views]
+    seen = [
+        rrb.Horizontal(
+            rrb.Spatial2DView(origin=f"{view}/observation", name=f"{view.removeprefix('/view/')} sees"),
+            rrb.Spatial2DView(origin=f"{view}/goal", name="its goal"),
+            name=view.removeprefix("/view/"),
+        )
+        for view in views
+    ]
     top = rrb.Horizontal(maps, rrb.Tabs(*seen, name="Views"), column_shares=[3, 2]) if seen else maps
-    curves = rrb.Tabs(*[rrb.Grid(*[rrb.TimeSeriesView(origin=f"/curves/{curve}/{scene}", name=f"{scene}: {CURVE_TITLES[curve].lower()}") for scene in scenes], name=CURVE_TITLES[curve]) for curve in CURVES], name="Goals")
+    curves = rrb.Tabs(
+        *[
+            rrb.Grid(
+                *[
+                    rrb.TimeSeriesView(
+                        origin=f"/curves/{curve}/{scene}", name=f"{scene}: {CURVE_TITLES[curve].lower()}"
+                    )
+                    for scene in scenes
+                ],
+                name=CURVE_TITLES[curve],
+            )
+            for curve in CURVES
+        ],
+        name="Goals",
+    )
     learner = [
         rrb.TimeSeriesView(origin="/learner/loss", name="Losses"),
         rrb.TimeSeriesView(origin="/learner/entropy", name="Entropy"),
@@ -41,8 +66,14 @@ def dashboard_blueprint(scenes: Sequence[str], views: Sequence[str] = (), vusfa:
     if vusfa:
         learner.append(rrb.TimeSeriesView(origin="/learner/vusfa", name="beta and KL"))
     fleet = rrb.Vertical(
-        rrb.Horizontal(rrb.TimeSeriesView(origin="/fleet/frames_per_second", name="Actor frames/s"), rrb.TimeSeriesView(origin="/fleet/last_seen_seconds", name="Seconds since last seen")),
-        rrb.Horizontal(rrb.TimeSeriesView(origin="/fleet/actors_alive", name="Actors alive"), rrb.TextLogView(origin=FLEET_EVENTS, name="Joins and leaves")),
+        rrb.Horizontal(
+            rrb.TimeSeriesView(origin="/fleet/frames_per_second", name="Actor frames/s"),
+            rrb.TimeSeriesView(origin="/fleet/last_seen_seconds", name="Seconds since last seen"),
+        ),
+        rrb.Horizontal(
+            rrb.TimeSeriesView(origin="/fleet/actors_alive", name="Actors alive"),
+            rrb.TextLogView(origin=FLEET_EVENTS, name="Joins and leaves"),
+        ),
         name="Fleet",
     )
     return rrb.Blueprint(

@@ -37,7 +37,10 @@ def read_episodes(run: Path) -> dict[str, dict[int, dict[str, np.ndarray]]]:
                     columns[row["scene"]][row["goal"]][key].append(row[key])
     if not columns:
         raise ValueError(f"{path} holds no finished episodes yet")
-    return {s: {g: {k: np.asarray(v, dtype=float) for k, v in cols.items()} for g, cols in goals.items()} for s, goals in columns.items()}
+    return {
+        s: {g: {k: np.asarray(v, dtype=float) for k, v in cols.items()} for g, cols in goals.items()}
+        for s, goals in columns.items()
+    }
 
 
 def smooth(values: np.ndarray, window: int) -> np.ndarray:
@@ -58,7 +61,9 @@ def plot_run(run: Path, out: Path | None = None, window: int = 20) -> Path:
         raise ValueError(f"--smooth must be at least 1, got {window}")
     episodes = read_episodes(run)
     scenes = sorted(episodes)
-    fig, axes = plt.subplots(len(ROWS), len(scenes), figsize=(max(6.0, 4.2 * len(scenes)), 8.5), squeeze=False, sharex="col")
+    fig, axes = plt.subplots(
+        len(ROWS), len(scenes), figsize=(max(6.0, 4.2 * len(scenes)), 8.5), squeeze=False, sharex="col"
+    )
     for col, scene in enumerate(scenes):
         for g, (goal, cols) in enumerate(sorted(episodes[scene].items())):
             colour = f"C{g % 10}"
@@ -72,7 +77,11 @@ def plot_run(run: Path, out: Path | None = None, window: int = 20) -> Path:
         axes[0, col].set_yscale("log")
         axes[-1, col].set_xlabel("frames")
         axes[0, col].legend(fontsize=7, ncol=2)
-    fig.suptitle(f"{Path(run).resolve().name}: per-goal training curves\n(mean of the last {window} episodes; dashed: optimal length from the same starts)", fontsize=10)
+    fig.suptitle(
+        f"{Path(run).resolve().name}: per-goal training curves\n(mean of the last {window} episodes; dashed: optimal "
+        "length from the same starts)",
+        fontsize=10,
+    )
     fig.tight_layout()
     out = Path(out) if out else Path(run) / "curves.png"
     fig.savefig(out, dpi=110)

@@ -15,8 +15,9 @@ import queue
 import socket
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import rerun as rr
 
@@ -107,7 +108,9 @@ class Recorder:
 
     def problems(self) -> str | None:
         """What went wrong while logging, in one line, or None."""
-        parts = ([f"{self.dropped:,} events dropped (queue full)"] if self.dropped else []) + (["errors: " + "; ".join(self.errors)] if self.errors else [])
+        parts = ([f"{self.dropped:,} events dropped (queue full)"] if self.dropped else []) + (
+            ["errors: " + "; ".join(self.errors)] if self.errors else []
+        )
         return ", ".join(parts) or None
 
     def _put(self, event: tuple) -> None:
@@ -139,7 +142,10 @@ class Recorder:
             return
         if kind == "columns":
             _, entity, times, values = event
-            indexes = [rr.TimeColumn(name, timestamp=v) if name == "wall" else rr.TimeColumn(name, sequence=v) for name, v in times.items()]
+            indexes = [
+                rr.TimeColumn(name, timestamp=v) if name == "wall" else rr.TimeColumn(name, sequence=v)
+                for name, v in times.items()
+            ]
             self.stream.send_columns(entity, indexes=indexes, columns=rr.Scalars.columns(scalars=values))
             return
         if kind == "call":

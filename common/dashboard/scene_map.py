@@ -19,7 +19,16 @@ OBSTACLE = (120, 120, 128)
 OUTSIDE = (60, 60, 66)
 WALL = (20, 20, 24)
 GOAL = (230, 60, 40)
-EPISODE_COLOURS = ((31, 119, 180), (255, 127, 14), (44, 160, 44), (148, 103, 189), (23, 190, 207), (188, 189, 34), (227, 119, 194), (140, 86, 75))
+EPISODE_COLOURS = (
+    (31, 119, 180),
+    (255, 127, 14),
+    (44, 160, 44),
+    (148, 103, 189),
+    (23, 190, 207),
+    (188, 189, 34),
+    (227, 119, 194),
+    (140, 86, 75),
+)
 ARROW_LENGTH = 0.45  # in cells
 
 
@@ -63,7 +72,12 @@ class SceneMap:
         """Segments (2, 2) in map coordinates on every edge between a free cell and a blocked one."""
         free = self.free.T[::-1]
         segments = []
-        for (dr, dc), (a, b) in (((0, 1), ((1, 0), (1, 1))), ((0, -1), ((0, 0), (0, 1))), ((1, 0), ((0, 1), (1, 1))), ((-1, 0), ((0, 0), (1, 0)))):
+        for (dr, dc), (a, b) in (
+            ((0, 1), ((1, 0), (1, 1))),
+            ((0, -1), ((0, 0), (0, 1))),
+            ((1, 0), ((0, 1), (1, 1))),
+            ((-1, 0), ((0, 0), (1, 0))),
+        ):
             blocked_beside = free & ~np.roll(free, shift=(-dr, -dc), axis=(0, 1))
             for r, c in zip(*np.nonzero(blocked_beside)):
                 segments.append(np.array([[c + a[0], r + a[1]], [c + b[0], r + b[1]]], dtype=np.float32))
@@ -73,5 +87,11 @@ class SceneMap:
         """The static map: the occupancy image, walls and the training goals."""
         goal_xy = self.to_map(self.scene.location[goals]) if goals else np.zeros((0, 2), np.float32)
         recorder.log(f"{entity}/occupancy", rr.Image(self.image(), draw_order=-10.0), static=True)
-        recorder.log(f"{entity}/walls", rr.LineStrips2D(self.walls(), colors=[WALL], radii=0.04, draw_order=2.0), static=True)
-        recorder.log(f"{entity}/goals", rr.Points2D(goal_xy, radii=0.3, colors=[GOAL], labels=[f"goal {g}" for g in goals], draw_order=3.0), static=True)
+        recorder.log(
+            f"{entity}/walls", rr.LineStrips2D(self.walls(), colors=[WALL], radii=0.04, draw_order=2.0), static=True
+        )
+        recorder.log(
+            f"{entity}/goals",
+            rr.Points2D(goal_xy, radii=0.3, colors=[GOAL], labels=[f"goal {g}" for g in goals], draw_order=3.0),
+            static=True,
+        )

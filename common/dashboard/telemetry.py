@@ -13,8 +13,8 @@ import hashlib
 import json
 import os
 import threading
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Callable, Sequence
 
 import rerun as rr
 
@@ -51,8 +51,17 @@ def _new_recording_path(out: Path) -> Path:
 class RunTelemetry:
     """The trainer's side: scene maps, per-goal curves, learner scalars, the fleet, metrics.jsonl."""
 
-    def __init__(self, config: TrainConfig, scenes: Sequence[Scene], tasks: Sequence[tuple[int, int]], out: Path, run: str, serve_on: str | None = "127.0.0.1",
-                 save_remote: bool = False, log: Callable[[str], None] = print):
+    def __init__(
+        self,
+        config: TrainConfig,
+        scenes: Sequence[Scene],
+        tasks: Sequence[tuple[int, int]],
+        out: Path,
+        run: str,
+        serve_on: str | None = "127.0.0.1",
+        save_remote: bool = False,
+        log: Callable[[str], None] = print,
+    ):
         """`serve_on`: the interface of the rerun gRPC server (None: none). `save_remote`: the recording
         also receives other processes' streams (the actors'), so a saver process writes the file."""
         self.scenes = [s.name for s in scenes]
@@ -71,13 +80,27 @@ class RunTelemetry:
                 port = port_or_free(serve_on, config.dashboard_port)
                 if config.dashboard_port and port != config.dashboard_port:
                     log(f"dashboard: port {config.dashboard_port} is taken on {serve_on}; serving on {port}")
-                sinks.append(rr.GrpcServerSink(bind_ip=serve_on, port=port, server_memory_limit=config.dashboard_memory))
+                sinks.append(
+                    rr.GrpcServerSink(bind_ip=serve_on, port=port, server_memory_limit=config.dashboard_memory)
+                )
                 self.url = grpc_url(serve_on, port)
             stream.set_sinks(*sinks, default_blueprint=self.blueprint())
             if save_remote:
-                self.saver = RecordingSaver(grpc_url("127.0.0.1" if serve_on in ("0.0.0.0", "::") else serve_on, port), self.recording)
+                self.saver = RecordingSaver(
+                    grpc_url("127.0.0.1" if serve_on in ("0.0.0.0", "::") else serve_on, port), self.recording
+                )
             partial = out / f"{SERVER_FILE}.partial"
-            partial.write_text(json.dumps({"url": self.url, "recording_id": self.recording_id, "pid": os.getpid(), "recording": str(self.recording)}, indent=2))
+            partial.write_text(
+                json.dumps(
+                    {
+                        "url": self.url,
+                        "recording_id": self.recording_id,
+                        "pid": os.getpid(),
+                        "recording": str(self.recording),
+                    },
+                    indent=2,
+                )
+            )
             os.replace(partial, out / SERVER_FILE)
         self.recorder = Recorder(stream, out / METRICS_FILE)
         self.pending: list[tuple] = []
@@ -95,8 +118,16 @@ class RunTelemetry:
         """One colour per goal across its curves; its optimal length as a thin line of the same colour."""
         colour = EPISODE_COLOURS[k % len(EPISODE_COLOURS)]
         for curve in CURVES:
-            self.recorder.log(curve_entity(curve, scene, goal), rr.SeriesLines(colors=[colour], names=[f"goal {goal}"], widths=[2.0]), static=True)
-        self.recorder.log(f"{curve_entity('length', scene, goal)}/optimal", rr.SeriesLines(colors=[colour], names=[f"goal {goal} optimal"], widths=[0.75]), static=True)
+            self.recorder.log(
+                curve_entity(curve, scene, goal),
+                rr.SeriesLines(colors=[colour], names=[f"goal {goal}"], widths=[2.0]),
+                static=True,
+            )
+        self.recorder.log(
+            f"{curve_entity('length', scene, goal)}/optimal",
+            rr.SeriesLines(colors=[colour], names=[f"goal {goal} optimal"], widths=[0.75]),
+            static=True,
+        )
 
     def blueprint(self):
         return dashboard_blueprint(self.scenes, self.views, self.vusfa)
@@ -109,7 +140,9 @@ class RunTelemetry:
             blueprint = self.blueprint()
             self.recorder.call(lambda stream: stream.send_blueprint(blueprint, make_active=True, make_default=True))
 
-    def episode(self, scene: str, goal: int, length: int, shortest: int, reward: float, max_value: float, times: dict) -> None:
+    def episode(
+        self, scene: str, goal: int, length: int, shortest: int, reward: float, max_value: float, times: dict
+    ) -> None:
         """Kept until the next `flush`: workers call this for every finished episode."""
         with self.pending_lock:
             self.pending.append((scene, goal, length, shortest, reward, max_value, times))
@@ -128,7 +161,21 @@ class RunTelemetry:
             for column, curve in ((2, "length"), (4, "reward"), (5, "max_value")):
                 self.recorder.columns(curve_entity(curve, scene, goal), times, [e[column] for e in episodes])
             self.recorder.columns(f"{curve_entity('length', scene, goal)}/optimal", times, [e[3] for e in episodes])
-        self.recorder.rows([{"kind": "episode", **e[6], "scene": e[0], "goal": e[1], "length": e[2], "shortest": e[3], "reward": e[4], "max_value": e[5]} for e in pending])
+        self.recorder.rows(
+            [
+                {
+                    "kind": "episode",
+                    **e[6],
+                    "scene": e[0],
+                    "goal": e[1],
+                    "length": e[2],
+                    "shortest": e[3],
+                    "reward": e[4],
+                    "max_value": e[5],
+                }
+                for e in pending
+            ]
+        )
 
     def scalars(self, values: dict[str, float | None], times: dict) -> None:
         """Learner scalars by their path under /learner, such as `loss/policy`."""
@@ -138,7 +185,10 @@ class RunTelemetry:
         def build():
             out = [("/fleet/actors_alive", rr.Scalars(alive))]
             for name, a in actors.items():
-                out += [(f"/fleet/frames_per_second/{name}", rr.Scalars(a["frames_per_second"])), (f"/fleet/last_seen_seconds/{name}", rr.Scalars(a["last_seen_seconds"]))]
+                out += [
+                    (f"/fleet/frames_per_second/{name}", rr.Scalars(a["frames_per_second"])),
+                    (f"/fleet/last_seen_seconds/{name}", rr.Scalars(a["last_seen_seconds"])),
+                ]
             return out
 
         self.recorder.log("/fleet", build, times)
@@ -161,7 +211,9 @@ class RunTelemetry:
         return f"dashboard: {problems}" if problems else None
 
 
-def actor_recorder(url: str, run_recording_id: str, connect: Sequence[str], log: Callable[[str], None]) -> Recorder | None:
+def actor_recorder(
+    url: str, run_recording_id: str, connect: Sequence[str], log: Callable[[str], None]
+) -> Recorder | None:
     """A recorder that streams to the learner's rerun server, or None (with one line saying why) when
     that server cannot be reached from this host: a sink that cannot connect would only cost time."""
     host, port = url_address(url)
@@ -169,7 +221,10 @@ def actor_recorder(url: str, run_recording_id: str, connect: Sequence[str], log:
         host = endpoint_host(connect[0])
         url = grpc_url(host, port)
     if not reachable(host, port):
-        log(f"dashboard: the learner's rerun server {url} cannot be reached from here; this actor logs no trajectories (set the learner's dashboard interface with its --listen)")
+        log(
+            f"dashboard: the learner's rerun server {url} cannot be reached from here; this actor logs no "
+            "trajectories (set the learner's dashboard interface with its --listen)"
+        )
         return None
     stream = rr.RecordingStream(APP_ID, recording_id=run_recording_id)
     stream.set_sinks(rr.GrpcSink(url))

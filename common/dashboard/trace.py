@@ -15,7 +15,7 @@ frame to `/view/<who>/env<i>/goal` once. Frames are read from the scene file in 
 from __future__ import annotations
 
 import time
-from typing import Sequence
+from collections.abc import Sequence
 
 import h5py
 import numpy as np
@@ -45,7 +45,15 @@ def has_observations(scene: Scene) -> bool:
 
 
 class EnvTracer:
-    def __init__(self, recorder: Recorder, env: VectorNavigationEnv, scenes: Sequence[Scene], who: str, envs: int, image_every: int):
+    def __init__(
+        self,
+        recorder: Recorder,
+        env: VectorNavigationEnv,
+        scenes: Sequence[Scene],
+        who: str,
+        envs: int,
+        image_every: int,
+    ):
         self.recorder, self.env, self.scenes, self.who, self.image_every = recorder, env, list(scenes), who, image_every
         self.traced = list(range(min(envs, env.num_envs)))
         self.maps = {int(s): SceneMap(self.scenes[s]) for s in {int(env.scene_index[i]) for i in self.traced}}
@@ -75,7 +83,11 @@ class EnvTracer:
     def _log_start(self, i: int, times: dict) -> None:
         start, colour = self.paths[i][0], episode_colour(self.episodes[i])
         scene_map, location = self.maps[int(self.env.scene_index[i])], self.env.location
-        self.recorder.log(f"{self._entity(i)}/start", lambda: rr.Points2D(scene_map.to_map(location[[start]]), radii=0.2, colors=[colour], draw_order=4.0), times)
+        self.recorder.log(
+            f"{self._entity(i)}/start",
+            lambda: rr.Points2D(scene_map.to_map(location[[start]]), radii=0.2, colors=[colour], draw_order=4.0),
+            times,
+        )
 
     def step(self, actions: np.ndarray, info: dict, done: np.ndarray, version: int) -> None:
         """Called by the collector after each env step. Only bookkeeping happens here; archetypes are
@@ -100,7 +112,11 @@ class EnvTracer:
                 self._log_start(i, times)
             scene = int(self.env.scene_index[i])
             if image and self.images[scene]:
-                self.recorder.log(f"{view_entity(self.who, i)}/observation", self._frame(scene, int(self.env.local_state(np.array([state]))[0])), times)
+                self.recorder.log(
+                    f"{view_entity(self.who, i)}/observation",
+                    self._frame(scene, int(self.env.local_state(np.array([state]))[0])),
+                    times,
+                )
 
     def _log_current(self, i: int, state: int, times: dict) -> None:
         env, scene_map = self.env, self.maps[int(self.env.scene_index[i])]
@@ -108,8 +124,19 @@ class EnvTracer:
 
         def build():
             points = scene_map.to_map(env.location[tail])
-            return [(f"{entity}/current", rr.LineStrips2D([points], colors=[colour], radii=0.05, draw_order=5.0)),
-                    (f"{entity}/heading", rr.Arrows2D(origins=points[-1:], vectors=(heading(env.rotation[state]) * ARROW_LENGTH)[None], colors=[colour], radii=0.07, draw_order=6.0))]
+            return [
+                (f"{entity}/current", rr.LineStrips2D([points], colors=[colour], radii=0.05, draw_order=5.0)),
+                (
+                    f"{entity}/heading",
+                    rr.Arrows2D(
+                        origins=points[-1:],
+                        vectors=(heading(env.rotation[state]) * ARROW_LENGTH)[None],
+                        colors=[colour],
+                        radii=0.07,
+                        draw_order=6.0,
+                    ),
+                ),
+            ]
 
         self.recorder.log(entity, build, times)
 
@@ -118,7 +145,17 @@ class EnvTracer:
         path, actions = self.paths[i], self.actions[i]
 
         def build():
-            strip = rr.LineStrips2D([scene_map.to_map(env.location[path])], colors=[episode_colour(k)], radii=0.04, draw_order=4.0)
-            return [strip, rr.AnyValues(states=env.local_state(np.array(path, dtype=np.int64)).tolist(), actions=actions, episode=[k], goal=env.local_state(env.goal[i : i + 1]).tolist())]
+            strip = rr.LineStrips2D(
+                [scene_map.to_map(env.location[path])], colors=[episode_colour(k)], radii=0.04, draw_order=4.0
+            )
+            return [
+                strip,
+                rr.AnyValues(
+                    states=env.local_state(np.array(path, dtype=np.int64)).tolist(),
+                    actions=actions,
+                    episode=[k],
+                    goal=env.local_state(env.goal[i : i + 1]).tolist(),
+                ),
+            ]
 
         self.recorder.log(f"{self._entity(i)}/episode/{k % len(EPISODE_COLOURS)}", build, times)

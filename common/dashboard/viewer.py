@@ -14,8 +14,8 @@ import os
 import signal
 import subprocess
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import rerun_cli
 
@@ -49,8 +49,20 @@ class RecordingSaver:
     def __init__(self, url: str, path: Path):
         self.path = path
         self.process = subprocess.Popen(
-            [rerun_binary(), url, "--save", str(path), "--bind", "127.0.0.1", "--port", str(port_or_free("127.0.0.1", 0)), "--hide-welcome-screen"],
-            stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+            [
+                rerun_binary(),
+                url,
+                "--save",
+                str(path),
+                "--bind",
+                "127.0.0.1",
+                "--port",
+                str(port_or_free("127.0.0.1", 0)),
+                "--hide-welcome-screen",
+            ],
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
             start_new_session=True,  # a Ctrl-C in the terminal must not cut the file before the learner's last flush
         )
 
@@ -68,7 +80,11 @@ class RecordingSaver:
         stop_process(self.process, signal.SIGINT)
         if self.path.exists():
             compacted = self.path.with_suffix(".compacting")
-            done = subprocess.run([rerun_binary(), "rrd", "optimize", str(self.path), "-o", str(compacted)], capture_output=True, timeout=300)
+            done = subprocess.run(
+                [rerun_binary(), "rrd", "optimize", str(self.path), "-o", str(compacted)],
+                capture_output=True,
+                timeout=300,
+            )
             if done.returncode == 0 and compacted.exists():
                 os.replace(compacted, self.path)
             else:
@@ -107,14 +123,28 @@ def dashboard_sources(run: Path | None, connect: str | None) -> list[str]:
         return [url]
     files = recording_files(run)
     if not files:
-        raise ValueError(f"--run {run}: no live rerun server and no dashboard*.rrd in the folder (was it run with dashboard = false?)")
+        raise ValueError(
+            f"--run {run}: no live rerun server and no dashboard*.rrd in the folder (was it run with dashboard = "
+            "false?)"
+        )
     return [str(f) for f in files]
 
 
 def viewer_command(sources: list[str], web: bool, web_port: int) -> list[str]:
     if not web:
         return [rerun_binary(), *sources]
-    return [rerun_binary(), "--web-viewer", "--bind", "127.0.0.1", "--web-viewer-port", str(web_port), "--port", str(port_or_free("127.0.0.1", 0)), "--hide-welcome-screen", *sources]
+    return [
+        rerun_binary(),
+        "--web-viewer",
+        "--bind",
+        "127.0.0.1",
+        "--web-viewer-port",
+        str(web_port),
+        "--port",
+        str(port_or_free("127.0.0.1", 0)),
+        "--hide-welcome-screen",
+        *sources,
+    ]
 
 
 def web_address(sources: list[str], web_port: int) -> str:
@@ -124,12 +154,22 @@ def web_address(sources: list[str], web_port: int) -> str:
     return f"http://127.0.0.1:{web_port}/" + (f"?url={quote(live[0], safe='')}" if live else "")
 
 
-def start_viewer(run: Path | None, connect: str | None, web: bool | None, web_port: int = 9090, log: Callable[[str], None] = print) -> subprocess.Popen:
+def start_viewer(
+    run: Path | None, connect: str | None, web: bool | None, web_port: int = 9090, log: Callable[[str], None] = print
+) -> subprocess.Popen:
     """Open the viewer: native where there is a display (unless `web`), else the web viewer on loopback."""
     sources = dashboard_sources(run, connect)
     web = (not has_display()) if web is None else web
     if web:
         web_port = port_or_free("127.0.0.1", web_port)
     command = viewer_command(sources, web, web_port)
-    log(f"dashboard: {'web viewer at ' + web_address(sources, web_port) if web else 'native viewer'} showing {', '.join(sources)}")
-    return subprocess.Popen(command, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL if web else None, stderr=subprocess.DEVNULL if web else None)
+    log(
+        f"dashboard: {'web viewer at ' + web_address(sources, web_port) if web else 'native viewer'} showing "
+        f"{', '.join(sources)}"
+    )
+    return subprocess.Popen(
+        command,
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.DEVNULL if web else None,
+        stderr=subprocess.DEVNULL if web else None,
+    )

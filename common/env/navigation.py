@@ -52,7 +52,10 @@ class NavigationEnv(gym.Env):
         if history < 1:
             raise ValueError("history must be at least 1")
         if not 0 <= feature_sample < self.scene.features.shape[1]:
-            raise ValueError(f"feature_sample {feature_sample} out of range: the scene stores {self.scene.features.shape[1]} per state")
+            raise ValueError(
+                f"feature_sample {feature_sample} out of range: the scene stores {self.scene.features.shape[1]} per "
+                "state"
+            )
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode {render_mode!r} is not supported; use 'rgb_array' or None")
         self.goal = int(goal)
@@ -69,10 +72,12 @@ class NavigationEnv(gym.Env):
         shape = (history, self.scene.feature_dim)
         # Every observation is a row of the scene's feature table, so its range bounds the space.
         low, high = float(self._features.min()), float(self._features.max())
-        self.observation_space = gym.spaces.Dict({
-            "state": gym.spaces.Box(low, high, shape, np.float32),
-            "goal": gym.spaces.Box(low, high, shape, np.float32),
-        })
+        self.observation_space = gym.spaces.Dict(
+            {
+                "state": gym.spaces.Box(low, high, shape, np.float32),
+                "goal": gym.spaces.Box(low, high, shape, np.float32),
+            }
+        )
         self.action_space = gym.spaces.Discrete(NUM_ACTIONS)
         self._goal_obs = np.repeat(self._features[self.goal][None], history, axis=0)
         self.state = -1

@@ -16,7 +16,7 @@ step with a single env reset with ``seed + i``.
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 from gymnasium.utils import seeding

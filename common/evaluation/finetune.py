@@ -9,8 +9,8 @@ frames, logging every episode's length against the frames trained so far.
 from __future__ import annotations
 
 import csv
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Callable, Sequence
 
 import numpy as np
 
@@ -24,7 +24,9 @@ TRIAL_SEEDS = (11, 23, 37, 41, 53)
 CURVE_COLUMNS = ["agent", "trial", "distance", "scene", "goal", "from_goal", "frames", "length", "shortest"]
 
 
-def pick_new_goal(scenes: Sequence[Scene], training: Sequence[tuple[int, int]], distance: str, rng: np.random.Generator) -> tuple[int, int, int]:
+def pick_new_goal(
+    scenes: Sequence[Scene], training: Sequence[tuple[int, int]], distance: str, rng: np.random.Generator
+) -> tuple[int, int, int]:
     """(scene, new goal, the training goal it is near): a state `distance` steps from a training goal, or
     any state that is not a training goal for "random". Never a training goal itself."""
     taken = set(training)
@@ -41,9 +43,26 @@ def pick_new_goal(scenes: Sequence[Scene], training: Sequence[tuple[int, int]], 
     raise ValueError(f"no state is {distance} steps from any training goal")
 
 
-def finetune_trial(checkpoint: dict, scenes: Sequence[Scene], task: tuple[int, int], frames: int, seed: int, out: Path, overrides: dict | None = None) -> list[tuple[int, int, int]]:
+def finetune_trial(
+    checkpoint: dict,
+    scenes: Sequence[Scene],
+    task: tuple[int, int],
+    frames: int,
+    seed: int,
+    out: Path,
+    overrides: dict | None = None,
+) -> list[tuple[int, int, int]]:
     """Fine-tune from the checkpoint on one new goal; returns (frames so far, length, shortest) per episode."""
-    settings = {**checkpoint["config"], "frames": frames, "minutes": 0.0, "target_ratio": 0.0, "seed": seed, "status_seconds": 1e9, "checkpoint_seconds": 1e9, **(overrides or {})}
+    settings = {
+        **checkpoint["config"],
+        "frames": frames,
+        "minutes": 0.0,
+        "target_ratio": 0.0,
+        "seed": seed,
+        "status_seconds": 1e9,
+        "checkpoint_seconds": 1e9,
+        **(overrides or {}),
+    }
     trainer = HogwildTrainer(load_config(None, settings), scenes, [task], out)
     trainer.net.load_state_dict(checkpoint["model"])
     trainer.optimizer.load_state_dict(checkpoint["optimizer"])
@@ -53,8 +72,16 @@ def finetune_trial(checkpoint: dict, scenes: Sequence[Scene], task: tuple[int, i
     return trainer.curve
 
 
-def finetune(checkpoint_path: str | Path, scenes: Sequence[Scene], frames: int, out: str | Path, trials: int = 5, distances: Sequence[str] = DISTANCES,
-             overrides: dict | None = None, log: Callable[[str], None] = print) -> Path:
+def finetune(
+    checkpoint_path: str | Path,
+    scenes: Sequence[Scene],
+    frames: int,
+    out: str | Path,
+    trials: int = 5,
+    distances: Sequence[str] = DISTANCES,
+    overrides: dict | None = None,
+    log: Callable[[str], None] = print,
+) -> Path:
     """Every (trial, distance) fine-tuning run; writes and returns curves.csv."""
     checkpoint = load_checkpoint(checkpoint_path)
     check_scenes(checkpoint, scenes, checkpoint_path)
@@ -69,11 +96,21 @@ def finetune(checkpoint_path: str | Path, scenes: Sequence[Scene], frames: int, 
     rows = []
     for trial, seed in enumerate(TRIAL_SEEDS[:trials]):
         for distance in distances:
-            s, goal, near = pick_new_goal(scenes, training, distance, np.random.default_rng([seed, DISTANCES.index(distance)]))
-            curve = finetune_trial(checkpoint, scenes, (s, goal), frames, seed, out / "runs" / f"trial{trial}-d{distance}", overrides)
-            rows += [[checkpoint["agent"], trial, distance, scenes[s].name, goal, near, f, length, shortest] for f, length, shortest in curve]
+            s, goal, near = pick_new_goal(
+                scenes, training, distance, np.random.default_rng([seed, DISTANCES.index(distance)])
+            )
+            curve = finetune_trial(
+                checkpoint, scenes, (s, goal), frames, seed, out / "runs" / f"trial{trial}-d{distance}", overrides
+            )
+            rows += [
+                [checkpoint["agent"], trial, distance, scenes[s].name, goal, near, f, length, shortest]
+                for f, length, shortest in curve
+            ]
             tail = [length / max(shortest, 1) for _, length, shortest in curve[-20:]]
-            log(f"trial {trial} distance {distance}: {scenes[s].name} goal {goal} (near training goal {near}), {len(curve)} episodes; last 20 at {np.mean(tail) if tail else float('nan'):.2f}x the shortest path")
+            log(
+                f"trial {trial} distance {distance}: {scenes[s].name} goal {goal} (near training goal {near}), "
+                f"{len(curve)} episodes; last 20 at {np.mean(tail) if tail else float('nan'):.2f}x the shortest path"
+            )
     path = out / "curves.csv"
     with open(path, "w", newline="") as f:
         writer = csv.writer(f)
@@ -87,7 +124,17 @@ def read_curves(paths: Sequence[str | Path]) -> list[dict]:
     rows = []
     for path in paths:
         with open(path) as f:
-            rows += [{**r, "source": str(path), "trial": int(r["trial"]), "frames": int(r["frames"]), "length": int(r["length"]), "shortest": int(r["shortest"])} for r in csv.DictReader(f)]
+            rows += [
+                {
+                    **r,
+                    "source": str(path),
+                    "trial": int(r["trial"]),
+                    "frames": int(r["frames"]),
+                    "length": int(r["length"]),
+                    "shortest": int(r["shortest"]),
+                }
+                for r in csv.DictReader(f)
+            ]
     return rows
 
 

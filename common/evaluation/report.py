@@ -14,13 +14,22 @@ import concurrent.futures
 import json
 import multiprocessing
 import os
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Callable, Sequence
 
 import numpy as np
 
 from common.evaluation.finetune import finetune, plot_curves, read_curves
-from common.evaluation.zero_shot import Policy, episode_plan, load_policy, markdown_table, random_policy, run_episodes, summarise, write_outputs
+from common.evaluation.zero_shot import (
+    Policy,
+    episode_plan,
+    load_policy,
+    markdown_table,
+    random_policy,
+    run_episodes,
+    summarise,
+    write_outputs,
+)
 from common.scenes.format import Scene, load_scene
 from common.training.checkpoint import load_checkpoint
 
@@ -33,7 +42,9 @@ def label_of(checkpoint: str | Path) -> str:
     return path.parent.name if path.name == "checkpoint.pt" else path.stem
 
 
-def zero_shot_goals(scenes: Sequence[Scene], goals_per_scene: int, seed: int, keep: Sequence[tuple[int, int]] = ()) -> list[tuple[int, int]]:
+def zero_shot_goals(
+    scenes: Sequence[Scene], goals_per_scene: int, seed: int, keep: Sequence[tuple[int, int]] = ()
+) -> list[tuple[int, int]]:
     """Every state of every scene, or a seeded sample of `goals_per_scene` per scene. A sample also holds
     the `keep` goals (the training goals), which a small sample would otherwise miss, so that training and
     unseen goals are both reported."""
@@ -47,8 +58,21 @@ def zero_shot_goals(scenes: Sequence[Scene], goals_per_scene: int, seed: int, ke
     return goals
 
 
-def _evaluate(scenes: Sequence[Scene], policy: Policy, training: Sequence[tuple[int, int]], history: int, tables: list | None, out: Path, title: str,
-              goals_per_scene: int, episodes: int, max_steps: int, batch: int, seed: int, progress: bool) -> dict:
+def _evaluate(
+    scenes: Sequence[Scene],
+    policy: Policy,
+    training: Sequence[tuple[int, int]],
+    history: int,
+    tables: list | None,
+    out: Path,
+    title: str,
+    goals_per_scene: int,
+    episodes: int,
+    max_steps: int,
+    batch: int,
+    seed: int,
+    progress: bool,
+) -> dict:
     """The protocol's episodes for one policy; writes its files and returns the summary."""
     plan = episode_plan(scenes, zero_shot_goals(scenes, goals_per_scene, seed, training), episodes, seed)
     result = run_episodes(scenes, policy, plan, set(training), history, max_steps, batch, tables, progress)
@@ -57,21 +81,71 @@ def _evaluate(scenes: Sequence[Scene], policy: Policy, training: Sequence[tuple[
     return summary
 
 
-def zero_shot(checkpoint: str | Path, scenes: Sequence[Scene], out: Path, goals_per_scene: int = 0, episodes: int = 10, max_steps: int = 500, greedy: bool = False,
-              batch: int = 1024, seed: int = 0, progress: bool = True) -> tuple[dict, str]:
+def zero_shot(
+    checkpoint: str | Path,
+    scenes: Sequence[Scene],
+    out: Path,
+    goals_per_scene: int = 0,
+    episodes: int = 10,
+    max_steps: int = 500,
+    greedy: bool = False,
+    batch: int = 1024,
+    seed: int = 0,
+    progress: bool = True,
+) -> tuple[dict, str]:
     """Run the zero-shot protocol and write its files; returns the summary and the markdown table."""
     policy, state, tables = load_policy(checkpoint, scenes, greedy, seed)
-    title = f"Zero-shot, {state['agent']} ({label_of(checkpoint)}), {'greedy' if greedy else 'sampled'} actions, {max_steps}-step cap"
+    title = (
+        f"Zero-shot, {state['agent']} ({label_of(checkpoint)}), {'greedy' if greedy else 'sampled'} actions, "
+        f"{max_steps}-step cap"
+    )
     training = [tuple(t) for t in state["tasks"]]
-    summary = _evaluate(scenes, policy, training, state["config"]["history"], tables, out, title, goals_per_scene, episodes, max_steps, batch, seed, progress)
+    summary = _evaluate(
+        scenes,
+        policy,
+        training,
+        state["config"]["history"],
+        tables,
+        out,
+        title,
+        goals_per_scene,
+        episodes,
+        max_steps,
+        batch,
+        seed,
+        progress,
+    )
     return summary, markdown_table(summary, title)
 
 
-def random_zero_shot(scenes: Sequence[Scene], training: Sequence[tuple[int, int]], out: Path, goals_per_scene: int = 0, episodes: int = 10, max_steps: int = 500,
-                     batch: int = 1024, seed: int = 0, progress: bool = True) -> dict:
+def random_zero_shot(
+    scenes: Sequence[Scene],
+    training: Sequence[tuple[int, int]],
+    out: Path,
+    goals_per_scene: int = 0,
+    episodes: int = 10,
+    max_steps: int = 500,
+    batch: int = 1024,
+    seed: int = 0,
+    progress: bool = True,
+) -> dict:
     """The floor every agent must clear: uniformly random actions on the episodes the agents get."""
     title = f"Zero-shot, uniformly random actions, {max_steps}-step cap"
-    return _evaluate(scenes, random_policy(seed), training, 1, None, out, title, goals_per_scene, episodes, max_steps, batch, seed, progress)
+    return _evaluate(
+        scenes,
+        random_policy(seed),
+        training,
+        1,
+        None,
+        out,
+        title,
+        goals_per_scene,
+        episodes,
+        max_steps,
+        batch,
+        seed,
+        progress,
+    )
 
 
 def _is_done(folder: Path, settings: dict) -> bool:
@@ -83,7 +157,9 @@ def _mark_done(folder: Path, settings: dict) -> None:
     (folder / SETTINGS_FILE).write_text(json.dumps(settings, indent=2))
 
 
-def _run_protocol(protocol: str, checkpoint: str, scene_paths: list[str], folder: str, settings: dict, threads: int) -> str:
+def _run_protocol(
+    protocol: str, checkpoint: str, scene_paths: list[str], folder: str, settings: dict, threads: int
+) -> str:
     """One protocol for one checkpoint, in a worker process of its own (scenes reloaded from their files)."""
     import torch
 
@@ -94,8 +170,19 @@ def _run_protocol(protocol: str, checkpoint: str, scene_paths: list[str], folder
         summary, _ = zero_shot(checkpoint, scenes, Path(folder), **settings["options"], progress=False)
         overall = summary["overall"]["all"]
         _mark_done(Path(folder), settings)
-        return f"report: {label}: zero-shot done, success {100 * overall['success_rate']:.1f}% over {overall['episodes']:,} episodes"
-    finetune(checkpoint, scenes, settings["frames"], folder, settings["trials"], settings["distances"], log=lambda line: print(f"report: {label}: {line}", flush=True))
+        return (
+            f"report: {label}: zero-shot done, success {100 * overall['success_rate']:.1f}% over "
+            f"{overall['episodes']:,} episodes"
+        )
+    finetune(
+        checkpoint,
+        scenes,
+        settings["frames"],
+        folder,
+        settings["trials"],
+        settings["distances"],
+        log=lambda line: print(f"report: {label}: {line}", flush=True),
+    )
     _mark_done(Path(folder), settings)
     return f"report: {label}: fine-tuning done"
 
@@ -113,7 +200,11 @@ def _first_per_agent(labels: Sequence[str], agents: dict[str, str], count: int) 
 
 def training_table(checkpoints: Sequence[str | Path], labels: Sequence[str]) -> str | None:
     """How far each run trained: from the summary.json `usfnav train` wrote beside its checkpoint."""
-    lines = ["| run | agent | frames | wall time | frames/s | training goals: mean length (last 100 episodes) / shortest path |", "|---|---|---|---|---|---|"]
+    lines = [
+        "| run | agent | frames | wall time | frames/s | training goals: mean length (last 100 episodes) / shortest "
+        "path |",
+        "|---|---|---|---|---|---|",
+    ]
     found = False
     for checkpoint, label in zip(checkpoints, labels):
         path = Path(checkpoint).parent / "summary.json"
@@ -124,7 +215,10 @@ def training_table(checkpoints: Sequence[str | Path], labels: Sequence[str]) -> 
         tasks = [t for t in summary["tasks"] if t["episodes"]]
         length = np.mean([t["mean_length_last_100"] for t in tasks]) if tasks else float("nan")
         shortest = np.mean([t["mean_shortest_last_100"] for t in tasks]) if tasks else float("nan")
-        lines.append(f"| {label} | {summary['agent']} | {summary['frames']:,} | {summary['wall_seconds'] / 60:.1f} min | {summary['frames_per_second']:,.0f} | {length:.0f} / {shortest:.1f} ({length / shortest:.1f}x) |")
+        lines.append(
+            f"| {label} | {summary['agent']} | {summary['frames']:,} | {summary['wall_seconds'] / 60:.1f} min | "
+            f"{summary['frames_per_second']:,.0f} | {length:.0f} / {shortest:.1f} ({length / shortest:.1f}x) |"
+        )
     return "\n".join(lines) + "\n" if found else None
 
 
@@ -145,12 +239,19 @@ def _spread(values: list[float], digits: int, unit: str = "") -> str:
 
 def agent_table(summaries: dict[str, dict], agents: dict[str, str]) -> str:
     """One row per agent: each zero-shot figure as the mean +- standard deviation over its checkpoints."""
-    def figure(rows: list[dict], split: str, key: str, scale: float, digits: int, unit: str) -> str:
-        return _spread([scale * r["overall"][split][key] for r in rows if r["overall"][split] is not None], digits, unit)
 
-    columns = [("success, training goals", "training", "success_rate", 100, 1, "%"), ("success, unseen goals", "unseen", "success_rate", 100, 1, "%"),
-               ("SPL, unseen goals", "unseen", "spl", 1, 3, ""), ("mean length, unseen goals", "unseen", "mean_length", 1, 1, ""),
-               ("collisions per episode", "all", "collisions_per_episode", 1, 1, "")]
+    def figure(rows: list[dict], split: str, key: str, scale: float, digits: int, unit: str) -> str:
+        return _spread(
+            [scale * r["overall"][split][key] for r in rows if r["overall"][split] is not None], digits, unit
+        )
+
+    columns = [
+        ("success, training goals", "training", "success_rate", 100, 1, "%"),
+        ("success, unseen goals", "unseen", "success_rate", 100, 1, "%"),
+        ("SPL, unseen goals", "unseen", "spl", 1, 3, ""),
+        ("mean length, unseen goals", "unseen", "mean_length", 1, 1, ""),
+        ("collisions per episode", "all", "collisions_per_episode", 1, 1, ""),
+    ]
     lines = ["| agent | checkpoints | " + " | ".join(c[0] for c in columns) + " |", "|---|---|" + "---|" * len(columns)]
     for agent, rows in _by_agent(summaries, agents).items():
         lines.append(f"| {agent} | {len(rows)} | " + " | ".join(figure(rows, *c[1:]) for c in columns) + " |")
@@ -163,13 +264,20 @@ def scene_table(summaries: dict[str, dict], agents: dict[str, str]) -> str:
     groups = _by_agent(summaries, agents)
     lines = ["| scene | " + " | ".join(groups) + " |", "|---|" + "---|" * len(groups)]
     for scene in next(iter(summaries.values())):
-        lines.append(f"| {scene} | " + " | ".join(_spread([100 * s[scene]["all"]["success_rate"] for s in group], 1, "%") for group in groups.values()) + " |")
+        lines.append(
+            f"| {scene} | "
+            + " | ".join(
+                _spread([100 * s[scene]["all"]["success_rate"] for s in group], 1, "%") for group in groups.values()
+            )
+            + " |"
+        )
     return "\n".join(lines) + "\n"
 
 
 def finetune_table(rows: list[dict]) -> str:
     """Per agent and distance, mean +- standard deviation over trials: the episodes finished within the
     fine-tuning frames (more means shorter episodes) and their mean length over the shortest path."""
+
     def cell(mine: list[dict]) -> str:
         per_trial = collections.defaultdict(list)
         for r in mine:
@@ -180,9 +288,16 @@ def finetune_table(rows: list[dict]) -> str:
         return f"{np.mean(counts):.0f} ± {np.std(counts):.0f} episodes, {np.mean(ratios):.0f}x ± {np.std(ratios):.0f}"
 
     distances = sorted({r["distance"] for r in rows}, key=lambda d: (d == "random", d))
-    lines = ["| agent | " + " | ".join(f"distance {d}" if d != "random" else "random goals" for d in distances) + " |", "|---|" + "---|" * len(distances)]
+    lines = [
+        "| agent | " + " | ".join(f"distance {d}" if d != "random" else "random goals" for d in distances) + " |",
+        "|---|" + "---|" * len(distances),
+    ]
     for agent in sorted({r["agent"] for r in rows}):
-        lines.append(f"| {agent} | " + " | ".join(cell([r for r in rows if r["agent"] == agent and r["distance"] == d]) for d in distances) + " |")
+        lines.append(
+            f"| {agent} | "
+            + " | ".join(cell([r for r in rows if r["agent"] == agent and r["distance"] == d]) for d in distances)
+            + " |"
+        )
     return "\n".join(lines) + "\n"
 
 
@@ -200,10 +315,22 @@ def plot_zero_shot(summaries: dict[str, dict], agents: dict[str, str], floor: di
         for x, group in enumerate(groups.values()):
             values = [100 * s["overall"][split]["success_rate"] for s in group if s["overall"][split] is not None]
             if values:
-                axis.bar(x + offset, np.mean(values), width=0.38, color=colour, alpha=0.6, label=f"{split} goals" if x == 0 else None)
+                axis.bar(
+                    x + offset,
+                    np.mean(values),
+                    width=0.38,
+                    color=colour,
+                    alpha=0.6,
+                    label=f"{split} goals" if x == 0 else None,
+                )
                 axis.scatter([x + offset] * len(values), values, color="black", s=10, zorder=3)
         if floor["overall"][split] is not None:
-            axis.axhline(100 * floor["overall"][split]["success_rate"], color=colour, linestyle="--", label=f"random policy, {split} goals")
+            axis.axhline(
+                100 * floor["overall"][split]["success_rate"],
+                color=colour,
+                linestyle="--",
+                label=f"random policy, {split} goals",
+            )
     axis.set_xticks(range(len(groups)), list(groups))
     axis.set_ylabel("zero-shot success (%)")
     axis.legend(fontsize="small", loc="lower right")
@@ -214,8 +341,18 @@ def plot_zero_shot(summaries: dict[str, dict], agents: dict[str, str], floor: di
     return out
 
 
-def report(checkpoints: Sequence[str | Path], scenes: Sequence[Scene], out: str | Path, zero_shot_options: dict, finetune_frames: int, trials: int,
-           distances: Sequence[str], finetune_per_agent: int = 0, jobs: int = 1, log: Callable[[str], None] = print) -> Path:
+def report(
+    checkpoints: Sequence[str | Path],
+    scenes: Sequence[Scene],
+    out: str | Path,
+    zero_shot_options: dict,
+    finetune_frames: int,
+    trials: int,
+    distances: Sequence[str],
+    finetune_per_agent: int = 0,
+    jobs: int = 1,
+    log: Callable[[str], None] = print,
+) -> Path:
     """Every checkpoint's protocols (up to `jobs` at a time, each in its own process), then OUT/report.md."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -223,16 +360,27 @@ def report(checkpoints: Sequence[str | Path], scenes: Sequence[Scene], out: str 
     if len(set(labels)) != len(labels):
         raise ValueError(f"report: checkpoints must come from differently named run folders (got {', '.join(labels)})")
     # only what the report needs from each checkpoint, not its weights and optimiser statistics
-    states = {label: {key: value for key, value in load_checkpoint(c).items() if key in ("agent", "tasks", "frames", "updates")} for label, c in zip(labels, checkpoints)}
+    states = {
+        label: {
+            key: value for key, value in load_checkpoint(c).items() if key in ("agent", "tasks", "frames", "updates")
+        }
+        for label, c in zip(labels, checkpoints)
+    }
     agents = {label: states[label]["agent"] for label in labels}
     tuned = _first_per_agent(labels, agents, finetune_per_agent) if finetune_frames else set()
     work = []
     for checkpoint, label in zip(checkpoints, labels):
         # the checkpoint's frame and update counters tell a retrained run from the one evaluated before
-        source = {"checkpoint": str(Path(checkpoint).resolve()), "trained_frames": int(states[label]["frames"]), "updates": int(states[label]["updates"])}
+        source = {
+            "checkpoint": str(Path(checkpoint).resolve()),
+            "trained_frames": int(states[label]["frames"]),
+            "updates": int(states[label]["updates"]),
+        }
         protocols = [("zero-shot", {**source, "options": zero_shot_options})]
         if label in tuned:
-            protocols.append(("finetune", {**source, "frames": finetune_frames, "trials": trials, "distances": list(distances)}))
+            protocols.append(
+                ("finetune", {**source, "frames": finetune_frames, "trials": trials, "distances": list(distances)})
+            )
         for protocol, settings in protocols:
             folder = out / label / protocol
             if _is_done(folder, settings):
@@ -249,32 +397,66 @@ def report(checkpoints: Sequence[str | Path], scenes: Sequence[Scene], out: str 
                 log(done.result())
 
     summaries = {label: json.loads((out / label / "zero-shot" / "summary.json").read_text()) for label in labels}
-    baseline_settings = {"training": sorted([int(s), int(g)] for s, g in states[labels[0]]["tasks"]), "options": {k: v for k, v in zero_shot_options.items() if k != "greedy"}}
+    baseline_settings = {
+        "training": sorted([int(s), int(g)] for s, g in states[labels[0]]["tasks"]),
+        "options": {k: v for k, v in zero_shot_options.items() if k != "greedy"},
+    }
     baseline = out / "random" / "zero-shot"
     if not _is_done(baseline, baseline_settings):
-        random_zero_shot(scenes, [tuple(t) for t in baseline_settings["training"]], baseline, **baseline_settings["options"])
+        random_zero_shot(
+            scenes, [tuple(t) for t in baseline_settings["training"]], baseline, **baseline_settings["options"]
+        )
         _mark_done(baseline, baseline_settings)
     floor = json.loads((baseline / "summary.json").read_text())
     summaries_with_floor, agents_with_floor = {**summaries, RANDOM_LABEL: floor}, {**agents, RANDOM_LABEL: RANDOM_LABEL}
     zero_plot = plot_zero_shot(summaries, agents, floor, out / "zero_shot.png")
 
-    lines = ["# usfnav evaluation report", "", f"Checkpoints: {', '.join(f'`{c}`' for c in checkpoints)}", f"Scenes: {', '.join(s.name for s in scenes)}", "",
-             *(["## Training", "", training, ""] if (training := training_table(checkpoints, labels)) else []),
-             "## Zero-shot success by agent", "", "Mean ± standard deviation over each agent's checkpoints; the random policy acts on the same episodes.", "",
-             agent_table(summaries_with_floor, agents_with_floor), f"![zero-shot success]({zero_plot.name})", "",
-             "Success on all goals per scene, laid out like the thesis's Tables 7.1 and 8.1:", "", scene_table(summaries_with_floor, agents_with_floor),
-             "## Zero-shot success by checkpoint", ""]
+    lines = [
+        "# usfnav evaluation report",
+        "",
+        f"Checkpoints: {', '.join(f'`{c}`' for c in checkpoints)}",
+        f"Scenes: {', '.join(s.name for s in scenes)}",
+        "",
+        *(["## Training", "", training, ""] if (training := training_table(checkpoints, labels)) else []),
+        "## Zero-shot success by agent",
+        "",
+        "Mean ± standard deviation over each agent's checkpoints; the random policy acts on the same episodes.",
+        "",
+        agent_table(summaries_with_floor, agents_with_floor),
+        f"![zero-shot success]({zero_plot.name})",
+        "",
+        "Success on all goals per scene, laid out like the thesis's Tables 7.1 and 8.1:",
+        "",
+        scene_table(summaries_with_floor, agents_with_floor),
+        "## Zero-shot success by checkpoint",
+        "",
+    ]
     lines += [(out / label / "zero-shot" / "table.md").read_text() + "\n" for label in labels]
-    curve_files = [out / label / "finetune" / "curves.csv" for label in labels if label in tuned and (out / label / "finetune" / "curves.csv").is_file()]
+    curve_files = [
+        out / label / "finetune" / "curves.csv"
+        for label in labels
+        if label in tuned and (out / label / "finetune" / "curves.csv").is_file()
+    ]
     if curve_files:
         rows = read_curves(curve_files)
         plot = plot_curves(rows, out / "finetune.png")
         tuned_labels = ", ".join(path.parent.parent.name for path in curve_files)
-        lines += ["## Fine-tuning on new goals", "", f"Fine-tuned: {tuned_labels}. {trials} trials with fixed seeds (the same for every agent), {finetune_frames:,} frames each; mean episode length against frames, one standard deviation shaded.", "",
-                  f"![fine-tuning]({plot.name})", "",
-                  "An episode is counted at the frame it ends, so the first bins hold only the episodes short enough to end early: compare agents at the same frames, not the start of a curve with its end.", "",
-                  "Episodes finished within the fine-tuning frames, and their length over the shortest path (mean ± standard deviation over trials):", "",
-                  finetune_table(rows)]
+        lines += [
+            "## Fine-tuning on new goals",
+            "",
+            f"Fine-tuned: {tuned_labels}. {trials} trials with fixed seeds (the same for every agent), "
+            f"{finetune_frames:,} frames each; mean episode length against frames, one standard deviation shaded.",
+            "",
+            f"![fine-tuning]({plot.name})",
+            "",
+            "An episode is counted at the frame it ends, so the first bins hold only the episodes short enough to "
+            "end early: compare agents at the same frames, not the start of a curve with its end.",
+            "",
+            "Episodes finished within the fine-tuning frames, and their length over the shortest path (mean ± "
+            "standard deviation over trials):",
+            "",
+            finetune_table(rows),
+        ]
     path = out / "report.md"
     path.write_text("\n".join(lines))
     return path

@@ -12,8 +12,8 @@ import collections
 import csv
 import dataclasses
 import json
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
-from typing import Callable, Iterable, Sequence
 
 import numpy as np
 import torch
@@ -66,11 +66,17 @@ class NetworkPolicy:
         index = torch.from_numpy(rows).to(self.device)
         with torch.no_grad():
             state = torch.from_numpy(env.features(ids[rows])).to(self.device)
-            logits = self.net(state, None, self.scene[index], tuple(code[index] for code in self.goal_code)).logits.float().cpu()
+            logits = (
+                self.net(state, None, self.scene[index], tuple(code[index] for code in self.goal_code))
+                .logits.float()
+                .cpu()
+            )
         if self.greedy:
             actions[rows] = logits.argmax(dim=1).numpy()
         else:
-            actions[rows] = torch.multinomial(torch.softmax(logits, dim=1), 1, generator=self.generator).squeeze(1).numpy()
+            actions[rows] = (
+                torch.multinomial(torch.softmax(logits, dim=1), 1, generator=self.generator).squeeze(1).numpy()
+            )
         return actions
 
 
@@ -83,7 +89,9 @@ def random_policy(seed: int = 0) -> Policy:
     return lambda env, ids, running: rng.integers(0, 4, env.num_envs)
 
 
-def episode_plan(scenes: Sequence[Scene], goals: Iterable[tuple[int, int]], episodes_per_goal: int, seed: int) -> list[tuple[int, int, int]]:
+def episode_plan(
+    scenes: Sequence[Scene], goals: Iterable[tuple[int, int]], episodes_per_goal: int, seed: int
+) -> list[tuple[int, int, int]]:
     """(scene, goal, start) triples: `episodes_per_goal` uniform starts per goal, fixed by `seed`, so every
     agent is evaluated from the same starts. Goals nobody can reach are left out."""
     rng = np.random.default_rng(seed)
@@ -95,13 +103,30 @@ def episode_plan(scenes: Sequence[Scene], goals: Iterable[tuple[int, int]], epis
     return plan
 
 
-def run_episodes(scenes: Sequence[Scene], policy: Policy, plan: Sequence[tuple[int, int, int]], training_goals: set[tuple[int, int]], history: int,
-                 max_steps: int = 500, batch: int = 1024, input_tables: Sequence[np.ndarray] | None = None, progress: bool = True) -> list[Episode]:
+def run_episodes(
+    scenes: Sequence[Scene],
+    policy: Policy,
+    plan: Sequence[tuple[int, int, int]],
+    training_goals: set[tuple[int, int]],
+    history: int,
+    max_steps: int = 500,
+    batch: int = 1024,
+    input_tables: Sequence[np.ndarray] | None = None,
+    progress: bool = True,
+) -> list[Episode]:
     episodes: list[Episode] = []
     bar = tqdm(total=len(plan), desc="zero-shot episodes", unit="ep", disable=not progress, mininterval=1.0)
     for first in range(0, len(plan), batch):
         chunk = plan[first : first + batch]
-        env = VectorNavigationEnv(scenes, [(s, g) for s, g, _ in chunk], history=history, reward="evaluation", max_episode_steps=max_steps, time_limit_terminal=True, input_tables=input_tables)
+        env = VectorNavigationEnv(
+            scenes,
+            [(s, g) for s, g, _ in chunk],
+            history=history,
+            reward="evaluation",
+            max_episode_steps=max_steps,
+            time_limit_terminal=True,
+            input_tables=input_tables,
+        )
         starts = np.array([env.offsets[s] + start for s, _, start in chunk])
         ids, info = env.reset_to(starts)
         shortest = info["distance"].copy()
@@ -119,13 +144,25 @@ def run_episodes(scenes: Sequence[Scene], policy: Policy, plan: Sequence[tuple[i
                 running &= ~ended
                 bar.update(int(ended.sum()))
         for i, (s, g, start) in enumerate(chunk):
-            episodes.append(Episode(scenes[s].name, g, (s, g) in training_goals, start, int(shortest[i]), bool(success[i]), int(length[i]), int(collisions[i])))
+            episodes.append(
+                Episode(
+                    scenes[s].name,
+                    g,
+                    (s, g) in training_goals,
+                    start,
+                    int(shortest[i]),
+                    bool(success[i]),
+                    int(length[i]),
+                    int(collisions[i]),
+                )
+            )
     bar.close()
     return episodes
 
 
 def summarise(episodes: Sequence[Episode]) -> dict:
     """Success rate, mean length, SPL and collisions per scene and overall, for all, training and unseen goals."""
+
     def stats(group: list[Episode]) -> dict | None:
         if not group:
             return None
@@ -143,13 +180,18 @@ def summarise(episodes: Sequence[Episode]) -> dict:
         by_scene[e.scene].append(e)
     result = {}
     for scene, group in [*sorted(by_scene.items()), ("overall", list(episodes))]:
-        result[scene] = {"all": stats(group), "training": stats([e for e in group if e.training_goal]), "unseen": stats([e for e in group if not e.training_goal])}
+        result[scene] = {
+            "all": stats(group),
+            "training": stats([e for e in group if e.training_goal]),
+            "unseen": stats([e for e in group if not e.training_goal]),
+        }
     return result
 
 
 def markdown_table(summary: dict, title: str) -> str:
     """Scenes as columns, like the thesis's Table 7.1."""
     columns = list(summary)
+
     def cell(scene: str, split: str, key: str, percent: bool = False) -> str:
         value = summary[scene][split]
         if value is None:
@@ -165,7 +207,10 @@ def markdown_table(summary: dict, title: str) -> str:
         ("collisions per episode", "all", "collisions_per_episode", False),
     ]
     lines = [f"**{title}**", "", "| | " + " | ".join(columns) + " |", "|---|" + "---|" * len(columns)]
-    lines += ["| " + name + " | " + " | ".join(cell(c, split, key, pct) for c in columns) + " |" for name, split, key, pct in rows]
+    lines += [
+        "| " + name + " | " + " | ".join(cell(c, split, key, pct) for c in columns) + " |"
+        for name, split, key, pct in rows
+    ]
     episodes = summary["overall"]["all"]
     lines += ["", f"{episodes['episodes']:,} episodes over {episodes['goals']:,} goals."]
     return "\n".join(lines) + "\n"
@@ -175,22 +220,60 @@ def write_outputs(episodes: Sequence[Episode], summary: dict, out: Path, title: 
     out.mkdir(parents=True, exist_ok=True)
     with open(out / "episodes.csv", "w", newline="") as f:
         writer = csv.writer(f)
-        writer.writerow(["scene", "goal", "training_goal", "start", "shortest_path", "success", "length", "spl", "collisions"])
+        writer.writerow(
+            ["scene", "goal", "training_goal", "start", "shortest_path", "success", "length", "spl", "collisions"]
+        )
         for e in episodes:
-            writer.writerow([e.scene, e.goal, int(e.training_goal), e.start, e.shortest, int(e.success), e.length, f"{e.spl:.4f}", e.collisions])
+            writer.writerow(
+                [
+                    e.scene,
+                    e.goal,
+                    int(e.training_goal),
+                    e.start,
+                    e.shortest,
+                    int(e.success),
+                    e.length,
+                    f"{e.spl:.4f}",
+                    e.collisions,
+                ]
+            )
     per_goal = collections.defaultdict(list)
     for e in episodes:
         per_goal[(e.scene, e.goal, e.training_goal)].append(e)
     with open(out / "goals.csv", "w", newline="") as f:
         writer = csv.writer(f)
-        writer.writerow(["scene", "goal", "training_goal", "episodes", "success_rate", "mean_length", "spl", "collisions_per_episode"])
+        writer.writerow(
+            [
+                "scene",
+                "goal",
+                "training_goal",
+                "episodes",
+                "success_rate",
+                "mean_length",
+                "spl",
+                "collisions_per_episode",
+            ]
+        )
         for (scene, goal, training), group in per_goal.items():
-            writer.writerow([scene, goal, int(training), len(group), f"{np.mean([e.success for e in group]):.4f}", f"{np.mean([e.length for e in group]):.2f}", f"{np.mean([e.spl for e in group]):.4f}", f"{np.mean([e.collisions for e in group]):.2f}"])
+            writer.writerow(
+                [
+                    scene,
+                    goal,
+                    int(training),
+                    len(group),
+                    f"{np.mean([e.success for e in group]):.4f}",
+                    f"{np.mean([e.length for e in group]):.2f}",
+                    f"{np.mean([e.spl for e in group]):.4f}",
+                    f"{np.mean([e.collisions for e in group]):.2f}",
+                ]
+            )
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     (out / "table.md").write_text(markdown_table(summary, title))
 
 
-def load_policy(checkpoint: str | Path, scenes: Sequence[Scene], greedy: bool, seed: int) -> tuple[NetworkPolicy, dict, list | None]:
+def load_policy(
+    checkpoint: str | Path, scenes: Sequence[Scene], greedy: bool, seed: int
+) -> tuple[NetworkPolicy, dict, list | None]:
     """The checkpoint's agent, checked against the scenes it must be evaluated on."""
     state = load_checkpoint(checkpoint)
     check_scenes(state, scenes, checkpoint)

@@ -6,9 +6,9 @@ import concurrent.futures
 import dataclasses
 import multiprocessing
 import os
+from collections.abc import Iterator
 from importlib import metadata
 from pathlib import Path
-from typing import Iterator
 
 import h5py
 import numpy as np
@@ -101,7 +101,20 @@ def _version() -> str:
         return "0+unknown"
 
 
-def _write_scene(path: Path, spec: SceneSpec, layout: Layout, graph: StateGraph, goals: np.ndarray, chunks: Iterator, size: tuple[int, int], samples: int, extractor_name: str, seed: int, preset: str, progress: tqdm) -> None:
+def _write_scene(
+    path: Path,
+    spec: SceneSpec,
+    layout: Layout,
+    graph: StateGraph,
+    goals: np.ndarray,
+    chunks: Iterator,
+    size: tuple[int, int],
+    samples: int,
+    extractor_name: str,
+    seed: int,
+    preset: str,
+    progress: tqdm,
+) -> None:
     partial = path.with_suffix(".h5.partial")
     try:
         _fill(partial, spec, layout, graph, goals, chunks, size, samples, extractor_name, seed, preset, progress)
@@ -111,7 +124,20 @@ def _write_scene(path: Path, spec: SceneSpec, layout: Layout, graph: StateGraph,
     os.replace(partial, path)  # a crash never leaves a half-written scene under the real name
 
 
-def _fill(partial: Path, spec: SceneSpec, layout: Layout, graph: StateGraph, goals: np.ndarray, chunks: Iterator, size: tuple[int, int], samples: int, extractor_name: str, seed: int, preset: str, progress: tqdm) -> None:
+def _fill(
+    partial: Path,
+    spec: SceneSpec,
+    layout: Layout,
+    graph: StateGraph,
+    goals: np.ndarray,
+    chunks: Iterator,
+    size: tuple[int, int],
+    samples: int,
+    extractor_name: str,
+    seed: int,
+    preset: str,
+    progress: tqdm,
+) -> None:
     import mujoco
 
     n = len(graph.rotation)
@@ -121,31 +147,54 @@ def _fill(partial: Path, spec: SceneSpec, layout: Layout, graph: StateGraph, goa
         f.create_dataset("graph", data=graph.graph, track_times=False)
         f.create_dataset("shortest_path_distance", data=graph.distance, track_times=False)
         f.create_dataset("training_goals", data=goals, track_times=False)
-        obs = f.create_dataset("observation", shape=(n, *size, 3), dtype=np.uint8, chunks=(1, *size, 3), compression="gzip", compression_opts=1, track_times=False)
+        obs = f.create_dataset(
+            "observation",
+            shape=(n, *size, 3),
+            dtype=np.uint8,
+            chunks=(1, *size, 3),
+            compression="gzip",
+            compression_opts=1,
+            track_times=False,
+        )
         features = None
         start = 0
         for frames, feats in chunks:
             if features is None:
-                features = f.create_dataset("resnet_feature", shape=(n, samples, feats.shape[-1]), dtype=np.float32, track_times=False)
+                features = f.create_dataset(
+                    "resnet_feature", shape=(n, samples, feats.shape[-1]), dtype=np.float32, track_times=False
+                )
             obs[start : start + len(frames)] = frames
             features[start : start + len(frames)] = feats
             start += len(frames)
             progress.update(len(frames))
-        f.attrs.update({
-            "scene_name": spec.name,
-            "room_type": spec.room_type,
-            "generator": f"usfnav {_version()} scenes build (MuJoCo {mujoco.__version__})",
-            "preset": preset,
-            "seed": seed,
-            "feature_extractor": extractor_name,
-            "feature_samples": samples,
-            "grid_size": GRID,
-            "cells": np.array([layout.cells_x, layout.cells_z], dtype=np.int64),
-            "bounds": np.array(layout.bounds, dtype=np.float64),
-        })
+        f.attrs.update(
+            {
+                "scene_name": spec.name,
+                "room_type": spec.room_type,
+                "generator": f"usfnav {_version()} scenes build (MuJoCo {mujoco.__version__})",
+                "preset": preset,
+                "seed": seed,
+                "feature_extractor": extractor_name,
+                "feature_samples": samples,
+                "grid_size": GRID,
+                "cells": np.array([layout.cells_x, layout.cells_z], dtype=np.int64),
+                "bounds": np.array(layout.bounds, dtype=np.float64),
+            }
+        )
 
 
-def build_preset(preset: str, out: str | Path, seed: int = 0, *, size: tuple[int, int] = (300, 400), samples: int = 1, extractor: str = "tinyimage", weights: str | None = None, jobs: int | None = None, quiet: bool = False) -> list[Path]:
+def build_preset(
+    preset: str,
+    out: str | Path,
+    seed: int = 0,
+    *,
+    size: tuple[int, int] = (300, 400),
+    samples: int = 1,
+    extractor: str = "tinyimage",
+    weights: str | None = None,
+    jobs: int | None = None,
+    quiet: bool = False,
+) -> list[Path]:
     """Generate, render and write every scene of a preset; returns the file paths."""
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; choose from {', '.join(PRESETS)}")
@@ -160,7 +209,9 @@ def build_preset(preset: str, out: str | Path, seed: int = 0, *, size: tuple[int
     plans = []
     for spec, stream in zip(specs, streams):
         layout_seed, goal_seed, jitter_seed = stream.generate_state(3)
-        layout = generate_layout(spec.room_type, spec.locations, np.random.default_rng(layout_seed), tolerance=spec.tolerance)
+        layout = generate_layout(
+            spec.room_type, spec.locations, np.random.default_rng(layout_seed), tolerance=spec.tolerance
+        )
         graph = state_graph(layout)
         goals = spread_goals(graph, spec.goals, np.random.default_rng(goal_seed))
         plans.append((spec, layout, graph, goals, int(jitter_seed)))
@@ -173,16 +224,34 @@ def build_preset(preset: str, out: str | Path, seed: int = 0, *, size: tuple[int
         for spec, layout, graph, goals, jitter_seed in plans:
             model = scene_model(layout)
             poses = [(float(x), float(z), int(r)) for (x, z), r in zip(graph.location, graph.rotation)]
-            tasks = [(model, poses[i : i + CHUNK], size, samples, extractor_spec, jitter_seed + i) for i in range(0, len(poses), CHUNK)]
+            tasks = [
+                (model, poses[i : i + CHUNK], size, samples, extractor_spec, jitter_seed + i)
+                for i in range(0, len(poses), CHUNK)
+            ]
             path = out / f"{spec.name}.h5"
             progress.set_postfix_str(spec.name)
-            _write_scene(path, spec, layout, graph, goals, pool.map(_render_chunk, tasks), size, samples, extractor_name, seed, preset, progress)
+            _write_scene(
+                path,
+                spec,
+                layout,
+                graph,
+                goals,
+                pool.map(_render_chunk, tasks),
+                size,
+                samples,
+                extractor_name,
+                seed,
+                preset,
+                progress,
+            )
             load_scene(path)  # every written file must pass the same validation as a user's dump
             paths.append(path)
     return paths
 
 
-def rewrite_features(path: str | Path, extractor: str, weights: str | None = None, batch: int = 32, quiet: bool = False) -> str:
+def rewrite_features(
+    path: str | Path, extractor: str, weights: str | None = None, batch: int = 32, quiet: bool = False
+) -> str:
     """Recompute `resnet_feature` from a file's observations with another extractor (one sample)."""
     path = Path(path)
     scene = load_scene(path, check_consistency=False)
@@ -192,7 +261,9 @@ def rewrite_features(path: str | Path, extractor: str, weights: str | None = Non
     with h5py.File(path, "r") as f:
         obs = f["observation"] if "observation" in f else None
         if obs is None:
-            raise SceneFormatError(path, "observation", "(N, H, W, 3) uint8 frames to extract features from", "no such key")
+            raise SceneFormatError(
+                path, "observation", "(N, H, W, 3) uint8 frames to extract features from", "no such key"
+            )
         for i in tqdm(range(0, n, batch), desc=f"features {path.name}", unit="batch", disable=quiet):
             feats = fx(obs[i : i + batch])
             out = np.empty((n, 1, feats.shape[-1]), np.float32) if out is None else out

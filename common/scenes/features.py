@@ -55,7 +55,10 @@ class ResNet50:
 
     def __init__(self, weights: str | Path | None, device: str | None = None):
         if weights is None:
-            raise FeatureExtractorError("the resnet50 extractor needs --weights PATH: a local torchvision ResNet-50 ImageNet state dict (nothing is downloaded)")
+            raise FeatureExtractorError(
+                "the resnet50 extractor needs --weights PATH: a local torchvision ResNet-50 ImageNet state dict "
+                "(nothing is downloaded)"
+            )
         weights = Path(weights)
         if not weights.is_file():
             raise FeatureExtractorError(f"the resnet50 extractor's weights file {weights} does not exist")
@@ -63,14 +66,19 @@ class ResNet50:
             import torch
             import torchvision
         except Exception as exc:  # torchvision fails to import beside some CPU torch builds
-            raise FeatureExtractorError(f"the resnet50 extractor needs torchvision, which does not import here ({exc.__class__.__name__}: {exc})") from None
+            raise FeatureExtractorError(
+                f"the resnet50 extractor needs torchvision, which does not import here ({exc.__class__.__name__}: "
+                f"{exc})"
+            ) from None
         self._torch = torch
         self.device = device or ("cuda" if torch.cuda.is_available() else "cpu")
         model = torchvision.models.resnet50(weights=None)
         try:
             model.load_state_dict(torch.load(weights, map_location="cpu", weights_only=True))
         except Exception as exc:
-            raise FeatureExtractorError(f"{weights} is not a torchvision ResNet-50 state dict ({exc.__class__.__name__}: {exc})") from None
+            raise FeatureExtractorError(
+                f"{weights} is not a torchvision ResNet-50 state dict ({exc.__class__.__name__}: {exc})"
+            ) from None
         model.fc = torch.nn.Identity()
         self.model = model.eval().to(self.device)
         self.name = f"resnet50-imagenet:{weights.name}"
@@ -81,7 +89,9 @@ class ResNet50:
         torch = self._torch
         with torch.inference_mode():
             x = torch.from_numpy(np.ascontiguousarray(frames)).to(self.device).permute(0, 3, 1, 2).float() / 255.0
-            x = torch.nn.functional.interpolate(x, size=(224, 224), mode="bilinear", antialias=True, align_corners=False)
+            x = torch.nn.functional.interpolate(
+                x, size=(224, 224), mode="bilinear", antialias=True, align_corners=False
+            )
             return self.model((x - self._mean) / self._std).float().cpu().numpy()
 
 

@@ -10,8 +10,8 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+from collections.abc import Iterable
 from pathlib import Path
-from typing import Iterable
 
 import h5py
 import numpy as np
@@ -177,7 +177,9 @@ def load_scene(path: str | Path, *, check_consistency: bool = True) -> Scene:
     try:
         f = h5py.File(path, "r")
     except OSError as exc:
-        raise SceneFormatError(path, "(file)", "an HDF5 scene dump", f"unreadable file ({exc.__class__.__name__})") from None
+        raise SceneFormatError(
+            path, "(file)", "an HDF5 scene dump", f"unreadable file ({exc.__class__.__name__})"
+        ) from None
     with f:
         graph_ds = _require(f, path, "graph", "(N, 4) integers")
         if graph_ds.ndim != 2 or graph_ds.shape[1] != NUM_ACTIONS or graph_ds.shape[0] == 0:
@@ -195,7 +197,9 @@ def load_scene(path: str | Path, *, check_consistency: bool = True) -> Scene:
         invalid = (distance < -1) | ((distance > n) & (distance != 1000))
         if invalid.any():
             bad = distance[invalid][0]
-            raise SceneFormatError(path, "shortest_path_distance", f"steps in [0, {n}], or -1 or 1000 for unreachable", f"entry {int(bad)}")
+            raise SceneFormatError(
+                path, "shortest_path_distance", f"steps in [0, {n}], or -1 or 1000 for unreachable", f"entry {int(bad)}"
+            )
         distance = np.where(distance == 1000, -1, distance)
 
         loc_ds = _require(f, path, "location", f"({n}, 2) floats")

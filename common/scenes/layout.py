@@ -111,7 +111,20 @@ class _Draw:
         self.parts: list[tuple] = []
 
     def box(self, u0, u1, v0, v1, y0, y1, colour, emission=0.0, material=""):
-        self.parts.append(("box", (u0 + u1) / 2, (v0 + v1) / 2, (y0 + y1) / 2, (u1 - u0) / 2, (v1 - v0) / 2, (y1 - y0) / 2, colour, emission, material))
+        self.parts.append(
+            (
+                "box",
+                (u0 + u1) / 2,
+                (v0 + v1) / 2,
+                (y0 + y1) / 2,
+                (u1 - u0) / 2,
+                (v1 - v0) / 2,
+                (y1 - y0) / 2,
+                colour,
+                emission,
+                material,
+            )
+        )
 
     def cylinder(self, u, v, radius, y0, y1, colour, emission=0.0):
         self.parts.append(("cylinder", u, v, (y0 + y1) / 2, radius, radius, (y1 - y0) / 2, colour, emission, ""))
@@ -131,7 +144,7 @@ def _bed(p: _Draw, w, d, rng):
     p.box(-w / 2, w / 2, 0, 0.08, 0, 1.05, wood)  # headboard against the wall
     p.box(-w / 2 + 0.04, w / 2 - 0.04, 0.08, d - 0.02, 0.35, 0.55, WHITE)
     p.box(-w / 2 + 0.02, w / 2 - 0.02, 0.7, d, 0.35, 0.58, fabric)  # blanket
-    for u in ((-w / 4,) if w < 1.2 else (-w / 4, w / 4)):
+    for u in (-w / 4,) if w < 1.2 else (-w / 4, w / 4):
         p.box(u - 0.3, u + 0.3, 0.12, 0.5, 0.55, 0.68, WHITE)
 
 
@@ -232,7 +245,7 @@ def _fridge(p: _Draw, w, d, rng):
     p.box(-w / 2, w / 2, d, d + 0.01, 1.2, 1.22, DARK)
     p.box(w / 2 - 0.1, w / 2 - 0.07, d + 0.01, d + 0.05, 0.7, 1.1, DARK)
     p.box(w / 2 - 0.1, w / 2 - 0.07, d + 0.01, d + 0.05, 1.3, 1.6, DARK)
-    for k in range(int(rng.integers(2, 5))):  # magnets and notes make the fridge a landmark
+    for _ in range(int(rng.integers(2, 5))):  # magnets and notes make the fridge a landmark
         u = -w / 2 + 0.1 + rng.random() * (w - 0.3)
         y = 1.3 + rng.random() * 0.45
         p.box(u, u + 0.1, d + 0.01, d + 0.015, y, y + 0.12, FABRICS[rng.integers(len(FABRICS))])
@@ -323,7 +336,15 @@ def _bin(p: _Draw, w, d, rng):
 
 def _rug(p: _Draw, w, d, rng):
     p.box(-w / 2, w / 2, 0, d, 0.0, 0.012, FABRICS[rng.integers(len(FABRICS))])
-    p.box(-w / 2 + 0.15, w / 2 - 0.15, 0.15, d - 0.15, 0.012, 0.014, tuple(c * 0.7 for c in FABRICS[rng.integers(len(FABRICS))]))
+    p.box(
+        -w / 2 + 0.15,
+        w / 2 - 0.15,
+        0.15,
+        d - 0.15,
+        0.012,
+        0.014,
+        tuple(c * 0.7 for c in FABRICS[rng.integers(len(FABRICS))]),
+    )
 
 
 # kind -> (builder, width range, depth range, against a wall?)
@@ -357,9 +378,18 @@ CATALOGUE = {
 # What each room type holds: required pieces first, then fillers used to tune the free area.
 ROOMS = {
     "bathroom": {"required": ["bathtub", "toilet", "sink", "cabinet"], "fillers": ["bin", "plant", "cabinet"]},
-    "bedroom": {"required": ["bed", "nightstand", "nightstand", "wardrobe", "desk", "rug"], "fillers": ["dresser", "plant", "bookshelf", "armchair", "bin"]},
-    "kitchen": {"required": ["counter", "counter", "stove", "fridge", "island", "dining_table"], "fillers": ["bin", "plant", "cabinet", "counter"]},
-    "living_room": {"required": ["sofa", "coffee_table", "tv_stand", "armchair", "bookshelf", "rug"], "fillers": ["plant", "armchair", "low_table", "bookshelf", "bin"]},
+    "bedroom": {
+        "required": ["bed", "nightstand", "nightstand", "wardrobe", "desk", "rug"],
+        "fillers": ["dresser", "plant", "bookshelf", "armchair", "bin"],
+    },
+    "kitchen": {
+        "required": ["counter", "counter", "stove", "fridge", "island", "dining_table"],
+        "fillers": ["bin", "plant", "cabinet", "counter"],
+    },
+    "living_room": {
+        "required": ["sofa", "coffee_table", "tv_stand", "armchair", "bookshelf", "rug"],
+        "fillers": ["plant", "armchair", "low_table", "bookshelf", "bin"],
+    },
 }
 
 FLOORS = {
@@ -368,7 +398,14 @@ FLOORS = {
     "kitchen": "tiles",
     "living_room": "wood",
 }
-WALL_COLOURS = [(0.85, 0.82, 0.75), (0.75, 0.8, 0.85), (0.82, 0.75, 0.7), (0.78, 0.85, 0.76), (0.9, 0.88, 0.84), (0.7, 0.7, 0.78)]
+WALL_COLOURS = [
+    (0.85, 0.82, 0.75),
+    (0.75, 0.8, 0.85),
+    (0.82, 0.75, 0.7),
+    (0.78, 0.85, 0.76),
+    (0.9, 0.88, 0.84),
+    (0.7, 0.7, 0.78),
+]
 
 
 def _place(kind: str, builder_args, u_center: float, v_wall: float, wall: str, room: tuple[float, float]) -> Furniture:
@@ -390,7 +427,16 @@ def _place(kind: str, builder_args, u_center: float, v_wall: float, wall: str, r
     for shape, u, v, y, hu, hv, hy, colour, emission, material in draw.parts:
         x, z = tf(u, v)
         hx, hz = (hv, hu) if wall in ("W", "E") else (hu, hv)
-        parts.append(Part(shape, (float(x), float(z), float(y)), (float(hx), float(hz), float(hy)), _rgba(colour), material, emission))
+        parts.append(
+            Part(
+                shape,
+                (float(x), float(z), float(y)),
+                (float(hx), float(hz), float(hy)),
+                _rgba(colour),
+                material,
+                emission,
+            )
+        )
     (x0, z0), (x1, z1) = tf(-w / 2, 0), tf(w / 2, d)
     footprint = (min(x0, x1), max(x0, x1), min(z0, z1), max(z0, z1))
     return Furniture(kind, footprint, tuple(parts), blocks=kind != "rug")
@@ -400,7 +446,9 @@ def _overlaps(a, b, margin):
     return a[0] < b[1] + margin and b[0] < a[1] + margin and a[2] < b[3] + margin and b[2] < a[3] + margin
 
 
-def _propose(kind: str, rng: np.random.Generator, room: tuple[float, float], door: tuple[str, float]) -> Furniture | None:
+def _propose(
+    kind: str, rng: np.random.Generator, room: tuple[float, float], door: tuple[str, float]
+) -> Furniture | None:
     builder, (w0, w1), (d0, d1), on_wall = CATALOGUE[kind]
     w, d = float(rng.uniform(w0, w1)), float(rng.uniform(d0, d1))
     piece_rng = np.random.default_rng(rng.integers(2**63))
@@ -457,7 +505,14 @@ def _wall_items(rng: np.random.Generator, room: tuple[float, float], door: tuple
     lx, lz = room
 
     def on_wall(kind, wall, centre, width, y0, y1, colour, emission=0.0, material="", depth=0.03):
-        return _place(kind, (lambda p, w, d, r: p.box(-w / 2, w / 2, 0, depth, y0, y1, colour, emission, material), width, depth, None), centre, -0.005, wall, room)
+        return _place(
+            kind,
+            (lambda p, w, d, r: p.box(-w / 2, w / 2, 0, depth, y0, y1, colour, emission, material), width, depth, None),
+            centre,
+            -0.005,
+            wall,
+            room,
+        )
 
     wall, centre = door
     wood = WOODS[rng.integers(len(WOODS))]
@@ -465,7 +520,9 @@ def _wall_items(rng: np.random.Generator, room: tuple[float, float], door: tuple
     items.append(on_wall("door", wall, centre, 0.9, 0.0, 2.05, wood, depth=0.04))
     knob = _Draw()
     knob.sphere(0.33, 0.07, 1.0, 0.035, METAL)
-    items.append(_place("door_knob", (lambda p, w, d, r: p.parts.extend(knob.parts), 0.1, 0.1, None), centre, 0.0, wall, room))
+    items.append(
+        _place("door_knob", (lambda p, w, d, r: p.parts.extend(knob.parts), 0.1, 0.1, None), centre, 0.0, wall, room)
+    )
     walls = [w for w in "SNWE" if w != wall]
     for _ in range(int(rng.integers(1, 3))):
         w = walls[rng.integers(len(walls))]
@@ -485,13 +542,15 @@ def _wall_items(rng: np.random.Generator, room: tuple[float, float], door: tuple
     return items
 
 
-def generate_layout(room_type: str, target_cells: int, rng: np.random.Generator, tolerance: float = 0.03, attempts: int = 400) -> Layout:
+def generate_layout(
+    room_type: str, target_cells: int, rng: np.random.Generator, tolerance: float = 0.03, attempts: int = 400
+) -> Layout:
     """A furnished room whose reachable area is within `tolerance` of `target_cells` grid cells."""
     if room_type not in ROOMS:
         raise ValueError(f"unknown room type {room_type!r}; choose from {', '.join(ROOM_TYPES)}")
     spec = ROOMS[room_type]
     best = None
-    for attempt in range(attempts):
+    for _ in range(attempts):
         small = target_cells < 30
         blocked_share = 0.12 if small else rng.uniform(0.2, 0.4)
         area = target_cells / (1 - blocked_share)
@@ -507,7 +566,9 @@ def generate_layout(room_type: str, target_cells: int, rng: np.random.Generator,
         for kind in wanted:
             for _ in range(30):
                 piece = _propose(kind, rng, room, door)
-                if piece and not any(_overlaps(piece.footprint, p.footprint, 0.05) for p in pieces if p.blocks and piece.blocks):
+                if piece and not any(
+                    _overlaps(piece.footprint, p.footprint, 0.05) for p in pieces if p.blocks and piece.blocks
+                ):
                     pieces.append(piece)
                     break
         free = _free_cells(cells_x, cells_z, pieces)
@@ -533,7 +594,11 @@ def generate_layout(room_type: str, target_cells: int, rng: np.random.Generator,
     room = (cells_x * GRID, cells_z * GRID)
     palette = {
         "floor": FLOORS[room_type],
-        "floor_colour": tuple(float(c) for c in WOODS[rng.integers(len(WOODS))]) if FLOORS[room_type] == "wood" else tuple(float(c) for c in WALL_COLOURS[rng.integers(len(WALL_COLOURS))]) if FLOORS[room_type] == "tiles" else tuple(float(c) for c in FABRICS[rng.integers(len(FABRICS))]),
+        "floor_colour": tuple(float(c) for c in WOODS[rng.integers(len(WOODS))])
+        if FLOORS[room_type] == "wood"
+        else tuple(float(c) for c in WALL_COLOURS[rng.integers(len(WALL_COLOURS))])
+        if FLOORS[room_type] == "tiles"
+        else tuple(float(c) for c in FABRICS[rng.integers(len(FABRICS))]),
         "walls": [tuple(float(c) for c in WALL_COLOURS[rng.integers(len(WALL_COLOURS))]) for _ in range(4)],
         "pictures": [tuple(float(c) for c in rng.uniform(0, 1, 6)) for _ in range(8)],
         "picture_patterns": [("checker", "gradient")[int(rng.integers(2))] for _ in range(8)],

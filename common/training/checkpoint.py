@@ -27,7 +27,10 @@ def check_scenes(state: dict[str, Any], scenes, path: str | Path) -> None:
     """A checkpoint's network has one branch per scene, in order: the scenes must be the same dumps."""
     if [s["content_hash"] for s in state["scenes"]] != [s.content_hash for s in scenes]:
         names = ", ".join(s["name"] for s in state["scenes"])
-        raise ValueError(f"{path} was trained on the scenes {names} (by content); the given scenes are other dumps or in another order, and each scene has its own branch of the network")
+        raise ValueError(
+            f"{path} was trained on the scenes {names} (by content); the given scenes are other dumps or in another "
+            "order, and each scene has its own branch of the network"
+        )
 
 
 def load_checkpoint(path: str | Path) -> dict[str, Any]:

@@ -43,7 +43,8 @@ class TrainConfig:
     checkpoint_seconds: float = 120.0
     device: str = "auto"
     # --- the distributed service: usfnav learner, actor and launch --------------------------------
-    mode: str = "gradients"  # what actors push: "gradients" (distributed A3C) or "rollouts" (the learner computes the gradients)
+    # what actors push: "gradients" (distributed A3C) or "rollouts" (the learner computes the gradients)
+    mode: str = "gradients"
     vtrace: bool = True  # rollouts: V-trace off-policy correction of the learner's returns (rho_bar = c_bar = 1)
     actor_envs: int = 16  # tasks each actor steps at once in its vector env (batched inference)
     max_policy_lag: int = 100  # updates computed from weights more than this many versions old are dropped
@@ -53,8 +54,11 @@ class TrainConfig:
     learner_batch: int = 4  # rollouts: rollouts the learner joins into one gradient
     queue_size: int = 64  # bounded hand-off between Zenoh callbacks and the appliers; a full queue drops and counts
     # --- the dashboard (docs/dashboard.md): a rerun recording and metrics.jsonl in the run folder ---------
-    dashboard: bool = True  # log to rerun: the learner hosts a gRPC server and saves dashboard.rrd (metrics.jsonl is always written)
-    dashboard_port: int = 9876  # the learner's rerun gRPC port, on the interface of its first listen endpoint; 0 or a taken port: a free one
+    dashboard: bool = (
+        True  # log to rerun: the learner hosts a gRPC server and saves dashboard.rrd (metrics.jsonl is always written)
+    )
+    # the learner's rerun gRPC port, on the interface of its first listen endpoint; 0 or a taken port: a free one
+    dashboard_port: int = 9876
     dashboard_memory: str = "512MiB"  # what the learner's rerun server keeps for viewers that connect late
     trace_envs: int = 1  # environments per actor whose trajectories are drawn on the scene maps
     image_every: int = 10  # steps between first-person frames of a traced environment
@@ -65,11 +69,31 @@ class TrainConfig:
             raise ValueError(f"unknown agent {self.agent!r}; choose from {', '.join(AGENTS)}")
         if self.mode not in ("gradients", "rollouts"):
             raise ValueError(f"config: mode must be gradients or rollouts, got {self.mode!r}")
-        for name in ("history", "t_max", "workers", "envs_per_worker", "frames", "max_episode_steps", "actor_envs", "max_updates_in_flight", "appliers", "learner_batch", "queue_size"):
+        for name in (
+            "history",
+            "t_max",
+            "workers",
+            "envs_per_worker",
+            "frames",
+            "max_episode_steps",
+            "actor_envs",
+            "max_updates_in_flight",
+            "appliers",
+            "learner_batch",
+            "queue_size",
+        ):
             if getattr(self, name) < 1:
                 raise ValueError(f"config: {name} must be at least 1, got {getattr(self, name)}")
-        if self.image_every < 1 or self.trace_envs < 0 or not 0 <= self.dashboard_port <= 65535 or self.metrics_seconds <= 0:
-            raise ValueError(f"config: need image_every >= 1, trace_envs >= 0, 0 <= dashboard_port <= 65535 and metrics_seconds > 0 (got {self.image_every}, {self.trace_envs}, {self.dashboard_port}, {self.metrics_seconds})")
+        if (
+            self.image_every < 1
+            or self.trace_envs < 0
+            or not 0 <= self.dashboard_port <= 65535
+            or self.metrics_seconds <= 0
+        ):
+            raise ValueError(
+                "config: need image_every >= 1, trace_envs >= 0, 0 <= dashboard_port <= 65535 and metrics_seconds > "
+                f"0 (got {self.image_every}, {self.trace_envs}, {self.dashboard_port}, {self.metrics_seconds})"
+            )
 
     @property
     def successor_coef(self) -> float:
@@ -129,7 +153,11 @@ def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None
         except tomllib.TOMLDecodeError as exc:
             raise ValueError(f"config file {path}: {exc}") from None
     for key, value in (overrides or {}).items():
-        values[key] = _coerce(key, value) if isinstance(value, str) and key in FIELDS and not isinstance(FIELDS[key].default, str) else value
+        values[key] = (
+            _coerce(key, value)
+            if isinstance(value, str) and key in FIELDS and not isinstance(FIELDS[key].default, str)
+            else value
+        )
     unknown = sorted(set(values) - set(FIELDS))
     if unknown:
         raise ValueError(f"unknown config keys: {', '.join(unknown)} (known: {', '.join(FIELDS)})")

@@ -16,9 +16,9 @@ import torch
 
 from common.dashboard.trace import EnvTracer
 from common.env.vector import VectorNavigationEnv
-from common.wire.keys import default_run_name
 from common.training.rollout import RolloutCollector, rollout_gradients
 from common.training.state import TrainingState
+from common.wire.keys import default_run_name
 
 
 class HogwildTrainer(TrainingState):
@@ -28,7 +28,9 @@ class HogwildTrainer(TrainingState):
     def worker_tasks(self, index: int) -> list[tuple[int, int]]:
         cfg = self.config
         if cfg.tasks_per_worker:
-            mine = [self.tasks[(index * cfg.tasks_per_worker + k) % len(self.tasks)] for k in range(cfg.tasks_per_worker)]
+            mine = [
+                self.tasks[(index * cfg.tasks_per_worker + k) % len(self.tasks)] for k in range(cfg.tasks_per_worker)
+            ]
         else:
             mine = self.tasks
         return [mine[k % len(mine)] for k in range(max(cfg.envs_per_worker, 1))]
@@ -45,10 +47,19 @@ class HogwildTrainer(TrainingState):
 
     def _work(self, index: int) -> None:
         cfg = self.config
-        env = VectorNavigationEnv(self.scenes, self.worker_tasks(index), history=cfg.history, max_episode_steps=cfg.max_episode_steps, time_limit_terminal=cfg.time_limit_terminal, input_tables=self.input_tables)
+        env = VectorNavigationEnv(
+            self.scenes,
+            self.worker_tasks(index),
+            history=cfg.history,
+            max_episode_steps=cfg.max_episode_steps,
+            time_limit_terminal=cfg.time_limit_terminal,
+            input_tables=self.input_tables,
+        )
         local = copy.deepcopy(self.net)
         local.train()
-        collector = RolloutCollector(env, local, cfg, self.device, seed=cfg.seed * 1000 + index * env.num_envs, on_episode=self.record_episode)
+        collector = RolloutCollector(
+            env, local, cfg, self.device, seed=cfg.seed * 1000 + index * env.num_envs, on_episode=self.record_episode
+        )
         if index == 0 and cfg.dashboard and cfg.trace_envs:
             tracer = EnvTracer(self.telemetry.recorder, env, self.scenes, "worker-0", cfg.trace_envs, cfg.image_every)
             self.telemetry.add_views(tracer.views)
@@ -72,7 +83,10 @@ class HogwildTrainer(TrainingState):
         torch.set_num_threads(max(1, (torch.get_num_threads() or 1) // cfg.workers))
         start_frames, start = self.frames, time.perf_counter()
         monitor = threading.Thread(target=self.monitor, args=(log, start), name="monitor", daemon=True)
-        threads = [threading.Thread(target=self.run_worker, args=(i,), name=f"hogwild-{i}", daemon=True) for i in range(1, cfg.workers)]
+        threads = [
+            threading.Thread(target=self.run_worker, args=(i,), name=f"hogwild-{i}", daemon=True)
+            for i in range(1, cfg.workers)
+        ]
         monitor.start()
         for t in threads:
             t.start()

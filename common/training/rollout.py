@@ -12,12 +12,20 @@ feature vectors instead (by value) is accepted everywhere too.
 from __future__ import annotations
 
 import dataclasses
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 import torch
 
-from common.agents.losses import LossTerms, LossWeights, a3c_loss, discounted_returns, pretrained_successor_loss, successor_returns, vtrace_targets
+from common.agents.losses import (
+    LossTerms,
+    LossWeights,
+    a3c_loss,
+    discounted_returns,
+    pretrained_successor_loss,
+    successor_returns,
+    vtrace_targets,
+)
 from common.agents.networks import PretrainedSuccessor, UniversalSuccessor
 from common.agents.optim import clip_per_tensor
 from common.env.vector import VectorNavigationEnv
@@ -54,29 +62,48 @@ class Rollout:
     def by_reference(self) -> bool:
         return np.issubdtype(self.states.dtype, np.integer)
 
-    def by_value(self, feature_table: np.ndarray) -> "Rollout":
+    def by_value(self, feature_table: np.ndarray) -> Rollout:
         """The same rollout with feature vectors in place of ids."""
         if not self.by_reference:
             return self
         look = lambda ids: feature_table[ids]  # noqa: E731
-        return dataclasses.replace(self, states=look(self.states), next_states=look(self.next_states), last_states=look(self.last_states), goals=look(self.goals))
+        return dataclasses.replace(
+            self,
+            states=look(self.states),
+            next_states=look(self.next_states),
+            last_states=look(self.last_states),
+            goals=look(self.goals),
+        )
 
     @staticmethod
-    def concatenate(rollouts: list["Rollout"]) -> "Rollout":
+    def concatenate(rollouts: list[Rollout]) -> Rollout:
         """Several rollouts of equal length as one wider batch (axis B)."""
         first = rollouts[0]
         if len(rollouts) == 1:
             return first
         time_major = ("states", "next_states", "actions", "rewards", "terminated", "truncated", "behaviour_logits")
         fields = {f: np.concatenate([getattr(r, f) for r in rollouts], axis=1) for f in time_major}
-        fields.update({f: np.concatenate([getattr(r, f) for r in rollouts], axis=0) for f in ("last_states", "goals", "scene_index")})
+        fields.update(
+            {
+                f: np.concatenate([getattr(r, f) for r in rollouts], axis=0)
+                for f in ("last_states", "goals", "scene_index")
+            }
+        )
         return Rollout(**fields, version=min(r.version for r in rollouts))
 
 
 class RolloutCollector:
     """Acts with `net` in `env` for t_max steps at a time; reports every finished episode."""
 
-    def __init__(self, env: VectorNavigationEnv, net: torch.nn.Module, config: TrainConfig, device: torch.device, seed: int, on_episode: EpisodeCallback):
+    def __init__(
+        self,
+        env: VectorNavigationEnv,
+        net: torch.nn.Module,
+        config: TrainConfig,
+        device: torch.device,
+        seed: int,
+        on_episode: EpisodeCallback,
+    ):
         self.env, self.net, self.config, self.device = env, net, config, device
         self.on_episode = on_episode
         self.on_step: StepCallback | None = None  # set by a tracer, once the env has been reset here
@@ -107,7 +134,14 @@ class RolloutCollector:
                 after[done] = info["final_ids"][done]
                 for i in np.flatnonzero(done):
                     scene, goal = env.tasks[i]
-                    self.on_episode(scene, goal, int(info["episode_length"][i]), int(self.start_distance[i]), float(info["episode_return"][i]), float(self.max_value[i]))
+                    self.on_episode(
+                        scene,
+                        goal,
+                        int(info["episode_length"][i]),
+                        int(self.start_distance[i]),
+                        float(info["episode_return"][i]),
+                        float(self.max_value[i]),
+                    )
                 self.start_distance[done] = info["distance"][done]
                 self.max_value[done] = -np.inf
             states.append(self.ids)
@@ -121,8 +155,17 @@ class RolloutCollector:
             if env.num_envs == 1 and done[0]:
                 break  # the reference design ends a rollout at a terminal
         return Rollout(
-            states=np.stack(states), next_states=np.stack(next_states), last_states=self.ids.copy(), goals=self.goal_ids.copy(), scene_index=env.scene_index.copy(),
-            actions=np.stack(actions).astype(np.int64), rewards=np.stack(rewards), terminated=np.stack(terminated), truncated=np.stack(truncated), behaviour_logits=np.stack(logits), version=version,
+            states=np.stack(states),
+            next_states=np.stack(next_states),
+            last_states=self.ids.copy(),
+            goals=self.goal_ids.copy(),
+            scene_index=env.scene_index.copy(),
+            actions=np.stack(actions).astype(np.int64),
+            rewards=np.stack(rewards),
+            terminated=np.stack(terminated),
+            truncated=np.stack(truncated),
+            behaviour_logits=np.stack(logits),
+            version=version,
         )
 
 
@@ -132,7 +175,15 @@ def _observations(array: np.ndarray, feature_table: np.ndarray | None, device: t
     return torch.as_tensor(array, device=device)
 
 
-def rollout_loss(net: torch.nn.Module, rollout: Rollout, feature_table: np.ndarray | None, config: TrainConfig, weights: LossWeights, beta: float = 0.0, vtrace: bool = False) -> LossTerms:
+def rollout_loss(
+    net: torch.nn.Module,
+    rollout: Rollout,
+    feature_table: np.ndarray | None,
+    config: TrainConfig,
+    weights: LossWeights,
+    beta: float = 0.0,
+    vtrace: bool = False,
+) -> LossTerms:
     """The agent's loss on one rollout (SPEC section 4): n-step or V-trace returns, SF returns, and the
     time-limit bootstrap from the state an episode was cut in."""
     device = next(net.parameters()).device
@@ -156,7 +207,15 @@ def rollout_loss(net: torch.nn.Module, rollout: Rollout, feature_table: np.ndarr
     advantage = None
     if vtrace and not isinstance(net, PretrainedSuccessor):
         behaviour = torch.as_tensor(rollout.behaviour_logits, device=device)
-        returns, advantage = vtrace_targets(behaviour, out.logits.detach().view(steps, envs, -1), torch.as_tensor(rollout.actions, device=device), rewards, gamma * (~ended).to(rewards.dtype), out.value.detach().view(steps, envs), boot.value)
+        returns, advantage = vtrace_targets(
+            behaviour,
+            out.logits.detach().view(steps, envs, -1),
+            torch.as_tensor(rollout.actions, device=device),
+            rewards,
+            gamma * (~ended).to(rewards.dtype),
+            out.value.detach().view(steps, envs),
+            boot.value,
+        )
         advantage = advantage.flatten()
     else:
         returns = discounted_returns(rewards, ended, boot.value, gamma)
@@ -167,11 +226,31 @@ def rollout_loss(net: torch.nn.Module, rollout: Rollout, feature_table: np.ndarr
     taken = torch.as_tensor(rollout.actions, device=device).flatten()
     if isinstance(net, PretrainedSuccessor):
         hybrid = config.hybrid_lambda if net.hybrid else None
-        return pretrained_successor_loss(out, taken, rewards.flatten(), nxt.phi, nxt.psi, done.flatten(), returns.flatten(), sf_returns, weights, gamma, hybrid)
+        return pretrained_successor_loss(
+            out,
+            taken,
+            rewards.flatten(),
+            nxt.phi,
+            nxt.psi,
+            done.flatten(),
+            returns.flatten(),
+            sf_returns,
+            weights,
+            gamma,
+            hybrid,
+        )
     return a3c_loss(out, taken, returns.flatten(), weights, sf_returns, beta, advantage)
 
 
-def rollout_gradients(net: torch.nn.Module, rollout: Rollout, feature_table: np.ndarray | None, config: TrainConfig, weights: LossWeights, beta: float = 0.0, vtrace: bool = False) -> tuple[list[torch.Tensor | None], LossTerms]:
+def rollout_gradients(
+    net: torch.nn.Module,
+    rollout: Rollout,
+    feature_table: np.ndarray | None,
+    config: TrainConfig,
+    weights: LossWeights,
+    beta: float = 0.0,
+    vtrace: bool = False,
+) -> tuple[list[torch.Tensor | None], LossTerms]:
     """Per-tensor clipped gradients of `rollout_loss` with respect to `net`'s parameters (None where a
     parameter took no part, such as another scene's branch)."""
     loss = rollout_loss(net, rollout, feature_table, config, weights, beta, vtrace)

@@ -12,8 +12,8 @@ import json
 import math
 import threading
 import time
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Callable, Sequence
 
 import numpy as np
 import torch
@@ -35,7 +35,9 @@ def pick_device(name: str) -> torch.device:
     return torch.device(name)
 
 
-def build_agent(config: TrainConfig, scenes: Sequence[Scene], device: torch.device | str = "cpu") -> tuple[torch.nn.Module, list | None]:
+def build_agent(
+    config: TrainConfig, scenes: Sequence[Scene], device: torch.device | str = "cpu"
+) -> tuple[torch.nn.Module, list | None]:
     """The configured agent for these scenes, and the per-scene input tables it reads (None: features)."""
     tables = input_tables(config.agent, scenes)
     feature_dim = tables[0].shape[1] if tables else scenes[0].feature_dim
@@ -48,7 +50,9 @@ class EpisodeLog:
 
     def __init__(self):
         self.lock = threading.Lock()
-        self.by_task: dict[tuple[str, int], collections.deque] = collections.defaultdict(lambda: collections.deque(maxlen=EPISODE_WINDOW))
+        self.by_task: dict[tuple[str, int], collections.deque] = collections.defaultdict(
+            lambda: collections.deque(maxlen=EPISODE_WINDOW)
+        )
         self.count = 0
         self.frozen = False
 
@@ -72,7 +76,9 @@ class EpisodeLog:
             return self._per_task()
 
     def _per_task(self) -> dict[tuple[str, int], tuple[int, float, float, float, float]]:
-        return {k: (len(v), *(float(np.mean([e[i] for e in v])) for i in range(4))) for k, v in self.by_task.items() if v}
+        return {
+            k: (len(v), *(float(np.mean([e[i] for e in v])) for i in range(4))) for k, v in self.by_task.items() if v
+        }
 
     def freeze_if(self, test: Callable[[dict], bool]) -> bool:
         """Freeze when `test` holds for the current per-task statistics, atomically: no episode can
@@ -87,14 +93,23 @@ class EpisodeLog:
             grouped = collections.defaultdict(list)
             for (scene, _), episodes in self.by_task.items():
                 grouped[scene].extend(episodes)
-            return {s: (float(np.mean([e[0] for e in v])), float(np.mean([e[1] for e in v]))) for s, v in grouped.items()}
+            return {
+                s: (float(np.mean([e[0] for e in v])), float(np.mean([e[1] for e in v]))) for s, v in grouped.items()
+            }
 
 
 class TrainingState:
     """Shared parameters and everything a checkpoint restores. `updates` doubles as the policy version:
     it counts applied updates, is saved, and so keeps increasing across `--resume`."""
 
-    def __init__(self, config: TrainConfig, scenes: Sequence[Scene], tasks: Sequence[tuple[int, int]], out: str | Path, resume: bool = False):
+    def __init__(
+        self,
+        config: TrainConfig,
+        scenes: Sequence[Scene],
+        tasks: Sequence[tuple[int, int]],
+        out: str | Path,
+        resume: bool = False,
+    ):
         self.config = config
         self.scenes = list(scenes)
         self.tasks = list(tasks)
@@ -109,13 +124,17 @@ class TrainingState:
         self.counter_lock = threading.Lock()
         self.stop = threading.Event()
         self.latest_losses: dict[str, float] = {}
-        self.curve: list[tuple[int, int, int]] | None = None  # set to a list to keep (frames, length, shortest) per episode
+        self.curve: list[tuple[int, int, int]] | None = (
+            None  # set to a list to keep (frames, length, shortest) per episode
+        )
         self.telemetry: RunTelemetry | None = None
         self.weights = LossWeights(config.entropy, config.value_weight, config.successor_coef, config.info_budget)
         if resume:
             self.restore(self.out / "checkpoint.pt")
 
-    def record_episode(self, scene: int, goal: int, length: int, shortest: int, reward: float, max_value: float) -> None:
+    def record_episode(
+        self, scene: int, goal: int, length: int, shortest: int, reward: float, max_value: float
+    ) -> None:
         self.episodes.add(self.scenes[scene].name, goal, length, shortest, reward, max_value)
         telemetry = self.telemetry
         if telemetry is not None:
@@ -136,7 +155,9 @@ class TrainingState:
             return self.updates
 
     # --- telemetry: the dashboard's recording and metrics.jsonl ----------------------------------
-    def open_telemetry(self, run: str, serve_on: str | None, save_remote: bool = False, log: Callable[[str], None] = print) -> RunTelemetry:
+    def open_telemetry(
+        self, run: str, serve_on: str | None, save_remote: bool = False, log: Callable[[str], None] = print
+    ) -> RunTelemetry:
         self.telemetry = RunTelemetry(self.config, self.scenes, self.tasks, self.out, run, serve_on, save_remote, log)
         return self.telemetry
 
@@ -147,8 +168,12 @@ class TrainingState:
         """The learner curves' latest values (`seconds` since the last call), by their path under /learner."""
         losses = self.latest_losses
         values = {
-            "throughput/frames_per_second": fps, "throughput/updates_per_second": ups,
-            "loss/total": losses.get("loss"), "loss/policy": losses.get("policy_loss"), "loss/value": losses.get("value_loss"), "loss/successor_features": losses.get("sf_loss"),
+            "throughput/frames_per_second": fps,
+            "throughput/updates_per_second": ups,
+            "loss/total": losses.get("loss"),
+            "loss/policy": losses.get("policy_loss"),
+            "loss/value": losses.get("value_loss"),
+            "loss/successor_features": losses.get("sf_loss"),
             "entropy": losses.get("entropy"),
         }
         if self.config.agent == "vusfa":
@@ -193,7 +218,10 @@ class TrainingState:
             return False
         per_task = self.episodes.per_task() if per_task is None else per_task
         keys = {(self.scenes[s].name, g) for s, g in self.tasks}
-        return all(k in per_task and per_task[k][0] >= min(needed, EPISODE_WINDOW) and per_task[k][1] <= ratio * per_task[k][2] for k in keys)
+        return all(
+            k in per_task and per_task[k][0] >= min(needed, EPISODE_WINDOW) and per_task[k][1] <= ratio * per_task[k][2]
+            for k in keys
+        )
 
     def status_parts(self) -> list[str]:
         """Extra status fields a subclass reports (the learner: actors, lag, drops)."""
@@ -205,7 +233,10 @@ class TrainingState:
             parts.append(f"{scene} len {length:.1f} (shortest {shortest:.1f})")
         losses = self.latest_losses
         if losses:
-            parts.append(f"entropy {losses['entropy']:.3f} loss pi {losses['policy_loss']:.3f} v {losses['value_loss']:.3f}" + (f" sf {losses['sf_loss']:.4f}" if losses["sf_loss"] else ""))
+            parts.append(
+                f"entropy {losses['entropy']:.3f} loss pi {losses['policy_loss']:.3f} v {losses['value_loss']:.3f}"
+                + (f" sf {losses['sf_loss']:.4f}" if losses["sf_loss"] else "")
+            )
         if self.config.agent == "vusfa":
             parts.append(f"beta {self.beta:.2e} kl {losses.get('kl', float('nan')):.3f}")
         return " | ".join(parts)
@@ -222,7 +253,9 @@ class TrainingState:
                 self.stop.set()
             if self.telemetry is not None and now - last_metrics >= cfg.metrics_seconds:
                 seconds = now - last_metrics
-                self.log_metrics((self.frames - metrics_frames) / seconds, (self.updates - metrics_updates) / seconds, seconds)
+                self.log_metrics(
+                    (self.frames - metrics_frames) / seconds, (self.updates - metrics_updates) / seconds, seconds
+                )
                 last_metrics, metrics_frames, metrics_updates = now, self.frames, self.updates
             if now - last_status >= cfg.status_seconds:
                 log(self.status_line((self.frames - last_frames) / (now - last_status)))
@@ -262,4 +295,12 @@ class TrainingState:
     @staticmethod
     def _task_summary(scene: str, goal: int, per_task: dict) -> dict:
         episodes, length, shortest, reward, max_value = per_task.get((scene, goal), (0, None, None, None, None))
-        return {"scene": scene, "goal": goal, "episodes": episodes, "mean_length_last_100": length, "mean_shortest_last_100": shortest, "mean_reward_last_100": reward, "mean_max_value_last_100": max_value}
+        return {
+            "scene": scene,
+            "goal": goal,
+            "episodes": episodes,
+            "mean_length_last_100": length,
+            "mean_shortest_last_100": shortest,
+            "mean_reward_last_100": reward,
+            "mean_max_value_last_100": max_value,
+        }

@@ -1,15 +1,15 @@
 """The key-expression layout, namespaced by run so that several runs can share one Zenoh router.
 
-    usfnav/<run>/learner/hello        queryable  an actor registers; the reply is its welcome
-    usfnav/<run>/learner/weights      queryable  the latest weights, so a new actor starts at once
-    usfnav/<run>/learner/status       queryable  counters, lag and fleet, as a msgpack map
-    usfnav/<run>/weights              pub/sub    versioned weights, every weights_seconds
-    usfnav/<run>/control              pub/sub    the learner announces the end of the run
-    usfnav/<run>/gradients/<actor>    pub/sub    gradient mode updates
-    usfnav/<run>/rollouts/<actor>     pub/sub    rollout mode updates
-    usfnav/<run>/stats/<actor>        pub/sub    finished episodes, frames/s, weight latency
-    usfnav/<run>/alive/learner        liveliness the learner is up
-    usfnav/<run>/alive/actors/<actor> liveliness an actor is up
+usfnav/<run>/learner/hello        queryable  an actor registers; the reply is its welcome
+usfnav/<run>/learner/weights      queryable  the latest weights, so a new actor starts at once
+usfnav/<run>/learner/status       queryable  counters, lag and fleet, as a msgpack map
+usfnav/<run>/weights              pub/sub    versioned weights, every weights_seconds
+usfnav/<run>/control              pub/sub    the learner announces the end of the run
+usfnav/<run>/gradients/<actor>    pub/sub    gradient mode updates
+usfnav/<run>/rollouts/<actor>     pub/sub    rollout mode updates
+usfnav/<run>/stats/<actor>        pub/sub    finished episodes, frames/s, weight latency
+usfnav/<run>/alive/learner        liveliness the learner is up
+usfnav/<run>/alive/actors/<actor> liveliness an actor is up
 """
 
 from __future__ import annotations
@@ -67,7 +67,9 @@ class Keys:
     @staticmethod
     def runs_from_learner_tokens(keys: list[str]) -> list[str]:
         """Run names from `usfnav/<run>/alive/learner` liveliness keys."""
-        return sorted({str(k).split("/")[1] for k in keys if str(k).startswith(f"{ROOT}/") and str(k).endswith("/alive/learner")})
+        return sorted(
+            {str(k).split("/")[1] for k in keys if str(k).startswith(f"{ROOT}/") and str(k).endswith("/alive/learner")}
+        )
 
     @staticmethod
     def any_learner() -> str:

@@ -10,7 +10,8 @@ learner counts and logs; nothing half-checked is ever applied. docs/protocol.md 
 from __future__ import annotations
 
 import math
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
 import msgpack
 import numpy as np
@@ -86,7 +87,13 @@ def count(message: Mapping, name: str, low: int = 0, high: int = 2**62) -> int:
     return value
 
 
-def array(message: Mapping, name: str, dtypes: tuple[str, ...], shape: tuple[int | None, ...] | None = None, finite: bool = False) -> np.ndarray:
+def array(
+    message: Mapping,
+    name: str,
+    dtypes: tuple[str, ...],
+    shape: tuple[int | None, ...] | None = None,
+    finite: bool = False,
+) -> np.ndarray:
     """A read-only array view; None in `shape` accepts any length on that axis."""
     spec = message.get(name)
     if not isinstance(spec, dict) or set(spec) != {"dtype", "shape", "data"}:
@@ -94,12 +101,21 @@ def array(message: Mapping, name: str, dtypes: tuple[str, ...], shape: tuple[int
     dtype, found, data = spec["dtype"], spec["shape"], spec["data"]
     if dtype not in dtypes:
         raise ProtocolError(f"field {name!r}: dtype {dtype!r}, expected one of {', '.join(dtypes)}")
-    if not isinstance(found, list) or not all(isinstance(n, int) and not isinstance(n, bool) and 0 <= n < 2**31 for n in found):
+    if not isinstance(found, list) or not all(
+        isinstance(n, int) and not isinstance(n, bool) and 0 <= n < 2**31 for n in found
+    ):
         raise ProtocolError(f"field {name!r}: bad shape {found!r}")
-    if shape is not None and (len(found) != len(shape) or any(want is not None and want != got for want, got in zip(shape, found))):
-        raise ProtocolError(f"field {name!r}: shape {tuple(found)}, expected {tuple('*' if s is None else s for s in shape)}")
+    if shape is not None and (
+        len(found) != len(shape) or any(want is not None and want != got for want, got in zip(shape, found))
+    ):
+        raise ProtocolError(
+            f"field {name!r}: shape {tuple(found)}, expected {tuple('*' if s is None else s for s in shape)}"
+        )
     if not isinstance(data, bytes) or len(data) != math.prod(found) * np.dtype(dtype).itemsize:
-        raise ProtocolError(f"field {name!r}: {len(data) if isinstance(data, bytes) else type(data).__name__} data bytes for shape {tuple(found)} of {dtype}")
+        raise ProtocolError(
+            f"field {name!r}: {len(data) if isinstance(data, bytes) else type(data).__name__} data bytes for shape "
+            f"{tuple(found)} of {dtype}"
+        )
     values = np.frombuffer(data, dtype=np.dtype(dtype)).reshape(found)
     if finite and not np.isfinite(values).all():
         raise ProtocolError(f"field {name!r}: holds NaN or infinity")
@@ -149,18 +165,36 @@ def decode_weights(payload: bytes, run: str, spec: ModelSpec) -> dict:
     if beta < 0:
         raise ProtocolError(f"field 'beta': negative ({beta})")
     consumed = {k: v for k, v in field(message, "consumed", dict).items() if isinstance(k, str) and isinstance(v, int)}
-    return {"incarnation": field(message, "incarnation", str), "version": count(message, "version"), "beta": beta, "published": field(message, "published", float), "consumed": consumed, "state": state}
+    return {
+        "incarnation": field(message, "incarnation", str),
+        "version": count(message, "version"),
+        "beta": beta,
+        "published": field(message, "published", float),
+        "consumed": consumed,
+        "state": state,
+    }
 
 
 def encode_rollout(rollout: Rollout, run: str, actor: str, incarnation: str) -> bytes:
     """By reference the observation fields are int32 state ids, a few bytes per frame; by value they are
     float32 features."""
     observations = ("states", "next_states", "last_states", "goals")
-    fields = {name: getattr(rollout, name).astype(np.int32 if rollout.by_reference else np.float32) for name in observations}
+    fields = {
+        name: getattr(rollout, name).astype(np.int32 if rollout.by_reference else np.float32) for name in observations
+    }
     return pack(
-        "rollout", run, actor=actor, incarnation=incarnation, version=rollout.version, **fields,
-        scene_index=rollout.scene_index.astype(np.int32), actions=rollout.actions.astype(np.uint8), rewards=rollout.rewards.astype(np.float32),
-        terminated=rollout.terminated, truncated=rollout.truncated, behaviour_logits=rollout.behaviour_logits.astype(np.float32),
+        "rollout",
+        run,
+        actor=actor,
+        incarnation=incarnation,
+        version=rollout.version,
+        **fields,
+        scene_index=rollout.scene_index.astype(np.int32),
+        actions=rollout.actions.astype(np.uint8),
+        rewards=rollout.rewards.astype(np.float32),
+        terminated=rollout.terminated,
+        truncated=rollout.truncated,
+        behaviour_logits=rollout.behaviour_logits.astype(np.float32),
     )
 
 
@@ -191,14 +225,22 @@ def decode_rollout(payload: bytes, run: str, num_states: int, num_scenes: int, h
     if actions.max() >= NUM_ACTIONS:
         raise ProtocolError(f"field 'actions': outside [0, {NUM_ACTIONS})")
     rollout = Rollout(
-        **observations, scene_index=scene_index, actions=actions,
+        **observations,
+        scene_index=scene_index,
+        actions=actions,
         rewards=array(message, "rewards", ("<f4",), (steps, envs), finite=True).copy(),
         terminated=array(message, "terminated", ("|b1",), (steps, envs)).copy(),
         truncated=array(message, "truncated", ("|b1",), (steps, envs)).copy(),
         behaviour_logits=array(message, "behaviour_logits", ("<f4",), (steps, envs, NUM_ACTIONS), finite=True).copy(),
         version=count(message, "version"),
     )
-    return {"actor": field(message, "actor", str), "incarnation": field(message, "incarnation", str), "version": rollout.version, "frames": rollout.frames, "rollout": rollout}
+    return {
+        "actor": field(message, "actor", str),
+        "incarnation": field(message, "incarnation", str),
+        "version": rollout.version,
+        "frames": rollout.frames,
+        "rollout": rollout,
+    }
 
 
 def decode_stats(payload: bytes, run: str, num_scenes: int) -> dict:
@@ -208,10 +250,20 @@ def decode_stats(payload: bytes, run: str, num_scenes: int) -> dict:
         raise ProtocolError(f"field 'episodes': {len(episodes)} entries")
     checked = []
     for entry in episodes:
-        if not (isinstance(entry, list) and len(entry) == 6 and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in entry)):
+        if not (
+            isinstance(entry, list)
+            and len(entry) == 6
+            and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in entry)
+        ):
             raise ProtocolError("field 'episodes': each entry is [scene, goal, length, shortest, reward, max_value]")
         scene, goal, length, shortest, reward, max_value = entry
-        if not (isinstance(scene, int) and 0 <= scene < num_scenes and isinstance(goal, int) and isinstance(length, int) and isinstance(shortest, int)):
+        if not (
+            isinstance(scene, int)
+            and 0 <= scene < num_scenes
+            and isinstance(goal, int)
+            and isinstance(length, int)
+            and isinstance(shortest, int)
+        ):
             raise ProtocolError(f"field 'episodes': bad entry {entry!r}")
         if not (math.isfinite(reward) and (math.isfinite(max_value) or max_value == -math.inf)):
             raise ProtocolError("field 'episodes': reward or max value not finite")
@@ -235,4 +287,10 @@ def decode_hello(payload: bytes, run: str) -> dict:
     mode = field(message, "mode", str)
     if mode not in ACTOR_MODES:
         raise ProtocolError(f"field 'mode': {mode!r}, expected one of {', '.join(ACTOR_MODES)}")
-    return {"actor": field(message, "actor", str), "mode": mode, "envs": count(message, "envs", 1, 100_000), "host": field(message, "host", str), "pid": count(message, "pid")}
+    return {
+        "actor": field(message, "actor", str),
+        "mode": mode,
+        "envs": count(message, "envs", 1, 100_000),
+        "host": field(message, "host", str),
+        "pid": count(message, "pid"),
+    }

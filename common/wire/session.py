@@ -18,7 +18,9 @@ DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 SHM_POOL_BYTES = 256 * 1024 * 1024
 
 
-def zenoh_config(mode: str, listen: list[str] = (), connect: list[str] = (), base: str | Path | None = None) -> zenoh.Config:
+def zenoh_config(
+    mode: str, listen: list[str] = (), connect: list[str] = (), base: str | Path | None = None
+) -> zenoh.Config:
     if base:
         if not Path(base).is_file():
             raise ValueError(f"zenoh config {base} does not exist")
@@ -37,7 +39,9 @@ def zenoh_config(mode: str, listen: list[str] = (), connect: list[str] = (), bas
     if connect:
         config.insert_json5("connect/endpoints", json.dumps(list(connect)))
         config.insert_json5("connect/timeout_ms", "2000")
-        config.insert_json5("connect/retry", json.dumps({"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 2}))
+        config.insert_json5(
+            "connect/retry", json.dumps({"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 2})
+        )
     return config
 
 
