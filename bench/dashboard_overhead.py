@@ -31,10 +31,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from distributed_throughput import launch_arguments  # noqa: E402
 
-from common.dashboard.telemetry import METRICS_FILE, SERVER_FILE  # noqa: E402
 from common.dashboard.viewer import RecordingSaver  # noqa: E402
+from common.run_folder import RunFolder  # noqa: E402
 from common.scenes.format import load_scene, scene_paths  # noqa: E402
-from common.training.config import load_config  # noqa: E402
+from common.training.config import LearnerSpec, load_config  # noqa: E402
 from common.training.hogwild import HogwildTrainer  # noqa: E402
 from deploy.launch import launch  # noqa: E402
 
@@ -43,7 +43,7 @@ WARM_UP_SECONDS = 15.0
 
 
 def steady_frames_per_second(run: Path) -> float:
-    rows = [json.loads(line) for line in (run / METRICS_FILE).read_text().splitlines()]
+    rows = [json.loads(line) for line in RunFolder(run).metrics.read_text().splitlines()]
     learner = [r for r in rows if r["kind"] == "learner"]
     start = learner[0]["wall"]
     steady = [r["throughput/frames_per_second"] for r in learner if r["wall"] - start >= WARM_UP_SECONDS]
@@ -51,10 +51,10 @@ def steady_frames_per_second(run: Path) -> float:
 
 
 def attach_viewer(run: Path, folder: Path, stop: threading.Event) -> None:
-    while not (run / SERVER_FILE).is_file():
+    while not RunFolder(run).dashboard_server.is_file():
         if stop.wait(0.2):
             return
-    url = json.loads((run / SERVER_FILE).read_text())["url"]
+    url = json.loads(RunFolder(run).dashboard_server.read_text())["url"]
     viewer = RecordingSaver(url, folder / "viewer.rrd")
     stop.wait()
     viewer.finish(seconds=1.0)
@@ -77,7 +77,7 @@ def measure_in_process(dashboard: bool, scene_dir: str, seconds: float, agent: s
         },
     )
     with tempfile.TemporaryDirectory() as folder:
-        HogwildTrainer(config, scenes, tasks, folder).run(log=lambda line: None)
+        HogwildTrainer(config, scenes, tasks, folder).run()
         return steady_frames_per_second(Path(folder))
 
 
@@ -105,7 +105,7 @@ def measure(configuration: str, scene_dir: str, seconds: float, actors: int, env
         if viewer:
             viewer.start()
         try:
-            launch(config, scene_dir, run, actors, log=lambda line: None)
+            launch(LearnerSpec(config, scene_dir, run, listen=()), actors)
         finally:
             stop.set()
             if viewer:

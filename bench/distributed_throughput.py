@@ -24,7 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from train_throughput import measure  # noqa: E402
 
 from common.scenes.format import load_scene, scene_paths  # noqa: E402
-from common.training.config import load_config  # noqa: E402
+from common.training.config import LearnerSpec, load_config  # noqa: E402
 from deploy.launch import launch  # noqa: E402
 
 
@@ -41,7 +41,7 @@ def distributed(agent: str, scene_dir: str, seconds: float, actors: int, mode: s
         },
     )
     with tempfile.TemporaryDirectory() as out:
-        return launch(config, scene_dir, Path(out) / "run", actors, log=lambda line: None)
+        return launch(LearnerSpec(config, scene_dir, Path(out) / "run", listen=()), actors)
 
 
 def launch_arguments(description: str) -> argparse.ArgumentParser:

@@ -22,7 +22,7 @@ def measure(agent: str, scenes, tasks, seconds: float, **overrides) -> dict:
         None, {"agent": agent, "minutes": seconds / 60, "status_seconds": 1e9, "checkpoint_seconds": 1e9, **overrides}
     )
     with tempfile.TemporaryDirectory() as out:
-        return HogwildTrainer(config, scenes, tasks, out).run(log=lambda line: None)
+        return HogwildTrainer(config, scenes, tasks, out).run()
 
 
 def main() -> None:

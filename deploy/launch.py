@@ -8,59 +8,23 @@ for one that does not exit in time.
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import logging
 import multiprocessing
-import socket
 import time
-from collections.abc import Callable
 from pathlib import Path
 
-from common.dashboard.telemetry import SERVER_FILE
+from actor.worker import run_actor
+from common.addresses import free_endpoint
 from common.dashboard.viewer import has_display, start_viewer, stop_process
-from common.training.config import TrainConfig, load_config
-from common.wire.keys import default_run_name
+from common.run_folder import RunFolder
+from common.training.config import ActorSpec, LearnerSpec
+from learner.parameter_server import run_learner
 
 REAP_SECONDS = 30.0
 DASHBOARD_WAIT_SECONDS = 60.0
-
-
-def free_loopback_endpoint() -> str:
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{probe.getsockname()[1]}"
-
-
-def _learner_process(
-    config: dict,
-    scene_dir: str,
-    out: str,
-    goals: str | None,
-    run: str | None,
-    listen: list[str],
-    resume: bool,
-    zenoh_base: str | None,
-) -> None:
-    from learner.parameter_server import run_learner
-
-    run_learner(
-        load_config(None, config),
-        scene_dir,
-        out,
-        goals,
-        run,
-        listen,
-        resume,
-        zenoh_base,
-        log=lambda line: print(line, flush=True),
-    )
-
-
-def _actor_process(
-    connect: list[str], envs: int, mode: str, run: str | None, name: str, zenoh_base: str | None
-) -> None:
-    from actor.worker import run_actor
-
-    run_actor(connect, envs, mode, run, name, zenoh_base=zenoh_base, log=lambda line: print(line, flush=True))
+LOG = logging.getLogger("usfnav.launch")
 
 
 def reap(process: multiprocessing.Process, seconds: float) -> None:
@@ -73,69 +37,62 @@ def reap(process: multiprocessing.Process, seconds: float) -> None:
         process.join()
 
 
-def open_dashboard(out: Path, learner: multiprocessing.Process, log: Callable[[str], None]):
+def open_dashboard(out: Path, learner: multiprocessing.Process):
     """The viewer for the run, once the learner has written where its rerun server is."""
     deadline = time.monotonic() + DASHBOARD_WAIT_SECONDS
-    while not (out / SERVER_FILE).is_file():
+    while not RunFolder(out).dashboard_server.is_file():
         if not learner.is_alive() or time.monotonic() > deadline:
-            log("launch: the learner did not start its dashboard; training goes on without a viewer")
+            LOG.warning("launch: the learner did not start its dashboard; training goes on without a viewer")
             return None
         time.sleep(0.2)
-    return start_viewer(out, None, None, log=log)
+    return start_viewer(out, None, None)
 
 
-def launch(
-    config: TrainConfig,
-    scene_dir: str,
-    out: str | Path,
-    actors: int,
-    goals: str | None = None,
-    listen: str | None = None,
-    run: str | None = None,
-    resume: bool = False,
-    zenoh_base: str | None = None,
-    dashboard: bool = False,
-    log: Callable[[str], None] = print,
-) -> dict:
-    """Run the learner and `actors` actors until the learner ends the run; returns its summary.
-    With `dashboard`, the rerun viewer opens for the run too."""
+def launch(spec: LearnerSpec, actors: int, dashboard: bool = False) -> dict:
+    """Run the learner of `spec` (on a free loopback port when it names no endpoint) and `actors` actors
+    until the learner ends the run; returns its summary. With `dashboard`, the rerun viewer opens too."""
     if actors < 1:
         raise ValueError(f"--actors must be at least 1, got {actors}")
-    out = Path(out)
-    endpoint = listen or free_loopback_endpoint()
-    run = run or default_run_name(out)
+    config = spec.config
     if dashboard and not config.dashboard:
         raise ValueError("--dashboard needs the config's dashboard = true")
-    (out / "summary.json").unlink(missing_ok=True)
-    (out / SERVER_FILE).unlink(missing_ok=True)
+    spec = dataclasses.replace(spec, run=spec.run_name, listen=spec.listen or (free_endpoint(),))
+    folder = RunFolder(spec.out)
+    folder.summary.unlink(missing_ok=True)
+    folder.dashboard_server.unlink(missing_ok=True)
     context = multiprocessing.get_context("spawn")
-    learner = context.Process(
-        target=_learner_process,
-        args=(config.to_dict(), scene_dir, str(out), goals, run, [endpoint], resume, zenoh_base),
-        name="learner",
-    )
+    learner = context.Process(target=run_learner, args=(spec,), name="learner")
     fleet = [
         context.Process(
-            target=_actor_process,
-            args=([endpoint], config.actor_envs, config.mode, run, f"actor-{i}", zenoh_base),
+            target=run_actor,
+            args=(
+                ActorSpec(
+                    connect=spec.listen[:1],
+                    envs=config.actor_envs,
+                    mode=config.mode,
+                    run=spec.run,
+                    name=f"actor-{i}",
+                    zenoh_config=spec.zenoh_config,
+                ),
+            ),
             name=f"actor-{i}",
         )
         for i in range(actors)
     ]
-    log(
-        f"launch: learner on {endpoint}, run {run}, {actors} actors x {config.actor_envs} envs in {config.mode} "
-        f"mode; run folder {out}"
+    LOG.info(
+        f"launch: learner on {spec.listen[0]}, run {spec.run}, {actors} actors x {config.actor_envs} envs in "
+        f"{config.mode} mode; run folder {spec.out}"
     )
     started = time.perf_counter()
     learner.start()
     for process in fleet:
         process.start()
-    viewer = open_dashboard(out, learner, log) if dashboard else None
+    viewer = open_dashboard(spec.out, learner) if dashboard else None
     try:
         try:
             learner.join()
         except KeyboardInterrupt:
-            log("launch: interrupted; waiting for the learner to save its checkpoint and summary")
+            LOG.info("launch: interrupted; waiting for the learner to save its checkpoint and summary")
             learner.join(REAP_SECONDS)
     finally:
         for process in (learner, *fleet):
@@ -143,11 +100,10 @@ def launch(
         if viewer is not None and not has_display():
             stop_process(viewer)  # the web viewer's server; a browser tab keeps what it has shown
         if viewer is not None:
-            log(f"launch: the run's recording stays in {out}; reopen it with usfnav dashboard --run {out}")
-    summary_path = out / "summary.json"
-    if learner.exitcode != 0 or not summary_path.is_file():
+            LOG.info(f"launch: the run's recording stays in {spec.out}; reopen it with usfnav dashboard {spec.out}")
+    if learner.exitcode != 0 or not folder.summary.is_file():
         raise RuntimeError(
             f"the learner exited with code {learner.exitcode} after {time.perf_counter() - started:.0f} s; see its "
             "messages above"
         )
-    return json.loads(summary_path.read_text())
+    return json.loads(folder.summary.read_text())

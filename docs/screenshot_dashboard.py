@@ -4,7 +4,7 @@
     python docs/screenshot_dashboard.py --scenes scenes/thesis [--into-run 90] [--out docs/dashboard.png]
 
 It starts `usfnav launch` with the given scenes, waits until the run is `--into-run` seconds old, opens
-`usfnav dashboard --run RUN --web` on loopback, and captures the page through Chromium's DevTools
+`usfnav dashboard RUN --web` on loopback, and captures the page through Chromium's DevTools
 protocol once two screenshots in a row are identical (the viewer has finished loading and drawing; a
 one-shot `chromium --screenshot` fires before the wasm viewer paints). Then it stops the viewer, the
 browser and the run, each by the PID it started. Headless Chromium has no WebGPU here; the viewer falls
@@ -26,15 +26,15 @@ import time
 import urllib.request
 from pathlib import Path
 
-from common.dashboard.recorder import port_or_free
-from common.dashboard.telemetry import SERVER_FILE
+from common.addresses import port_or_free
+from common.run_folder import RunFolder
 
 SIZE = (1600, 1000)
 
 
 def usfnav(*args: str, log: Path) -> subprocess.Popen:
     return subprocess.Popen(
-        [sys.executable, "-m", "common.cli", *args],
+        [sys.executable, "-m", "deploy.cli", *args],
         stdout=open(log, "w"),
         stderr=subprocess.STDOUT,
         start_new_session=True,
@@ -118,12 +118,10 @@ def main() -> None:
                 log=folder / "launch.log",
             )
             started.append(launch)
-            wait_until(lambda: (run / SERVER_FILE).is_file(), 120, "the run's dashboard")
+            wait_until(lambda: RunFolder(run).dashboard_server.is_file(), 120, "the run's dashboard")
             time.sleep(args.into_run)
             web_port, debug_port = port_or_free("127.0.0.1", 0), port_or_free("127.0.0.1", 0)
-            viewer = usfnav(
-                "dashboard", "--run", str(run), "--web", "--web-port", str(web_port), log=folder / "dashboard.log"
-            )
+            viewer = usfnav("dashboard", str(run), "--web", "--web-port", str(web_port), log=folder / "dashboard.log")
             started.append(viewer)
             page = wait_until(
                 lambda: (

@@ -35,7 +35,7 @@ def advantage_scale(agent: str, scenes, pretrained: str, rollouts: int) -> dict[
     env = VectorNavigationEnv(
         scenes, [tasks[k % len(tasks)] for k in range(config.envs_per_worker)], history=1, input_tables=tables
     )
-    collector = RolloutCollector(env, net, config, torch.device("cpu"), seed=0, on_episode=lambda *args, **kwargs: None)
+    collector = RolloutCollector(env, net, config, torch.device("cpu"), seed=0, on_episode=lambda episode: None)
     advantages, predicted, rewards, steps_only = [], [], [], []
     for _ in range(rollouts):
         rollout = collector.collect()

@@ -5,18 +5,20 @@ Threads, and what each may do:
   A slow callback would stall every subscriber on the connection and, past the lease, drop the link.
 - `appliers` threads decode and check each update, drop it when its policy is too old, and apply it with
   the shared RMSProp without a lock. Rollouts are turned into gradients here, batched, by the same
-  `rollout_gradients` the in-process trainer uses.
+  learning step the in-process trainer takes (`TrainingState.learn`).
 - One publisher thread encodes the weights every `weights_seconds` when the version moved on, and keeps
   the encoded blob for weight queries.
 - One bookkeeper thread applies stats (finished episodes, frames/s) and actor joins and leaves.
 - The main thread prints status lines, writes checkpoints and applies the stopping rules.
+
+The fleet's records, admission and lag are in `learner/fleet.py`.
 """
 
 from __future__ import annotations
 
 import collections
 import copy
-import json
+import logging
 import os
 import queue
 import secrets
@@ -31,106 +33,66 @@ import numpy as np
 import torch
 import zenoh
 
+from common.addresses import endpoint_interface
 from common.dashboard.trace import view_entity
 from common.env.vector import VectorNavigationEnv
+from common.logs import configure_logging
+from common.run_folder import write_json_atomically
 from common.scenes.format import load_scene, scene_paths
-from common.training.config import TrainConfig, training_tasks
-from common.training.rollout import Rollout, rollout_gradients
+from common.training.config import GRADIENTS, ROLLOUTS, LearnerSpec, training_tasks
+from common.training.rollout import Rollout, Update
 from common.training.state import TrainingState
-from common.wire.keys import Keys, default_run_name
+from common.wire.keys import Keys
 from common.wire.messages import (
+    DashboardRef,
+    Finished,
+    Gradient,
+    Hello,
     ModelSpec,
     ProtocolError,
+    SceneRef,
+    Status,
+    Weights,
+    Welcome,
     decode_gradient,
     decode_hello,
     decode_rollout,
     decode_stats,
-    pack,
+    encode_finished,
+    encode_status,
+    encode_weights,
+    encode_welcome,
 )
-from common.wire.session import DEFAULT_ENDPOINT, check_endpoint, endpoint_host, zenoh_config
-
-LAG_WINDOW = 1000
-REJECTIONS_LOGGED_PER_SENDER = 5
-
-
-class ActorRecord:
-    def __init__(self, index: int, hello: dict):
-        self.index, self.host, self.pid, self.mode, self.envs = (
-            index,
-            hello["host"],
-            hello["pid"],
-            hello["mode"],
-            hello["envs"],
-        )
-        self.joined = self.last_seen = time.time()
-        self.alive = True
-        self.frames = 0
-        self.frames_per_second = 0.0
-        self.lags: collections.deque[int] = collections.deque(maxlen=LAG_WINDOW)
-
-    def describe(self) -> dict:
-        lags = list(self.lags)
-        return {
-            "index": self.index,
-            "host": self.host,
-            "pid": self.pid,
-            "mode": self.mode,
-            "envs": self.envs,
-            "alive": self.alive,
-            "joined": self.joined,
-            "last_seen": self.last_seen,
-            "frames": self.frames,
-            "frames_per_second": self.frames_per_second,
-            "lag": _spread(lags),
-        }
-
-
-def _spread(values) -> dict:
-    values = list(values)
-    if not values:
-        return {"min": None, "mean": None, "max": None}
-    return {"min": float(np.min(values)), "mean": float(np.mean(values)), "max": float(np.max(values))}
+from common.wire.session import zenoh_config
+from learner.fleet import Fleet
 
 
 class ParameterServer(TrainingState):
-    def __init__(
-        self,
-        *args,
-        run: str,
-        listen: list[str],
-        zenoh_base: str | None = None,
-        scene_paths: list[str] | None = None,
-        **kwargs,
-    ):
-        super().__init__(*args, **kwargs)
-        self.keys = Keys(run)
-        self.listen = listen
-        self.zenoh_base = zenoh_base
-        self.scene_paths = scene_paths or [str(s.path) for s in self.scenes]
+    log = logging.getLogger("usfnav.learner")
+
+    def __init__(self, spec: LearnerSpec, scenes: list, tasks: list[tuple[int, int]], scene_files: list[str]):
+        super().__init__(spec.config, scenes, tasks, spec.out, resume=spec.resume)
+        self.keys = Keys(spec.run_name)
+        self.listen = list(spec.listen)
+        self.zenoh_base = spec.zenoh_config
+        self.scene_files = scene_files
         self.incarnation = secrets.token_hex(6)  # a restarted learner is a new incarnation: older updates are stale
-        self.spec = ModelSpec(self.net)
+        self.model = ModelSpec(self.net)
         self.parameter_names = [name for name, _ in self.net.named_parameters()]
         table_env = VectorNavigationEnv(
             self.scenes, self.tasks[:1], history=self.config.history, input_tables=self.input_tables
         )
         self.feature_table, self.num_states = table_env.feature_table, int(table_env.offsets[-1])
+        self.fleet = Fleet(self.config.max_policy_lag)
         self.update_queue: queue.Queue = queue.Queue(self.config.queue_size)
         self.book_queue: queue.Queue = queue.Queue(4096)
-        self.lock = threading.Lock()
-        self.actors: dict[str, ActorRecord] = {}
-        self.rejected: collections.Counter = collections.Counter()
-        self.rejections: collections.deque = collections.deque(maxlen=50)
-        self.dropped = collections.Counter()  # stale, previous incarnation, queue full
-        self.frames_dropped = 0
         self.bytes_received = collections.Counter()
-        self.consumed = collections.Counter()  # per actor: updates taken off the queue, the actors' flow-control credit
         self.weight_latencies: collections.deque[float] = collections.deque(maxlen=10_000)
         self.bytes_at_last_metrics = 0
         self.weights_blob = b""
         self.weights_version = -1
         self.errors: list[BaseException] = []
         self.closing = False
-        self.log: Callable[[str], None] = print
 
     # --- Zenoh callbacks: hand off, never block ------------------------------------------------
     def _on_update(self, kind: str) -> Callable[[zenoh.Sample], None]:
@@ -142,7 +104,7 @@ class ParameterServer(TrainingState):
             try:
                 self.update_queue.put_nowait((kind, str(sample.key_expr), payload))
             except queue.Full:
-                self.dropped["queue full"] += 1
+                self.fleet.drop("queue full")
 
         return handler
 
@@ -153,7 +115,7 @@ class ParameterServer(TrainingState):
             try:
                 self.book_queue.put_nowait(("stats", str(sample.key_expr), payload))
             except queue.Full:
-                self.dropped["stats queue full"] += 1
+                self.fleet.drop("stats queue full")
 
     def _on_liveliness(self, sample: zenoh.Sample) -> None:
         if not self.closing:
@@ -168,7 +130,7 @@ class ParameterServer(TrainingState):
         if key == self.keys.weights_query:
             query.reply(key, self.weights_blob)
         elif key == self.keys.status:
-            query.reply(key, pack("status", self.keys.run, **self.status()))
+            query.reply(key, encode_status(self.keys.run, self.status()))
         elif key == self.keys.hello:
             payload = query.payload.to_bytes() if query.payload is not None else b""
             try:
@@ -177,68 +139,34 @@ class ParameterServer(TrainingState):
                 self.reject("hello", key, exc)
                 query.reply_err(str(exc).encode())
                 return
-            query.reply(key, self.welcome(hello))
+            query.reply(key, encode_welcome(self.keys.run, self.welcome(hello)))
 
     # --- registration ----------------------------------------------------------------------------
-    def welcome(self, hello: dict) -> bytes:
-        with self.lock:
-            record = self.actors.get(hello["actor"])
-            index = record.index if record else len(self.actors)
-            self.actors[hello["actor"]] = ActorRecord(index, hello) if record is None else record
-            self.actors[hello["actor"]].alive = True
-        scenes = [
-            {"name": s.name, "content_hash": s.content_hash, "states": s.num_states, "path": path}
-            for s, path in zip(self.scenes, self.scene_paths)
-        ]
+    def welcome(self, hello: Hello) -> Welcome:
+        index = self.fleet.register(hello)
         telemetry = self.telemetry
         dashboard = None
         if telemetry is not None and telemetry.url:
-            dashboard = {"url": telemetry.url, "recording_id": telemetry.recording_id}
-            telemetry.add_views(
-                [view_entity(hello["actor"], i) for i in range(min(self.config.trace_envs, hello["envs"]))]
-            )
-        return pack(
-            "welcome",
-            self.keys.run,
+            dashboard = DashboardRef(telemetry.url, telemetry.recording_id)
+            telemetry.add_views([view_entity(hello.actor, i) for i in range(min(self.config.trace_envs, hello.envs))])
+        return Welcome(
             incarnation=self.incarnation,
             actor_index=index,
-            config=self.config.to_dict(),
-            scenes=scenes,
-            tasks=[list(t) for t in self.tasks],
+            config=self.config,
+            scenes=tuple(
+                SceneRef(s.name, s.content_hash, s.num_states, path) for s, path in zip(self.scenes, self.scene_files)
+            ),
+            tasks=tuple(self.tasks),
             version=self.updates,
             dashboard=dashboard,
         )
 
-    # --- rejecting and dropping -----------------------------------------------------------------
     def reject(self, kind: str, key: str, error: Exception) -> None:
         sender = Keys.last_chunk(key)
-        with self.lock:
-            self.rejected[kind] += 1
-            self.rejections.append({"sender": sender, "kind": kind, "reason": str(error), "time": time.time()})
-            logged = sum(1 for r in self.rejections if r["sender"] == sender)
-        if logged <= REJECTIONS_LOGGED_PER_SENDER:
-            self.log(f"learner: rejected a {kind} message from {sender}: {error}")
+        if self.fleet.reject(kind, sender, error):
+            self.log.warning(f"learner: rejected a {kind} message from {sender}: {error}")
             if self.telemetry is not None:
                 self.telemetry.event(f"rejected a {kind} message from {sender}: {error}", self.times(), level="WARN")
-
-    def admit(self, update: dict) -> bool:
-        """Whether an update's policy is recent enough; records its lag."""
-        if update["incarnation"] != self.incarnation:
-            self.dropped["previous learner"] += 1
-            return False
-        lag = self.updates - update["version"]
-        if lag < 0:
-            raise ProtocolError(f"version {update['version']} is ahead of the learner's {self.updates}")
-        with self.lock:
-            record = self.actors.get(update["actor"])
-            if record is None:
-                raise ProtocolError(f"actor {update['actor']!r} never registered with this learner")
-            record.lags.append(lag)
-        if lag > self.config.max_policy_lag:
-            self.dropped["stale"] += 1
-            self.frames_dropped += update["frames"]
-            return False
-        return True
 
     # --- appliers ----------------------------------------------------------------------------------
     def _applier(self, index: int) -> None:
@@ -248,7 +176,7 @@ class ParameterServer(TrainingState):
                 batch = [self.update_queue.get(timeout=0.2)]
             except queue.Empty:
                 continue
-            if batch[0][0] == "rollouts":
+            if batch[0][0] == ROLLOUTS:
                 while len(batch) < self.config.learner_batch:
                     try:
                         batch.append(self.update_queue.get_nowait())
@@ -256,12 +184,12 @@ class ParameterServer(TrainingState):
                         break
             rollouts = []
             for kind, key, payload in batch:
-                self.consumed[Keys.last_chunk(key)] += 1
+                self.fleet.consumed[Keys.last_chunk(key)] += 1
                 try:
-                    if kind == "gradients":
-                        self._apply_gradient(decode_gradient(payload, self.keys.run, self.spec))
+                    if kind == GRADIENTS:
+                        self._apply_gradient(decode_gradient(payload, self.keys.run, self.model))
                     else:
-                        decoded = decode_rollout(
+                        message = decode_rollout(
                             payload,
                             self.keys.run,
                             self.num_states,
@@ -269,8 +197,8 @@ class ParameterServer(TrainingState):
                             self.config.history,
                             self.feature_table.shape[1],
                         )
-                        if self.admit(decoded):
-                            rollouts.append(decoded["rollout"])
+                        if self.fleet.admit(message, self.incarnation, self.updates):
+                            rollouts.append(message.rollout)
                 except ProtocolError as exc:
                     self.reject(kind, key, exc)
             if rollouts:
@@ -278,51 +206,36 @@ class ParameterServer(TrainingState):
                     local = copy.deepcopy(self.net)
                 self._learn(local, rollouts)
 
-    def _apply_gradient(self, update: dict) -> None:
-        if not self.admit(update):
+    def _apply_gradient(self, gradient: Gradient) -> None:
+        if not self.fleet.admit(gradient, self.incarnation, self.updates):
             return
-        grads = [update["grads"].get(name) for name in self.parameter_names]
-        self.apply_update([g.to(self.device) if g is not None else None for g in grads], update["frames"], update["kl"])
-        self.latest_losses = update["losses"] or self.latest_losses
+        grads = [gradient.grads.get(name) for name in self.parameter_names]
+        grads = [g.to(self.device) if g is not None else None for g in grads]
+        self.apply_update(Update(grads, gradient.frames, gradient.kl, gradient.losses))
 
     def _learn(self, local: torch.nn.Module, rollouts: list[Rollout]) -> None:
-        with torch.no_grad():
-            for lp, gp in zip(local.parameters(), self.net.parameters()):
-                lp.copy_(gp)
+        """Rollouts of equal length (and kind) are joined into one wider batch: one learning step each."""
+        self.sync(local)
         by_length = collections.defaultdict(list)
         for r in rollouts:
             by_length[(r.actions.shape[0], r.by_reference)].append(r)
         for group in by_length.values():
-            rollout = Rollout.concatenate(group)
-            grads, loss = rollout_gradients(
-                local, rollout, self.feature_table, self.config, self.weights, self.beta, self.config.vtrace
-            )
-            self.apply_update(grads, rollout.frames, loss.kl.item() if loss.kl is not None else None)
-            self.latest_losses = loss.scalars()
+            self.learn(local, Rollout.concatenate(group), self.feature_table, self.config.vtrace)
 
     # --- weights -------------------------------------------------------------------------------------
     def encode_weights(self) -> bytes:
         version = self.updates
         state = {k: v.detach().float().cpu() for k, v in self.net.state_dict().items()}
         self.weights_version = version
-        return pack(
-            "weights",
-            self.keys.run,
-            incarnation=self.incarnation,
-            version=version,
-            beta=float(self.beta),
-            published=time.time(),
-            consumed=dict(self.consumed),
-            state=state,
-        )
+        weights = Weights(self.incarnation, version, float(self.beta), time.time(), dict(self.fleet.consumed), state)
+        return encode_weights(self.keys.run, weights)
 
     def _publisher(self, publisher: zenoh.Publisher) -> None:
         consumed = 0
         while not self.stop.wait(self.config.weights_seconds):
-            if (
-                self.updates != self.weights_version or sum(self.consumed.values()) != consumed
-            ):  # new weights, or credit to return
-                consumed = sum(self.consumed.values())
+            credit = sum(self.fleet.consumed.values())
+            if self.updates != self.weights_version or credit != consumed:  # new weights, or credit to return
+                consumed = credit
                 self.weights_blob = self.encode_weights()
                 publisher.put(self.weights_blob)
 
@@ -333,83 +246,58 @@ class ParameterServer(TrainingState):
                 kind, key, payload = self.book_queue.get(timeout=0.2)
             except queue.Empty:
                 continue
-            name = Keys.last_chunk(key)
             if kind == "stats":
                 try:
                     stats = decode_stats(payload, self.keys.run, len(self.scenes))
+                    self.fleet.record_stats(stats)
                 except ProtocolError as exc:
                     self.reject("stats", key, exc)
                     continue
-                with self.lock:
-                    record = self.actors.get(stats["actor"])
-                    if record is not None:
-                        record.frames, record.frames_per_second, record.last_seen = (
-                            stats["frames"],
-                            stats["frames_per_second"],
-                            time.time(),
-                        )
-                if record is None:
-                    self.reject(
-                        "stats", key, ProtocolError(f"actor {stats['actor']!r} never registered with this learner")
-                    )
-                    continue
-                for episode in stats["episodes"]:
-                    self.record_episode(*episode)
-                self.weight_latencies.extend(stats["weight_latencies"])
+                for episode in stats.episodes:
+                    self.record_episode(episode)
+                self.weight_latencies.extend(stats.weight_latencies)
             else:
-                with self.lock:
-                    record = self.actors.get(name)
-                    if record is not None:
-                        record.alive = kind == "join"
-                        record.last_seen = time.time()
-                line = f"actor {name} {'joined' if kind == 'join' else 'left'} ({self.actors_alive()} alive)"
-                self.log(f"learner: {line}")
+                name = Keys.last_chunk(key)
+                self.fleet.seen(name, alive=kind == "join")
+                line = f"actor {name} {'joined' if kind == 'join' else 'left'} ({self.fleet.alive()} alive)"
+                self.log.info(f"learner: {line}")
                 if self.telemetry is not None:
                     self.telemetry.event(line, self.times(), level="INFO" if kind == "join" else "WARN")
 
-    def actors_alive(self) -> int:
-        with self.lock:
-            return sum(r.alive for r in self.actors.values())
-
     # --- reporting ----------------------------------------------------------------------------------
-    def policy_lag(self) -> dict:
-        with self.lock:
-            return _spread([lag for r in self.actors.values() for lag in r.lags])
-
-    def status(self) -> dict:
-        with self.lock:
-            actors = {name: r.describe() for name, r in self.actors.items()}
-        return {
-            "incarnation": self.incarnation,
-            "version": self.updates,
-            "frames": self.frames,
-            "updates": self.updates,
-            "beta": float(self.beta),
-            "actors": actors,
-            "policy_lag": self.policy_lag(),
-            "rejected": dict(self.rejected),
-            "rejections": list(self.rejections),
-            "dropped": dict(self.dropped),
-            "frames_dropped": self.frames_dropped,
-            "bytes_received": dict(self.bytes_received),
-            "queue_depth": self.update_queue.qsize(),
-            "losses": dict(self.latest_losses),
-        }
+    def status(self) -> Status:
+        fleet = self.fleet
+        return Status(
+            incarnation=self.incarnation,
+            version=self.updates,
+            frames=self.frames,
+            updates=self.updates,
+            beta=float(self.beta),
+            actors=fleet.describe(),
+            policy_lag=fleet.policy_lag(),
+            rejected=dict(fleet.rejected),
+            rejections=list(fleet.rejections),
+            dropped=dict(fleet.dropped),
+            frames_dropped=fleet.frames_dropped,
+            bytes_received=dict(self.bytes_received),
+            queue_depth=self.update_queue.qsize(),
+            losses=dict(self.latest_losses),
+        )
 
     def metrics(self, fps: float, ups: float, seconds: float) -> dict[str, float | None]:
         values = super().metrics(fps, ups, seconds)
         received = sum(self.bytes_received.values())
-        lag = self.policy_lag()
+        lag, dropped = self.fleet.policy_lag(), self.fleet.dropped
         values.update(
             {
                 "throughput/bytes_per_second": (received - self.bytes_at_last_metrics) / seconds,
                 "policy_lag/min": lag["min"],
                 "policy_lag/mean": lag["mean"],
                 "policy_lag/max": lag["max"],
-                "dropped/stale": self.dropped["stale"],
-                "dropped/queue_full": self.dropped["queue full"],
-                "dropped/previous_learner": self.dropped["previous learner"],
-                "dropped/rejected": sum(self.rejected.values()),
+                "dropped/stale": dropped["stale"],
+                "dropped/queue_full": dropped["queue full"],
+                "dropped/previous_learner": dropped["previous learner"],
+                "dropped/rejected": sum(self.fleet.rejected.values()),
             }
         )
         self.bytes_at_last_metrics = received
@@ -417,25 +305,15 @@ class ParameterServer(TrainingState):
 
     def log_metrics(self, fps: float, ups: float, seconds: float) -> None:
         super().log_metrics(fps, ups, seconds)
-        now = time.time()
-        with self.lock:
-            actors = {
-                name: {
-                    "frames_per_second": r.frames_per_second if r.alive else 0.0,
-                    "last_seen_seconds": now - r.last_seen,
-                    "alive": r.alive,
-                    "frames": r.frames,
-                }
-                for name, r in self.actors.items()
-            }
+        actors = self.fleet.liveness()
         self.telemetry.fleet(sum(a["alive"] for a in actors.values()), actors, self.times())
 
     def status_parts(self) -> list[str]:
-        lag = self.policy_lag()
-        parts = [f"actors {self.actors_alive()}"]
+        lag = self.fleet.policy_lag()
+        parts = [f"actors {self.fleet.alive()}"]
         if lag["mean"] is not None:
             parts.append(f"lag {lag['min']:.0f}/{lag['mean']:.1f}/{lag['max']:.0f}")
-        dropped, rejected = sum(self.dropped.values()), sum(self.rejected.values())
+        dropped, rejected = sum(self.fleet.dropped.values()), sum(self.fleet.rejected.values())
         if dropped or rejected:
             parts.append(f"dropped {dropped} rejected {rejected}")
         return parts
@@ -444,18 +322,19 @@ class ParameterServer(TrainingState):
         summary = super().summary(wall, fps, checkpoint)
         received = sum(self.bytes_received.values())
         latencies = np.array(self.weight_latencies) * 1000 if self.weight_latencies else None
+        fleet = self.fleet
         summary.update(
             {
                 "mode": self.config.mode,
                 "run": self.keys.run,
                 "version": self.updates,
                 "updates_per_second": summary["updates"] / wall if wall else 0.0,
-                "policy_lag": self.policy_lag(),
-                "dropped": dict(self.dropped),
-                "frames_dropped": self.frames_dropped,
-                "rejected": dict(self.rejected),
+                "policy_lag": fleet.policy_lag(),
+                "dropped": dict(fleet.dropped),
+                "frames_dropped": fleet.frames_dropped,
+                "rejected": dict(fleet.rejected),
                 "bytes_received": dict(self.bytes_received),
-                "bytes_per_frame": received / max(self.frames + self.frames_dropped, 1),
+                "bytes_per_frame": received / max(self.frames + fleet.frames_dropped, 1),
                 "weight_latency_ms": None
                 if latencies is None
                 else {
@@ -463,34 +342,24 @@ class ParameterServer(TrainingState):
                     "p99": float(np.percentile(latencies, 99)),
                     "samples": int(latencies.size),
                 },
-                "actors": {name: r.describe() for name, r in self.actors.items()},
+                "actors": fleet.describe(),
             }
         )
         return summary
 
     # --- the run --------------------------------------------------------------------------------------
-    def serve(self, log: Callable[[str], None] = print) -> dict:
+    def serve(self) -> dict:
         """Serve until the frame budget, the time limit, the target, SIGTERM or Ctrl-C; returns the summary."""
-        lock = threading.Lock()
-
-        def serialised(line: str) -> None:  # appliers and the bookkeeper log concurrently
-            with lock:
-                log(line)
-
-        self.log = serialised
         cfg = self.config
-        self.out.mkdir(parents=True, exist_ok=True)
-        (self.out / "config.toml").write_text(cfg.to_toml())
         torch.set_num_threads(max(1, (torch.get_num_threads() or 1) // cfg.appliers))
         self.weights_blob = self.encode_weights()
         session = zenoh.open(zenoh_config("router", listen=self.listen, base=self.zenoh_base))
         threads: list[threading.Thread] = []
         try:
-            self.open_telemetry(self.keys.run, endpoint_interface(self.listen[0]), save_remote=True, log=self.log)
-            declared = [
-                session.liveliness().declare_token(self.keys.learner_alive)
-            ]  # kept: a dropped declaration is undeclared
-            for key, kind in ((self.keys.gradients_all, "gradients"), (self.keys.rollouts_all, "rollouts")):
+            self.begin(self.keys.run, endpoint_interface(self.listen[0]), save_remote=True)
+            # kept: a dropped declaration is undeclared
+            declared = [session.liveliness().declare_token(self.keys.learner_alive)]
+            for key, kind in ((self.keys.gradients_all, GRADIENTS), (self.keys.rollouts_all, ROLLOUTS)):
                 declared.append(session.declare_subscriber(key, self._on_update(kind)))
             declared.append(session.declare_subscriber(self.keys.stats_all, self._on_stats))
             declared.append(
@@ -510,22 +379,22 @@ class ParameterServer(TrainingState):
             for t in threads:
                 t.start()
             self._write_ready_file()
-            self.log(
+            self.log.info(
                 f"learner: run {self.keys.run} ({cfg.agent}, {len(self.tasks)} tasks) listening on "
                 f"{', '.join(self.listen)}, version {self.updates}, incarnation {self.incarnation}"
             )
             start_frames, start = self.frames, time.perf_counter()
             try:
-                self.monitor(self.log, start)
+                self.monitor(start)
             except KeyboardInterrupt:
-                self.log("learner: interrupted: saving a checkpoint")
+                self.log.info("learner: interrupted: saving a checkpoint")
             self.stop.set()
             for t in threads:
                 t.join(timeout=30)
-            session.put(self.keys.control, pack("finished", self.keys.run, version=self.updates))
+            session.put(self.keys.control, encode_finished(self.keys.run, Finished(self.updates)))
             if self.errors:
                 raise self.errors[0]
-            return self.finish(start_frames, start, self.log)
+            return self.finish(start_frames, start)
         finally:
             self.stop.set()
             self.closing = True
@@ -549,54 +418,26 @@ class ParameterServer(TrainingState):
             "incarnation": self.incarnation,
             "version": self.updates,
         }
-        partial = self.out / "learner.json.partial"
-        partial.write_text(json.dumps(ready, indent=2))
-        os.replace(partial, self.out / "learner.json")
+        write_json_atomically(self.folder.learner_ready, ready)
 
 
-def endpoint_interface(endpoint: str) -> str:
-    """The IP address a Zenoh endpoint such as tcp/127.0.0.1:7447 listens on: the dashboard's too."""
-    host = endpoint_host(endpoint)
-    return socket.gethostbyname(host) if host and ":" not in host and not host.replace(".", "").isdigit() else host
-
-
-def run_learner(
-    config: TrainConfig,
-    scene_dir: str,
-    out: str | Path,
-    goals: str | None = None,
-    run: str | None = None,
-    listen: list[str] = (DEFAULT_ENDPOINT,),
-    resume: bool = False,
-    zenoh_base: str | None = None,
-    log: Callable[[str], None] = print,
-) -> dict:
+def run_learner(spec: LearnerSpec) -> dict:
     """Load the scenes, restore the checkpoint with --resume, and serve until the run ends. SIGTERM and
-    SIGINT end it cleanly: the appliers stop, a checkpoint and summary.json are written."""
-    paths = scene_paths(scene_dir)
+    SIGINT end it cleanly: the appliers stop, a checkpoint and summary.json are written. The entry point
+    of a learner process, in `usfnav learner` and in the process `usfnav launch` spawns."""
+    configure_logging()
+    if not spec.listen:
+        raise ValueError("the learner needs at least one endpoint to listen on (--listen)")
+    paths = scene_paths(spec.scenes)
     scenes = [load_scene(p) for p in paths]
-    tasks = training_tasks(goals, scenes)
-    if resume and not (Path(out) / "checkpoint.pt").is_file():
-        raise ValueError(f"--resume: no checkpoint at {Path(out) / 'checkpoint.pt'}")
-    for endpoint in listen:
-        check_endpoint(endpoint)
-    server = ParameterServer(
-        config,
-        scenes,
-        tasks,
-        out,
-        resume=resume,
-        run=run or default_run_name(out),
-        listen=list(listen),
-        zenoh_base=zenoh_base,
-        scene_paths=[str(Path(p).resolve()) for p in paths],
-    )
+    tasks = training_tasks(spec.goals, scenes)
+    server = ParameterServer(spec, scenes, tasks, [str(Path(p).resolve()) for p in paths])
 
     def on_signal(signum, frame):
         if not server.stop.is_set():
-            log(f"learner: {signal.Signals(signum).name}: finishing (checkpoint and summary)")
+            server.log.info(f"learner: {signal.Signals(signum).name}: finishing (checkpoint and summary)")
         server.stop.set()
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
-    return server.serve(log)
+    return server.serve()

@@ -8,7 +8,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -17,14 +16,8 @@ from pathlib import Path
 import zenoh
 
 from common.wire.keys import Keys
-from common.wire.messages import unpack
+from common.wire.messages import Status, decode_status
 from common.wire.session import zenoh_config
-
-
-def free_endpoint(host: str = "127.0.0.1") -> str:
-    with socket.socket() as probe:
-        probe.bind((host, 0))
-        return f"tcp/{host}:{probe.getsockname()[1]}"
 
 
 class Processes:
@@ -38,7 +31,7 @@ class Processes:
         log = open(self.folder / f"{name}.log", "a")
         env = {**os.environ, "PYTHONUNBUFFERED": "1"}
         process = subprocess.Popen(
-            [*prefix, sys.executable, "-m", "common.cli", *args],
+            [*prefix, *USFNAV, *args],
             stdout=log,
             stderr=subprocess.STDOUT,
             start_new_session=True,
@@ -56,6 +49,14 @@ class Processes:
             except ProcessLookupError:
                 pass
             process.wait(timeout=30)
+
+
+USFNAV = (sys.executable, "-m", "deploy.cli")  # the `usfnav` command, as this interpreter runs it
+
+
+def usfnav(*args: str, timeout: float = 600) -> subprocess.CompletedProcess:
+    """Run one `usfnav` command to its end, capturing its output."""
+    return subprocess.run([*USFNAV, *args], capture_output=True, text=True, timeout=timeout)
 
 
 def child_pids(pid: int) -> set[int]:
@@ -91,14 +92,11 @@ class Observer:
         self.keys = Keys(run)
         self.session = zenoh.open(zenoh_config("client", connect=[endpoint]))
 
-    def query(self, key: str, kind: str, timeout: float = 3.0) -> dict | None:
-        for reply in self.session.get(key, timeout=timeout):
+    def status(self, timeout: float = 3.0) -> Status | None:
+        for reply in self.session.get(self.keys.status, timeout=timeout):
             if reply.ok is not None:
-                return unpack(reply.ok.payload.to_bytes(), kind, self.keys.run, 1 << 30)
+                return decode_status(reply.ok.payload.to_bytes(), self.keys.run)
         return None
-
-    def status(self) -> dict | None:
-        return self.query(self.keys.status, "status")
 
     def close(self) -> None:
         self.session.close()

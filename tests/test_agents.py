@@ -5,10 +5,17 @@ from __future__ import annotations
 import pytest
 import torch
 
-from common.agents.losses import LossWeights, a3c_loss, discounted_returns, dual_ascent_beta, successor_returns
-from common.agents.networks import AGENTS, FRAME_INPUT_AGENTS, PRETRAINED_AGENTS, build_network
+from common.agents.losses import (
+    LossTargets,
+    LossWeights,
+    a3c_loss,
+    discounted_returns,
+    dual_ascent_beta,
+    successor_returns,
+)
+from common.agents.networks import AgentOutput, OmegaNetwork, StateAutoencoder
 from common.agents.optim import SharedRMSProp, annealed_lr, clip_per_tensor
-from common.agents.pretrain import OmegaNetwork, StateAutoencoder
+from common.agents.registry import AGENT_NAMES, AGENTS, FRAMES, AgentSpec, build_network
 from common.training.checkpoint import load_checkpoint, save_checkpoint
 
 GAMMA = 0.9
@@ -84,8 +91,9 @@ def test_beta_dual_ascent_and_its_clamp():
 def test_beta_gets_no_gradient_but_weights_the_bottleneck():
     net = build_network("vusfa", 16, 1, 1)
     out = net(torch.randn(4, 1, 16), torch.randn(4, 1, 16), torch.zeros(4, dtype=torch.long))
-    args = (out, torch.zeros(4, dtype=torch.long), torch.zeros(4), LossWeights())
-    with_beta, without = a3c_loss(*args, beta=2.0), a3c_loss(*args, beta=0.0)
+    targets = {"actions": torch.zeros(4, dtype=torch.long), "returns": torch.zeros(4)}
+    with_beta = a3c_loss(out, LossTargets(**targets, beta=2.0), LossWeights())
+    without = a3c_loss(out, LossTargets(**targets, beta=0.0), LossWeights())
     torch.testing.assert_close(with_beta.total - without.total, 2.0 * (out.kl - 0.2))
     assert all(p is not None for p in net.parameters())  # beta is a float outside the parameters
 
@@ -123,11 +131,11 @@ def random_pretrained(history: int) -> dict:
     }
 
 
-@pytest.mark.parametrize("agent", AGENTS)
+@pytest.mark.parametrize("agent", AGENT_NAMES)
 def test_checkpoint_round_trip_gives_identical_outputs(agent, tmp_path):
-    dim = 110 * 110 if agent in FRAME_INPUT_AGENTS else 16
+    dim = 110 * 110 if AGENTS[agent].inputs == FRAMES else 16
     torch.manual_seed(0)
-    pretrained = random_pretrained(2) if agent in PRETRAINED_AGENTS else None
+    pretrained = random_pretrained(2) if AGENTS[agent].pretrained else None
     net = build_network(agent, dim, 2, 2, pretrained).eval()
     opt = SharedRMSProp(net.parameters())
     state, goal, scene = torch.rand(3, 2, dim), torch.rand(3, 2, dim), torch.tensor([0, 1, 0])
@@ -153,29 +161,28 @@ def test_checkpoint_round_trip_gives_identical_outputs(agent, tmp_path):
 
 def test_usf_ma_advantage_is_the_successor_td_error_through_omega():
     from common.agents.losses import pretrained_successor_loss
-    from common.agents.networks import AgentOutput
 
     omega = torch.tensor([[1.0, 2.0]])
     out = AgentOutput(
         torch.zeros(1, 4, requires_grad=True), torch.tensor([0.5]), torch.tensor([[1.0, 1.0]]), None, None, omega
     )
     next_phi, next_psi = torch.tensor([[0.5, 0.0]]), torch.tensor([[2.0, 1.0]])
-    args = (
-        out,
-        torch.tensor([0]),
-        torch.tensor([0.0]),
-        next_phi,
-        next_psi,
-        torch.tensor([False]),
-        torch.tensor([3.0]),
-        torch.tensor([[0.0, 0.0]]),
-        LossWeights(entropy=0.0, value=0.5, successor=0.1),
+    targets = LossTargets(
+        actions=torch.tensor([0]),
+        returns=torch.tensor([3.0]),
+        sf_returns=torch.tensor([[0.0, 0.0]]),
+        rewards=torch.tensor([0.0]),
+        next_phi=next_phi,
+        next_psi=next_psi,
+        done=torch.tensor([False]),
+        gamma=0.9,
     )
     # A_psi = ([0.5, 0] + 0.9 [2, 1] - [1, 1]) . [1, 2] = 1.3 - 0.2 = 1.1; log pi(a) = log 1/4
-    ma = pretrained_successor_loss(*args, gamma=0.9, hybrid_lambda=None)
+    ma = pretrained_successor_loss(out, targets, LossWeights(entropy=0.0, value=0.5, successor=0.1))
     torch.testing.assert_close(ma.policy, -torch.log(torch.tensor(0.25)) * 1.1)
     # hybrid: lambda A_psi + (R - V) = 0.5 * 1.1 + 2.5 ; value loss 0.5 * (3 - 0.5)^2
-    hybrid = pretrained_successor_loss(*args, gamma=0.9, hybrid_lambda=0.5)
+    weights = LossWeights(entropy=0.0, value=0.5, successor=0.1, hybrid_lambda=0.5)
+    hybrid = pretrained_successor_loss(out, targets, weights, hybrid=True)
     torch.testing.assert_close(hybrid.policy, -torch.log(torch.tensor(0.25)) * (0.55 + 2.5))
     torch.testing.assert_close(hybrid.value, torch.tensor(0.5 * 2.5**2))
 
@@ -191,3 +198,38 @@ def test_a_precomputed_goal_code_gives_the_same_outputs(agent):
     for a, b in zip(direct, cached):
         if a is not None:
             torch.testing.assert_close(a, b, rtol=0, atol=0)
+
+
+class LinearAgent(torch.nn.Module):
+    """An agent that exists only in this test: one linear layer from state and goal to logits and value."""
+
+    def __init__(self, feature_dim: int, history: int, num_scenes: int):
+        super().__init__()
+        self.head = torch.nn.Linear(2 * feature_dim * history, 5)
+
+    def encode_goal(self, goal: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        return (goal.flatten(1),)
+
+    def forward(self, state, goal, scene, goal_code=None) -> AgentOutput:
+        (flat_goal,) = goal_code or self.encode_goal(goal)
+        out = self.head(torch.cat([state.flatten(1), flat_goal], dim=1))
+        return AgentOutput(out[:, :4], out[:, 4])
+
+
+def test_an_agent_is_one_row_and_its_network(monkeypatch, tiny_dir, tmp_path):
+    """docs/agents.md: a new agent needs its network class and its row, nothing else. This one is trained
+    in-process, checkpointed, and evaluated with the zero-shot protocol."""
+    from common.evaluation.zero_shot import ZeroShotOptions, zero_shot
+    from common.scenes.format import load_scene
+    from common.training.config import load_config
+    from common.training.hogwild import HogwildTrainer
+
+    monkeypatch.setitem(AGENTS, "linear", AgentSpec("linear", LinearAgent, a3c_loss))
+    scenes = [load_scene(p) for p in sorted(tiny_dir.glob("*.h5"))]
+    config = load_config(None, {"agent": "linear", "history": 1, "workers": 1, "envs_per_worker": 4, "frames": 400})
+    summary = HogwildTrainer(config, scenes, [(0, g) for g in scenes[0].training_goals], tmp_path / "run").run()
+    assert summary["agent"] == "linear" and summary["frames"] >= 400 and summary["updates"] > 0
+    checkpoint = load_checkpoint(tmp_path / "run" / "checkpoint.pt")
+    assert set(checkpoint["model"]) == {"head.weight", "head.bias"}
+    evaluated, _ = zero_shot(tmp_path / "run" / "checkpoint.pt", scenes, tmp_path / "eval", ZeroShotOptions(2, 2, 20))
+    assert evaluated["overall"]["all"]["episodes"] > 0

@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import json
 import shutil
-import subprocess
-import sys
 
 import h5py
 import numpy as np
@@ -13,6 +11,7 @@ import pytest
 from PIL import Image
 
 from common.scenes.format import load_scene
+from tests.service import usfnav
 
 COMMANDS = [
     [],
@@ -34,10 +33,6 @@ COMMANDS = [
     ["scenes", "features"],
     ["scenes", "preview"],
 ]
-
-
-def usfnav(*args: str, timeout: int = 300) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "common.cli", *args], capture_output=True, text=True, timeout=timeout)
 
 
 @pytest.mark.parametrize("command", COMMANDS, ids=lambda c: " ".join(c) or "usfnav")
@@ -107,7 +102,7 @@ def test_main_job_trains_with_a_local_learner_and_actors(tmp_path):
     assert "policy lag min/mean/max" in result.stdout and f"checkpoint {summary['checkpoint']}" in result.stdout
     assert (
         tmp_path / "run" / "dashboard.rrd"
-    ).stat().st_size > 0 and f"usfnav dashboard --run {tmp_path / 'run'}" in result.stdout
+    ).stat().st_size > 0 and f"usfnav dashboard {tmp_path / 'run'}" in result.stdout
 
 
 def test_bad_input_gets_a_message_not_a_traceback(tmp_path):

@@ -14,8 +14,9 @@ import numpy as np
 import pytest
 from rerun.chunk import RrdReader
 
+from common.addresses import grpc_url, port_or_free
 from common.dashboard.plot import plot_run
-from common.dashboard.recorder import Recorder, grpc_url, port_or_free
+from common.dashboard.recorder import Recorder
 from common.dashboard.scene_map import FREE, OBSTACLE, OUTSIDE, SceneMap
 from common.dashboard.telemetry import actor_recorder
 from common.scenes.format import load_scene
@@ -158,7 +159,7 @@ def test_launch_dashboard_serves_the_web_viewer_and_closes_it_at_the_end(launche
     address = log.split("dashboard: web viewer at ")[1].split()[0]
     assert address.startswith("http://127.0.0.1:") and "?url=rerun%2Bhttp" in address
     assert _get(address) is None, "launch must close the web viewer it opened"
-    assert "reopen it with usfnav dashboard --run" in log
+    assert "reopen it with usfnav dashboard " in log
 
 
 def test_plot_draws_the_runs_curves(launched_run, tmp_path):
@@ -168,10 +169,10 @@ def test_plot_draws_the_runs_curves(launched_run, tmp_path):
 
 
 def test_plot_and_dashboard_name_what_is_missing(tmp_path):
-    from common.cli import main
+    from deploy.cli import main
 
     assert main(["plot", str(tmp_path)]) == 2
-    assert main(["dashboard", "--run", str(tmp_path)]) == 2
+    assert main(["dashboard", str(tmp_path)]) == 2
     assert main(["dashboard", "--connect", "rerun+http://nowhere"]) == 2
 
 
@@ -184,9 +185,7 @@ def test_dashboard_serves_a_finished_run_on_loopback(launched_run, tmp_path):
         # Ctrl-C, and a service manager's SIGTERM: either ends the rerun viewer process it started too
         for stop in (signal.SIGINT, signal.SIGTERM):
             port = port_or_free("127.0.0.1", 0)
-            viewer = processes.start(
-                f"dashboard-{stop.name}", "dashboard", "--run", str(run), "--web", "--web-port", str(port)
-            )
+            viewer = processes.start(f"dashboard-{stop.name}", "dashboard", str(run), "--web", "--web-port", str(port))
             address = wait_for(
                 lambda viewer=viewer: (
                     "web viewer at" in output(viewer) and output(viewer).split("web viewer at ")[1].split()[0]
@@ -218,7 +217,7 @@ def test_logging_never_waits_for_an_unreachable_server():
     import rerun as rr
 
     dead = grpc_url("127.0.0.1", port_or_free("127.0.0.1", 0))
-    assert actor_recorder(dead, "r", ["tcp/127.0.0.1:1"], log=lambda line: None) is None
+    assert actor_recorder(dead, "r", ["tcp/127.0.0.1:1"]) is None
     stream = rr.RecordingStream("usfnav", recording_id="unreachable")
     stream.set_sinks(rr.GrpcSink(dead))
     recorder = Recorder(stream)

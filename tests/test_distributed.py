@@ -6,16 +6,16 @@ from __future__ import annotations
 import json
 import os
 import signal
-import subprocess
 
 import pytest
 import torch
 import zenoh
 
-from common.agents.networks import build_network
+from common.addresses import free_endpoint
+from common.agents.registry import build_network
 from common.scenes.format import load_scene
-from common.wire.messages import ModelSpec, decode_weights, pack
-from tests.service import Processes, alive, connect_observer, free_endpoint, output, read_json, wait_for
+from common.wire.messages import Gradient, Hello, ModelSpec, decode_weights, encode_gradient, encode_hello, pack
+from tests.service import Processes, alive, connect_observer, output, read_json, usfnav, wait_for
 
 FAST = ["--set", "history=1", "--set", "status_seconds=1", "--set", "actor_envs=8"]
 # The agents issue's CI learning threshold (every training goal within 3x of its shortest path over its
@@ -100,20 +100,20 @@ def test_actor_killed_with_sigkill_then_a_restarted_actor_rejoins(tiny_dir, tmp_
         doomed = processes.start("a0", "actor", "--connect", endpoint, "--name", "a0")
         processes.start("a1", "actor", "--connect", endpoint, "--name", "a1")
         wait_for(
-            lambda: (s := observer.status()) and all(s["actors"].get(a, {}).get("frames", 0) > 0 for a in ("a0", "a1")),
+            lambda: (s := observer.status()) and all(s.actors.get(a, {}).get("frames", 0) > 0 for a in ("a0", "a1")),
             90,
             "both actors to report frames",
         )
         doomed.send_signal(signal.SIGKILL)
         doomed.wait(timeout=10)
-        wait_for(lambda: not observer.status()["actors"]["a0"]["alive"], 20, "the learner to see a0 leave")
-        before = observer.status()["updates"]
-        wait_for(lambda: observer.status()["updates"] > before + 20, 60, "training to go on with one actor")
+        wait_for(lambda: not observer.status().actors["a0"]["alive"], 20, "the learner to see a0 leave")
+        before = observer.status().updates
+        wait_for(lambda: observer.status().updates > before + 20, 60, "training to go on with one actor")
         assert learner.poll() is None
         processes.start("a0-again", "actor", "--connect", endpoint, "--name", "a0")
-        frames = observer.status()["actors"]["a0"]["frames"]
+        frames = observer.status().actors["a0"]["frames"]
         wait_for(
-            lambda: (s := observer.status())["actors"]["a0"]["alive"] and s["actors"]["a0"]["frames"] != frames,
+            lambda: (s := observer.status()).actors["a0"]["alive"] and s.actors["a0"]["frames"] != frames,
             90,
             "the restarted actor to rejoin and act",
         )
@@ -128,7 +128,7 @@ def test_learner_killed_with_sigkill_then_resumed_while_actors_keep_running(tiny
     actors = [processes.start(f"a{i}", "actor", "--connect", endpoint, "--name", f"a{i}") for i in range(2)]
     observer = connect_observer(endpoint, "faults")
     try:
-        wait_for(lambda: (s := observer.status()) and s["updates"] > 30, 90, "some updates")
+        wait_for(lambda: (s := observer.status()) and s.updates > 30, 90, "some updates")
         saved = wait_for(
             lambda: (
                 (p := run / "checkpoint.pt").is_file()
@@ -145,16 +145,14 @@ def test_learner_killed_with_sigkill_then_resumed_while_actors_keep_running(tiny
         assert at_kill >= saved["updates"]
 
         second = start_learner(processes, tiny_dir, run, endpoint, "--minutes", "5", "--resume")
-        wait_for(
-            lambda: (s := observer.status()) and s["incarnation"] != before["incarnation"], 90, "the resumed learner"
-        )
+        wait_for(lambda: (s := observer.status()) and s.incarnation != before.incarnation, 90, "the resumed learner")
         resumed = observer.status()
-        assert resumed["version"] >= at_kill  # it starts from the checkpoint's version, not from 0
+        assert resumed.version >= at_kill  # it starts from the checkpoint's version, not from 0
         wait_for(
             lambda: (
                 (s := observer.status())
-                and s["updates"] > resumed["updates"] + 30
-                and all(s["actors"].get(a, {}).get("alive") for a in ("a0", "a1"))
+                and s.updates > resumed.updates + 30
+                and all(s.actors.get(a, {}).get("alive") for a in ("a0", "a1"))
             ),
             90,
             "both original actors to train the resumed learner",
@@ -162,11 +160,11 @@ def test_learner_killed_with_sigkill_then_resumed_while_actors_keep_running(tiny
         assert all(actor.poll() is None for actor in actors)  # never restarted
         assert all("learner left" in output(actor) for actor in actors)
         later = observer.status()
-        assert later["version"] > resumed["version"] >= at_kill
+        assert later.version > resumed.version >= at_kill
         second.send_signal(signal.SIGTERM)
         assert second.wait(timeout=60) == 0
         summary = json.loads((run / "summary.json").read_text())
-        assert summary["updates"] >= later["updates"]
+        assert summary["updates"] >= later.updates
     finally:
         observer.close()
 
@@ -199,18 +197,8 @@ def test_bad_messages_are_rejected_counted_and_never_applied(tiny_dir, tmp_path,
         weights = decode_weights(weights_payload, "faults", spec)
         name, param = next(iter(net.named_parameters()))
 
-        def gradient(grads, version=weights["version"]):
-            return pack(
-                "gradient",
-                "faults",
-                actor="evil",
-                incarnation=weights["incarnation"],
-                version=version,
-                frames=10,
-                kl=None,
-                losses={},
-                grads=grads,
-            )
+        def gradient(grads, version=weights.version, incarnation=weights.incarnation):
+            return encode_gradient("faults", Gradient("evil", incarnation, version, 10, None, {}, grads))
 
         def send(key: str, payload: bytes) -> None:
             observer.session.put(
@@ -219,7 +207,7 @@ def test_bad_messages_are_rejected_counted_and_never_applied(tiny_dir, tmp_path,
 
         nan = {name: torch.full_like(param, float("nan"))}
         good = gradient({n: torch.full_like(p, 0.01) for n, p in net.named_parameters()})
-        rollout_fields = dict(actor="evil", incarnation=weights["incarnation"], version=weights["version"])
+        rollout_fields = dict(actor="evil", incarnation=weights.incarnation, version=weights.version)
         stats_fields = dict(actor="evil", frames=1, frames_per_second=1.0, bytes_sent=1, version=0, weight_latencies=[])
         bad = {
             observer.keys.gradients("evil"): [
@@ -266,10 +254,10 @@ def test_bad_messages_are_rejected_counted_and_never_applied(tiny_dir, tmp_path,
             "hello": 1,
         }  # each of the five kinds of damage, on every key
         status = wait_for(
-            lambda: (s := observer.status()) and s["rejected"] == expected and s, 30, f"rejections {expected}"
+            lambda: (s := observer.status()) and s.rejected == expected and s, 30, f"rejections {expected}"
         )
-        assert hello_rejected and status["updates"] == 0 and status["version"] == weights["version"]
-        reasons = " ".join(r["reason"] for r in status["rejections"])
+        assert hello_rejected and status.updates == 0 and status.version == weights.version
+        reasons = " ".join(r["reason"] for r in status.rejections)
         for reason in ("malformed", "oversized", "shape", "NaN", "incomplete"):
             assert reason in reasons, reason
         after = decode_weights(
@@ -281,41 +269,31 @@ def test_bad_messages_are_rejected_counted_and_never_applied(tiny_dir, tmp_path,
             "faults",
             spec,
         )
-        assert all(torch.equal(after["state"][k], v) for k, v in weights["state"].items())  # bit for bit
+        assert all(torch.equal(after.state[k], v) for k, v in weights.state.items())  # bit for bit
         assert learner.poll() is None and "rejected a gradients message from evil" in output(learner)
 
         send(observer.keys.gradients("evil"), good)
         wait_for(
-            lambda: "never registered" in " ".join(r["reason"] for r in observer.status()["rejections"]),
+            lambda: "never registered" in " ".join(r["reason"] for r in observer.status().rejections),
             20,
             "an unregistered sender to be refused",
         )
-        hello = pack("hello", "faults", actor="evil", mode="gradients", envs=1, host="test", pid=os.getpid())
+        hello = encode_hello("faults", Hello("evil", "gradients", 1, "test", os.getpid()))
         assert any(r.ok is not None for r in observer.session.get(observer.keys.hello, payload=hello, timeout=5))
         send(observer.keys.gradients("evil"), good)  # registered, the learner applies good updates
-        wait_for(lambda: observer.status()["updates"] == 1, 20, "the good gradient to be applied")
+        wait_for(lambda: observer.status().updates == 1, 20, "the good gradient to be applied")
         # the same gradient is now one version behind, beyond max_policy_lag=0; one from a previous learner too
         send(observer.keys.gradients("evil"), good)
         send(
             observer.keys.gradients("evil"),
-            pack(
-                "gradient",
-                "faults",
-                actor="evil",
-                incarnation="gone",
-                version=0,
-                frames=10,
-                kl=None,
-                losses={},
-                grads={name: torch.zeros_like(param)},
-            ),
+            gradient({name: torch.zeros_like(param)}, version=0, incarnation="gone"),
         )
         status = wait_for(
-            lambda: (s := observer.status())["dropped"] == {"stale": 1, "previous learner": 1} and s,
+            lambda: (s := observer.status()).dropped == {"stale": 1, "previous learner": 1} and s,
             20,
             "the stale updates to be dropped",
         )
-        assert status["updates"] == 1 and status["frames_dropped"] == 10 and status["policy_lag"]["max"] == 1
+        assert status.updates == 1 and status.frames_dropped == 10 and status.policy_lag["max"] == 1
     finally:
         observer.close()
 
@@ -329,18 +307,18 @@ def test_ctrl_c_stops_launch_cleanly_and_reaps_every_child(tiny_dir, tmp_path, p
     observer = connect_observer(ready["endpoints"][0], ready["run"])
     try:
         status = wait_for(
-            lambda: (s := observer.status()) and len(s["actors"]) == 2 and s["updates"] > 5 and s,
+            lambda: (s := observer.status()) and len(s.actors) == 2 and s.updates > 5 and s,
             90,
             "two actors training",
         )
     finally:
         observer.close()
-    pids = [ready["pid"], *(a["pid"] for a in status["actors"].values())]
+    pids = [ready["pid"], *(a["pid"] for a in status.actors.values())]
     os.killpg(launch.pid, signal.SIGINT)  # what Ctrl-C in a terminal does: the whole process group
     assert launch.wait(timeout=90) == 0, output(launch)[-2000:]
     assert not any(alive(pid) for pid in pids)
     summary = json.loads((run / "summary.json").read_text())
-    assert summary["updates"] >= status["updates"] and (run / "checkpoint.pt").is_file()
+    assert summary["updates"] >= status.updates and (run / "checkpoint.pt").is_file()
     assert "SIGINT: finishing" in output(launch)
 
 
@@ -375,7 +353,7 @@ def test_bad_command_lines_fail_with_one_line(tiny_dir, tmp_path):
         ),
     ]
     for args, message in cases:
-        result = subprocess.run(["python", "-m", "common.cli", *args], capture_output=True, text=True, timeout=60)
+        result = usfnav(*args, timeout=60)
         assert result.returncode == 2 and message in result.stderr and "Traceback" not in result.stderr, (
             args,
             result.stderr,

@@ -1,4 +1,4 @@
-"""The navigation rules (SPEC section 3), the expert, and agreement between single and vector envs."""
+"""The navigation rules (common/env/rules.py), the expert, and agreement between single and vector envs."""
 
 from __future__ import annotations
 

@@ -5,8 +5,6 @@ from __future__ import annotations
 
 import csv
 import json
-import subprocess
-import sys
 
 import gymnasium as gym
 import numpy as np
@@ -15,6 +13,7 @@ import pytest
 import common.env  # noqa: F401  (registers usfnav/Navigation-v0)
 from common.evaluation.zero_shot import episode_plan, expert_policy, random_policy, run_episodes, summarise
 from common.scenes.format import load_scene
+from tests.service import usfnav
 
 
 def test_the_expert_reaches_every_goal_on_a_shortest_path(tiny_path):
@@ -70,10 +69,6 @@ def test_a_random_policy_matches_an_independent_monte_carlo_estimate(tiny_path):
     # two independent binomial estimates of one rate: within 4 standard errors of their difference
     tolerance = 4 * np.sqrt(2 * estimated * (1 - estimated) / n)
     assert abs(evaluated - estimated) < tolerance, (evaluated, estimated, tolerance)
-
-
-def usfnav(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "common.cli", *args], capture_output=True, text=True, timeout=300)
 
 
 @pytest.fixture(scope="module")
@@ -168,7 +163,7 @@ def test_finetuning_near_a_trained_goal_lowers_its_episode_length(tiny_dir, tmp_
             "status_seconds": 1e9,
         },
     )
-    HogwildTrainer(config, scenes, tasks, tmp_path / "run").run(log=lambda line: None)
+    HogwildTrainer(config, scenes, tasks, tmp_path / "run").run()
     curves = read_curves(
         [
             finetune(
@@ -178,7 +173,6 @@ def test_finetuning_near_a_trained_goal_lowers_its_episode_length(tiny_dir, tmp_
                 tmp_path / "tune",
                 trials=1,
                 distances=["1"],
-                log=print,
             )
         ]
     )

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import subprocess
-import sys
 
 import h5py
 import numpy as np
@@ -12,6 +11,7 @@ import pytest
 from common.scenes.build import PRESETS, build_preset
 from common.scenes.format import bfs_distances, load_scene
 from common.scenes.layout import HEADING, generate_layout, state_graph
+from tests.service import USFNAV
 
 THESIS_STATES = {"bathroom": 180, "bedroom": 408, "kitchen": 676, "living_room": 468}
 
@@ -87,9 +87,7 @@ def test_graph_follows_the_floor_plan():
 def test_build_command_line(tmp_path):
     result = subprocess.run(
         [
-            sys.executable,
-            "-m",
-            "common.cli",
+            *USFNAV,
             "scenes",
             "build",
             "--preset",

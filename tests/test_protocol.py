@@ -8,18 +8,40 @@ import pytest
 import torch
 
 from common.agents.losses import discounted_returns, vtrace_targets
-from common.agents.networks import build_network
+from common.agents.registry import build_network
+from common.env.episodes import Episode
+from common.training.config import load_config
 from common.training.rollout import Rollout
 from common.wire.keys import Keys
 from common.wire.messages import (
+    DashboardRef,
+    Finished,
+    Gradient,
+    Hello,
     ModelSpec,
     ProtocolError,
+    RolloutMessage,
+    SceneRef,
+    Stats,
+    Status,
+    Weights,
+    Welcome,
+    decode_finished,
     decode_gradient,
     decode_hello,
     decode_rollout,
     decode_stats,
+    decode_status,
     decode_weights,
+    decode_welcome,
+    encode_finished,
+    encode_gradient,
+    encode_hello,
     encode_rollout,
+    encode_stats,
+    encode_status,
+    encode_weights,
+    encode_welcome,
     pack,
 )
 
@@ -66,9 +88,9 @@ def test_gradient_round_trip_and_rejections():
     net = small_net()
     spec = ModelSpec(net)
     decoded = decode_gradient(pack("gradient", RUN, **gradient_message(net)), RUN, spec)
-    assert decoded["version"] == 3 and decoded["frames"] == 80
+    assert decoded.version == 3 and decoded.frames == 80
     for name, p in net.named_parameters():
-        assert torch.equal(decoded["grads"][name], torch.full_like(p, 0.5))
+        assert torch.equal(decoded.grads[name], torch.full_like(p, 0.5))
 
     name, param = next(iter(net.named_parameters()))
     nan = gradient_message(net)
@@ -97,9 +119,9 @@ def test_gradient_round_trip_and_rejections():
 
 def test_rollout_by_reference_and_by_value():
     original = rollout()
-    payload = encode_rollout(original, RUN, "a0", "i0")
+    payload = encode_rollout(RUN, RolloutMessage("a0", "i0", original))
     assert len(payload) / original.frames < 1024  # by reference: well under 1 KB per frame
-    back = decode_rollout(payload, RUN, num_states=40, num_scenes=2, history=2, feature_dim=8)["rollout"]
+    back = decode_rollout(payload, RUN, num_states=40, num_scenes=2, history=2, feature_dim=8).rollout
     for field in (
         "states",
         "next_states",
@@ -116,7 +138,10 @@ def test_rollout_by_reference_and_by_value():
     assert back.version == 7 and back.by_reference
 
     table = np.random.default_rng(1).normal(size=(40, 8)).astype(np.float32)
-    by_value = decode_rollout(encode_rollout(original.by_value(table), RUN, "a0", "i0"), RUN, 40, 2, 2, 8)["rollout"]
+    by_value = decode_rollout(
+        encode_rollout(RUN, RolloutMessage("a0", "i0", original.by_value(table))), RUN, 40, 2, 2, 8
+    )
+    by_value = by_value.rollout
     np.testing.assert_array_equal(by_value.states, table[original.states])
     assert not by_value.by_reference
 
@@ -137,7 +162,7 @@ def test_weights_stats_and_hello_are_checked():
         RUN,
         spec,
     )
-    assert weights["consumed"] == {"a0": 2} and all(torch.equal(weights["state"][k], v) for k, v in state.items())
+    assert weights.consumed == {"a0": 2} and all(torch.equal(weights.state[k], v) for k, v in state.items())
     partial = dict(list(state.items())[:2])
     with pytest.raises(ProtocolError, match="of the model's"):
         decode_weights(
@@ -157,11 +182,88 @@ def test_weights_stats_and_hello_are_checked():
         episodes=[[0, 3, 7, 4, 9.3, 1.5]],
         weight_latencies=[0.01],
     )
-    assert decode_stats(stats, RUN, num_scenes=1)["episodes"] == [(0, 3, 7, 4, 9.3, 1.5)]
+    assert decode_stats(stats, RUN, num_scenes=1).episodes == (Episode(0, 3, 7, 4, 9.3, 1.5),)
     with pytest.raises(ProtocolError, match="episodes"):
         decode_stats(stats, RUN, num_scenes=0)
     with pytest.raises(ProtocolError, match="mode"):
         decode_hello(pack("hello", RUN, actor="a0", mode="telepathy", envs=4, host="h", pid=1), RUN)
+
+
+def test_every_message_decodes_to_what_was_encoded():
+    """Each message type's encoder and decoder are a pair: what a sender encodes, the receiver gets back."""
+    net = small_net()
+    spec = ModelSpec(net)
+    hello = Hello("a0", "rollouts", 16, "host-1", 4242)
+    assert decode_hello(encode_hello(RUN, hello), RUN) == hello
+    welcome = Welcome(
+        incarnation="i0",
+        actor_index=3,
+        config=load_config(None, {"agent": "vusfa", "history": 2, "actor_envs": 8}),
+        scenes=(SceneRef("kitchen", "abc123", 40, "/scenes/kitchen.h5"),),
+        tasks=((0, 7), (0, 12)),
+        version=11,
+        dashboard=DashboardRef("rerun+http://127.0.0.1:9876/proxy", "run-1234"),
+    )
+    assert decode_welcome(encode_welcome(RUN, welcome), RUN) == welcome
+    assert decode_welcome(encode_welcome(RUN, Welcome(**{**vars(welcome), "dashboard": None})), RUN).dashboard is None
+    state = {k: v.clone() for k, v in net.state_dict().items()}
+    weights = decode_weights(encode_weights(RUN, Weights("i0", 5, 0.25, 12.5, {"a0": 2}, state)), RUN, spec)
+    assert (weights.incarnation, weights.version, weights.beta, weights.published, weights.consumed) == (
+        "i0",
+        5,
+        0.25,
+        12.5,
+        {"a0": 2},
+    )
+    assert all(torch.equal(weights.state[k], v) for k, v in state.items())
+    grads = {n: torch.full_like(p, 0.5) for n, p in net.named_parameters()}
+    gradient = decode_gradient(encode_gradient(RUN, Gradient("a0", "i0", 3, 80, 0.1, {"loss": 1.5}, grads)), RUN, spec)
+    assert (gradient.actor, gradient.version, gradient.frames, gradient.kl, gradient.losses) == (
+        "a0",
+        3,
+        80,
+        0.1,
+        {"loss": 1.5},
+    )
+    assert all(torch.equal(gradient.grads[k], v) for k, v in grads.items())
+    stats = Stats("a0", 100, 50.0, 2048, 7, (Episode(0, 3, 7, 4, 9.3, 1.5), Episode(1, 2, 5, 5, 9.6, -1.0)), (0.01,))
+    assert decode_stats(encode_stats(RUN, stats), RUN, num_scenes=2) == stats
+    status = Status(
+        incarnation="i0",
+        version=9,
+        frames=900,
+        updates=9,
+        beta=0.0,
+        actors={"a0": {"alive": True, "frames": 10}},
+        policy_lag={"min": 0.0, "mean": 1.0, "max": 2.0},
+        rejected={"stats": 1},
+        rejections=[{"sender": "x", "kind": "stats", "reason": "malformed", "time": 1.0}],
+        dropped={"stale": 2},
+        frames_dropped=20,
+        bytes_received={"gradients": 4096},
+        queue_depth=0,
+        losses={"loss": 0.5},
+    )
+    assert decode_status(encode_status(RUN, status), RUN) == status
+    assert decode_finished(encode_finished(RUN, Finished(9)), RUN) == Finished(9)
+
+
+def test_a_welcome_with_a_config_the_actor_cannot_run_is_refused():
+    welcome = pack(
+        "welcome",
+        RUN,
+        incarnation="i0",
+        actor_index=0,
+        config={"agent": "nope"},
+        scenes=[],
+        tasks=[],
+        version=0,
+        dashboard=None,
+    )
+    with pytest.raises(ProtocolError, match="unknown agent"):
+        decode_welcome(welcome, RUN)
+    with pytest.raises(ProtocolError, match="a 'gradient' message"):
+        decode_finished(pack("gradient", RUN, version=1), RUN)
 
 
 def test_run_and_actor_names_are_key_safe():

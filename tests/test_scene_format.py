@@ -2,19 +2,13 @@
 
 from __future__ import annotations
 
-import subprocess
-import sys
-
 import h5py
 import numpy as np
 import pytest
 
 from common.scenes.format import SceneFormatError, load_scene
 from tests.conftest import public_layout_arrays, write_dump
-
-
-def run_cli(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "common.cli", *args], capture_output=True, text=True, timeout=120)
+from tests.service import usfnav
 
 
 def test_public_layout_loads_unchanged(public_dump, public_arrays):
@@ -52,7 +46,7 @@ def test_asymmetric_reachability_is_a_warning_not_an_error(tmp_path, public_arra
     graph[graph[blocked_back, 0], 3] = -1  # forward works, but backward from there does not return
     scene = load_scene(write_dump(tmp_path / "odd.h5", dict(public_arrays, graph=graph)))
     assert any("asymmetric reachability" in w for w in scene.warnings)
-    result = run_cli("scenes", "info", str(tmp_path / "odd.h5"))
+    result = usfnav("scenes", "info", str(tmp_path / "odd.h5"))
     assert result.returncode == 0
     assert "warning" in result.stdout and "asymmetric" in result.stdout
 
@@ -143,7 +137,7 @@ def test_each_broken_file_gets_one_clear_line(tmp_path, public_arrays, case):
     with pytest.raises(SceneFormatError) as err:
         load_scene(path)
     assert err.value.key == key
-    result = run_cli("scenes", "info", str(path))
+    result = usfnav("scenes", "info", str(path))
     assert result.returncode == 1
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1, result.stderr
@@ -154,13 +148,13 @@ def test_each_broken_file_gets_one_clear_line(tmp_path, public_arrays, case):
 def test_not_an_hdf5_file(tmp_path):
     path = tmp_path / "notes.h5"
     path.write_text("not hdf5")
-    result = run_cli("scenes", "info", str(path))
+    result = usfnav("scenes", "info", str(path))
     assert result.returncode == 1 and "Traceback" not in result.stderr
     assert str(path) in result.stderr and "HDF5" in result.stderr
 
 
 def test_missing_file_and_good_files_in_one_call(tmp_path, public_dump):
-    result = run_cli("scenes", "info", str(public_dump), str(tmp_path / "absent.h5"))
+    result = usfnav("scenes", "info", str(public_dump), str(tmp_path / "absent.h5"))
     assert result.returncode == 1
     assert f"states            {h5py.File(public_dump)['graph'].shape[0]}" in result.stdout
     assert "absent.h5" in result.stderr and "no such file" in result.stderr

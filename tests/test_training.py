@@ -5,20 +5,16 @@ from __future__ import annotations
 import json
 import os
 import subprocess
-import sys
 
 import pytest
 import torch
 
-from common.agents.networks import AGENTS, PRETRAINED_AGENTS
+from common.agents.registry import AGENT_NAMES, AGENTS
 from common.scenes.format import load_scene
 from common.training.config import load_config
+from tests.service import USFNAV, usfnav
 
 FAST = ["--set", "history=1", "--set", "workers=2", "--set", "envs_per_worker=4", "--set", "status_seconds=0.5"]
-
-
-def usfnav(*args: str, timeout: int = 600) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "common.cli", *args], capture_output=True, text=True, timeout=timeout)
 
 
 def test_train_writes_config_checkpoint_and_summary_then_resumes(tiny_dir, tmp_path):
@@ -81,7 +77,7 @@ def test_goals_on_the_command_line_and_bad_input(tiny_dir, tmp_path):
 
 
 # The measured settings of docs/agents.md: history 1, one worker of 32 batched envs; vusfa destabilises at 0.002.
-LEARNING_RATES = {agent: 0.0015 if agent == "vusfa" else 0.002 for agent in AGENTS}
+LEARNING_RATES = {agent: 0.0015 if agent == "vusfa" else 0.002 for agent in AGENT_NAMES}
 
 
 def train_side_by_side(agents: list[str], tiny_dir, out, ratio: float, minutes: float) -> dict[str, dict]:
@@ -102,7 +98,7 @@ def train_side_by_side(agents: list[str], tiny_dir, out, ratio: float, minutes: 
                 "status_seconds=30",
                 "dashboard_port=0",
             ]
-            if agent in PRETRAINED_AGENTS:
+            if AGENTS[agent].pretrained:
                 pretrained = out / "pretrained.pt"
                 if not pretrained.exists():
                     assert (
@@ -122,9 +118,7 @@ def train_side_by_side(agents: list[str], tiny_dir, out, ratio: float, minutes: 
                     )  # docs/agents.md: losses at 0.001 to 0.04 by then
                 settings.append(f"pretrained={pretrained}")
             command = [
-                sys.executable,
-                "-m",
-                "common.cli",
+                *USFNAV,
                 "train",
                 "--agent",
                 agent,
@@ -178,7 +172,7 @@ NOT_CONVERGING = pytest.mark.xfail(
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("agent", [pytest.param(a, marks=NOT_CONVERGING) if a == "usf-ma" else a for a in AGENTS])
+@pytest.mark.parametrize("agent", [pytest.param(a, marks=NOT_CONVERGING) if a == "usf-ma" else a for a in AGENT_NAMES])
 def test_agent_reaches_one_and_a_half_times_the_shortest_path(agent, tiny_dir, tmp_path):
     train_side_by_side([agent], tiny_dir, tmp_path, ratio=1.5, minutes=60)
 

@@ -1,7 +1,8 @@
-"""A3C and successor-feature learning rules (SPEC section 4), over rollouts of T steps for B envs.
+"""A3C and successor-feature learning rules (thesis chapters 4 to 8), over rollouts of T steps for B envs.
 
 Everything is summed over the rollout like the reference code, except the successor-feature term,
-which is a mean over steps, envs and feature dimensions.
+which is a mean over steps, envs and feature dimensions. Every agent's loss has one signature,
+``loss(out, targets, weights) -> LossTerms``, so its row in `common/agents/registry.py` names it.
 """
 
 from __future__ import annotations
@@ -16,10 +17,29 @@ from common.agents.networks import AgentOutput
 
 @dataclasses.dataclass(frozen=True)
 class LossWeights:
+    """The coefficients of the loss terms (an agent's defaults are in its row of the registry)."""
+
     entropy: float = 0.01
     value: float = 0.25  # 0.5 * l2_loss = 0.25 * sum of squares
     successor: float = 0.0005  # 0.005 for sfdp
     info_budget: float = 0.2  # I_c of the variational bottleneck
+    hybrid_lambda: float = 1e-8  # usf-hybrid's weight of A_psi in its advantage
+
+
+@dataclasses.dataclass(frozen=True)
+class LossTargets:
+    """What one rollout gives a loss, on flattened (T*B) samples."""
+
+    actions: torch.Tensor  # (N,) the actions taken
+    returns: torch.Tensor  # (N,) n-step or V-trace value targets
+    advantage: torch.Tensor | None = None  # (N,) V-trace's importance-weighted advantage; None: R - V
+    sf_returns: torch.Tensor | None = None  # (N, 512) successor-feature returns, for agents with psi
+    rewards: torch.Tensor | None = None  # (N,) what omega regresses (pre-trained successor agents)
+    next_phi: torch.Tensor | None = None  # (N, 512) phi of the state after each step
+    next_psi: torch.Tensor | None = None  # (N, 512) psi of the state after each step
+    done: torch.Tensor | None = None  # (N,) the step ended the episode at a terminal
+    gamma: float = 0.99
+    beta: float = 0.0  # the bottleneck's Lagrange multiplier
 
 
 def discounted_returns(
@@ -109,28 +129,19 @@ def policy_loss(
     return -(log_probs.gather(1, actions[:, None]).squeeze(1) * advantage + entropy_weight * entropy).sum(), entropy
 
 
-def a3c_loss(
-    out: AgentOutput,
-    actions: torch.Tensor,
-    returns: torch.Tensor,
-    weights: LossWeights,
-    sf_returns: torch.Tensor | None = None,
-    beta: float = 0.0,
-    advantage: torch.Tensor | None = None,
-) -> LossTerms:
-    """The combined loss on flattened (T*B) samples: policy with entropy, value, SF regression, bottleneck.
-
-    The policy's advantage is R - V unless one is given (V-trace's importance-weighted one)."""
-    if advantage is None:
-        advantage = returns - out.value.detach()
-    policy, entropy = policy_loss(out.logits, actions, advantage, weights.entropy)
+def a3c_loss(out: AgentOutput, targets: LossTargets, weights: LossWeights) -> LossTerms:
+    """The combined loss: policy with entropy, value, SF regression (agents with psi), bottleneck (agents
+    with a KL). The policy's advantage is R - V unless the targets carry one (V-trace's)."""
+    returns = targets.returns
+    advantage = targets.advantage if targets.advantage is not None else returns - out.value.detach()
+    policy, entropy = policy_loss(out.logits, targets.actions, advantage, weights.entropy)
     value = weights.value * (returns - out.value).pow(2).sum()
     successor = torch.zeros((), device=returns.device)
-    if out.psi is not None and sf_returns is not None:
-        successor = weights.successor * (sf_returns - out.psi).pow(2).mean()
+    if out.psi is not None and targets.sf_returns is not None:
+        successor = weights.successor * (targets.sf_returns - out.psi).pow(2).mean()
     total = policy + value + successor
     if out.kl is not None:
-        total = total + beta * (out.kl - weights.info_budget)
+        total = total + targets.beta * (out.kl - weights.info_budget)
     return LossTerms(total, policy, value, entropy.mean().detach(), successor, out.kl)
 
 
@@ -153,32 +164,25 @@ def psi_advantage(
 
 
 def pretrained_successor_loss(
-    out: AgentOutput,
-    actions: torch.Tensor,
-    rewards: torch.Tensor,
-    next_phi: torch.Tensor,
-    next_psi: torch.Tensor,
-    done: torch.Tensor,
-    returns: torch.Tensor,
-    sf_returns: torch.Tensor,
-    weights: LossWeights,
-    gamma: float,
-    hybrid_lambda: float | None,
+    out: AgentOutput, targets: LossTargets, weights: LossWeights, hybrid: bool = False
 ) -> LossTerms:
-    """usf-ma (Algorithm 12) and, with ``hybrid_lambda``, usf-hybrid (Algorithm 13), on flattened samples.
+    """usf-ma (Algorithm 12) and, with `hybrid`, usf-hybrid (Algorithm 13).
 
     A_psi = [phi(s_{t+1}) + gamma psi(s_{t+1}) - psi(s_t)] . omega, the successor-feature TD error seen
     through the reward vector; the hybrid uses lambda A_psi + (R - V). psi regresses its return
     (weight `successor`, 0.1 here), the hybrid's value head the n-step return (weight `value`), and omega
     keeps regressing rewards on phi (Eq. 6.6).
     """
-    advantage = psi_advantage(next_phi, next_psi, out.psi.detach(), out.omega.detach(), done, gamma)
+    returns, next_phi = targets.returns, targets.next_phi
+    advantage = psi_advantage(
+        next_phi, targets.next_psi, out.psi.detach(), out.omega.detach(), targets.done, targets.gamma
+    )
     value = torch.zeros((), device=returns.device)
-    if hybrid_lambda is not None:
-        advantage = hybrid_lambda * advantage + (returns - out.value.detach())
+    if hybrid:
+        advantage = weights.hybrid_lambda * advantage + (returns - out.value.detach())
         value = weights.value * (returns - out.value).pow(2).sum()
-    policy, entropy = policy_loss(out.logits, actions, advantage, weights.entropy)
-    successor = weights.successor * (sf_returns - out.psi).pow(2).mean()
-    reward_regression = ((next_phi * out.omega).sum(dim=1) - rewards).pow(2).mean()
+    policy, entropy = policy_loss(out.logits, targets.actions, advantage, weights.entropy)
+    successor = weights.successor * (targets.sf_returns - out.psi).pow(2).mean()
+    reward_regression = ((next_phi * out.omega).sum(dim=1) - targets.rewards).pow(2).mean()
     total = policy + value + successor + reward_regression
     return LossTerms(total, policy, value, entropy.mean().detach(), successor, None)

@@ -1,4 +1,5 @@
-"""The agents' networks, each defined once; the trainer, actors, learner and evaluators all build them here.
+"""The agents' networks, each defined once; the trainer, actors, learner and evaluators all build them
+through the agents' rows in `common/agents/registry.py`.
 
 Every network maps a batch of (state history, goal history, scene index) to an :class:`AgentOutput`.
 Inputs are (B, history, D) rows of a scene's feature table; D and the history length come from the scene
@@ -15,12 +16,13 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from common.scenes.format import NUM_ACTIONS
+
 HIDDEN = 512
-NUM_ACTIONS = 4
 
 
 class AgentOutput(NamedTuple):
-    logits: torch.Tensor  # (B, 4)
+    logits: torch.Tensor  # (B, NUM_ACTIONS)
     value: torch.Tensor  # (B,)
     psi: torch.Tensor | None = None  # (B, 512) successor features
     phi: torch.Tensor | None = None  # (B, 512) state features the SF return accumulates
@@ -227,6 +229,66 @@ class VUSFA(UniversalSuccessor):
         return self.heads(mu_s, mu_g, z_goal, scene, kl)
 
 
+class StateAutoencoder(nn.Module):
+    """usf-ma's and usf-hybrid's state representation phi: a convolutional autoencoder over stacked grey
+    frames, with forward- and inverse-dynamics heads for its pre-training losses (Eq. 6.4)."""
+
+    def __init__(self, history: int, side: int = 110):
+        super().__init__()
+        if side != 110:
+            raise ValueError("the autoencoder is laid out for 110x110 frames")
+        self.history, self.side = history, side
+        self.encoder = init_uniform(nn.Sequential(conv_tower(history), nn.Linear(3200, HIDDEN)))
+        self.decoder = init_uniform(
+            nn.Sequential(
+                nn.Linear(HIDDEN, 3200),
+                nn.LeakyReLU(0.2),
+                nn.Unflatten(1, (128, 5, 5)),
+                nn.ConvTranspose2d(128, 64, 3, 2, output_padding=1),
+                nn.LeakyReLU(0.2),
+                nn.ConvTranspose2d(64, 32, 4, 2),
+                nn.LeakyReLU(0.2),
+                nn.ConvTranspose2d(32, history, 8, 4, output_padding=2),
+            )
+        )
+        self.forward_model = init_uniform(
+            nn.Sequential(nn.Linear(HIDDEN + NUM_ACTIONS, HIDDEN), nn.ReLU(), nn.Linear(HIDDEN, HIDDEN))
+        )
+        self.inverse_model = init_uniform(
+            nn.Sequential(nn.Linear(2 * HIDDEN, HIDDEN), nn.ReLU(), nn.Linear(HIDDEN, NUM_ACTIONS))
+        )
+
+    def phi(self, frames: torch.Tensor) -> torch.Tensor:
+        """(B, history, side*side) -> (B, 512)."""
+        return self.encoder(frames.view(frames.shape[0], self.history, self.side, self.side))
+
+    def decode(self, phi: torch.Tensor) -> torch.Tensor:
+        return self.decoder(phi).flatten(2)
+
+    def losses(self, state, action, next_state) -> dict[str, torch.Tensor]:
+        phi, phi_next = self.phi(state), self.phi(next_state)
+        predicted_next = self.forward_model(torch.cat([phi, F.one_hot(action, NUM_ACTIONS).float()], dim=1))
+        return {
+            "reconstruction": F.mse_loss(self.decode(phi), state),
+            "forward_dynamics": F.mse_loss(self.decode(predicted_next), next_state),
+            "inverse_dynamics": F.cross_entropy(self.inverse_model(torch.cat([phi, phi_next], dim=1)), action),
+        }
+
+
+class OmegaNetwork(nn.Module):
+    """Goal frames -> the reward vector omega (three convolutions, then two dense layers)."""
+
+    def __init__(self, history: int, side: int = 110):
+        super().__init__()
+        self.history, self.side = history, side
+        self.net = init_uniform(
+            nn.Sequential(conv_tower(history), nn.Linear(3200, HIDDEN), nn.ReLU(), nn.Linear(HIDDEN, HIDDEN))
+        )
+
+    def forward(self, goal_frames: torch.Tensor) -> torch.Tensor:
+        return self.net(goal_frames.view(goal_frames.shape[0], self.history, self.side, self.side))
+
+
 class PretrainedBranch(nn.Module):
     def __init__(self, value_head: bool):
         super().__init__()
@@ -249,8 +311,6 @@ class PretrainedSuccessor(nn.Module):
 
     def __init__(self, feature_dim: int, history: int, num_scenes: int, pretrained: dict | None, value_head: bool):
         super().__init__()
-        from common.agents.pretrain import OmegaNetwork, StateAutoencoder
-
         if pretrained is None:
             raise ValueError(
                 "usf-ma and usf-hybrid need a pre-trained phi and omega: run `usfnav pretrain` and pass --set "
@@ -280,32 +340,3 @@ class PretrainedSuccessor(nn.Module):
         logits, psi, head_value = per_scene(self.branches, scene, fused)
         value = head_value if self.hybrid else (psi * omega).sum(dim=1)
         return AgentOutput(logits, value, psi, phi_state, None, omega)
-
-
-def build_network(
-    agent: str, feature_dim: int, history: int, num_scenes: int, pretrained: dict | None = None
-) -> nn.Module:
-    """The network of an agent, by its name; `pretrained` is what `usfnav pretrain` saved."""
-    if agent == "zhu":
-        return Zhu(feature_dim, history, num_scenes)
-    if agent == "zhu-cnn":
-        return ZhuCNN(feature_dim, history, num_scenes)
-    if agent == "usf":
-        return UniversalSuccessor(feature_dim, history, num_scenes, psi_dependent_policy=False)
-    if agent == "sfdp":
-        return UniversalSuccessor(feature_dim, history, num_scenes, psi_dependent_policy=True)
-    if agent == "vusfa":
-        return VUSFA(feature_dim, history, num_scenes)
-    if agent in ("usf-ma", "usf-hybrid"):
-        return PretrainedSuccessor(feature_dim, history, num_scenes, pretrained, value_head=agent == "usf-hybrid")
-    raise ValueError(f"unknown agent {agent!r}; choose from {', '.join(AGENTS)}")
-
-
-AGENTS = ("zhu", "zhu-cnn", "usf-ma", "usf-hybrid", "usf", "sfdp", "vusfa")
-FRAME_INPUT_AGENTS = ("zhu-cnn", "usf-ma", "usf-hybrid")  # these read 110x110 grey frames instead of resnet_feature
-PRETRAINED_AGENTS = ("usf-ma", "usf-hybrid")
-
-
-def input_tables(agent: str, scenes) -> list | None:
-    """What each scene feeds the agent: None for its resnet_feature, else one (N, D) table per scene."""
-    return [scene.grey_frames() for scene in scenes] if agent in FRAME_INPUT_AGENTS else None

@@ -11,69 +11,13 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-from torch import nn
 from torch.nn import functional as F
 from tqdm import tqdm
 
-from common.agents.networks import HIDDEN, conv_tower, init_uniform
+from common.agents.networks import OmegaNetwork, StateAutoencoder
 from common.env.expert import ShortestPathExpert
 from common.env.rules import REWARD_SCHEMES
 from common.scenes.format import Scene
-
-
-class StateAutoencoder(nn.Module):
-    def __init__(self, history: int, side: int = 110):
-        super().__init__()
-        if side != 110:
-            raise ValueError("the autoencoder is laid out for 110x110 frames")
-        self.history, self.side = history, side
-        self.encoder = init_uniform(nn.Sequential(conv_tower(history), nn.Linear(3200, HIDDEN)))
-        self.decoder = init_uniform(
-            nn.Sequential(
-                nn.Linear(HIDDEN, 3200),
-                nn.LeakyReLU(0.2),
-                nn.Unflatten(1, (128, 5, 5)),
-                nn.ConvTranspose2d(128, 64, 3, 2, output_padding=1),
-                nn.LeakyReLU(0.2),
-                nn.ConvTranspose2d(64, 32, 4, 2),
-                nn.LeakyReLU(0.2),
-                nn.ConvTranspose2d(32, history, 8, 4, output_padding=2),
-            )
-        )
-        self.forward_model = init_uniform(
-            nn.Sequential(nn.Linear(HIDDEN + 4, HIDDEN), nn.ReLU(), nn.Linear(HIDDEN, HIDDEN))
-        )
-        self.inverse_model = init_uniform(nn.Sequential(nn.Linear(2 * HIDDEN, HIDDEN), nn.ReLU(), nn.Linear(HIDDEN, 4)))
-
-    def phi(self, frames: torch.Tensor) -> torch.Tensor:
-        """(B, history, side*side) -> (B, 512)."""
-        return self.encoder(frames.view(frames.shape[0], self.history, self.side, self.side))
-
-    def decode(self, phi: torch.Tensor) -> torch.Tensor:
-        return self.decoder(phi).flatten(2)
-
-    def losses(self, state, action, next_state) -> dict[str, torch.Tensor]:
-        phi, phi_next = self.phi(state), self.phi(next_state)
-        predicted_next = self.forward_model(torch.cat([phi, F.one_hot(action, 4).float()], dim=1))
-        return {
-            "reconstruction": F.mse_loss(self.decode(phi), state),
-            "forward_dynamics": F.mse_loss(self.decode(predicted_next), next_state),
-            "inverse_dynamics": F.cross_entropy(self.inverse_model(torch.cat([phi, phi_next], dim=1)), action),
-        }
-
-
-class OmegaNetwork(nn.Module):
-    """Goal frames -> the reward vector omega (three convolutions, then two dense layers)."""
-
-    def __init__(self, history: int, side: int = 110):
-        super().__init__()
-        self.history, self.side = history, side
-        self.net = init_uniform(
-            nn.Sequential(conv_tower(history), nn.Linear(3200, HIDDEN), nn.ReLU(), nn.Linear(HIDDEN, HIDDEN))
-        )
-
-    def forward(self, goal_frames: torch.Tensor) -> torch.Tensor:
-        return self.net(goal_frames.view(goal_frames.shape[0], self.history, self.side, self.side))
 
 
 def expert_transitions(scenes: list[Scene], tasks: list[tuple[int, int]], history: int) -> dict[str, np.ndarray]:

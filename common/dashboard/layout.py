@@ -28,7 +28,7 @@ def curve_entity(curve: str, scene: str, goal: int) -> str:
     return f"/curves/{curve}/{scene}/goal_{goal}"
 
 
-def dashboard_blueprint(scenes: Sequence[str], views: Sequence[str] = (), vusfa: bool = False) -> rrb.Blueprint:
+def dashboard_blueprint(scenes: Sequence[str], views: Sequence[str] = (), bottleneck: bool = False) -> rrb.Blueprint:
     """Maps and first-person views on top; per-goal curves, learner curves and the fleet below.
     `views` are the `/view/...` entities of traced environments known so far."""
     maps = rrb.Tabs(*[rrb.Spatial2DView(origin=f"/map/{scene}", name=f"Map: {scene}") for scene in scenes], name="Maps")
@@ -63,7 +63,7 @@ def dashboard_blueprint(scenes: Sequence[str], views: Sequence[str] = (), vusfa:
         rrb.TimeSeriesView(origin="/learner/policy_lag", name="Policy lag"),
         rrb.TimeSeriesView(origin="/learner/dropped", name="Dropped and rejected"),
     ]
-    if vusfa:
+    if bottleneck:
         learner.append(rrb.TimeSeriesView(origin="/learner/vusfa", name="beta and KL"))
     fleet = rrb.Vertical(
         rrb.Horizontal(

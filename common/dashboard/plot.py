@@ -13,14 +13,14 @@ from pathlib import Path
 
 import numpy as np
 
-from common.dashboard.telemetry import METRICS_FILE
+from common.run_folder import RunFolder
 
 ROWS = (("length", "episode length"), ("reward", "episode reward"), ("max_value", "max value per episode"))
 
 
 def read_episodes(run: Path) -> dict[str, dict[int, dict[str, np.ndarray]]]:
     """scene -> goal -> column -> values, in the order the episodes finished."""
-    path = Path(run) / METRICS_FILE
+    path = RunFolder(run).metrics
     if not path.is_file():
         raise ValueError(f"{path} does not exist: is {run} a run folder (usfnav train, learner or launch)?")
     columns: dict = collections.defaultdict(lambda: collections.defaultdict(lambda: collections.defaultdict(list)))

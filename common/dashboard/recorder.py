@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import json
 import queue
-import socket
 import threading
 import time
 from collections.abc import Callable
@@ -28,38 +27,6 @@ Times = dict[str, float | int]  # "frames", "version", "step": sequence timeline
 # An archetype, a list of them, or a callable returning either (or a list of (entity, archetype) pairs).
 # Callables run in the logging thread: building archetypes costs tens of microseconds of Python each.
 Archetypes = Any
-
-
-def grpc_url(host: str, port: int) -> str:
-    return f"rerun+http://{f'[{host}]' if ':' in host else host}:{port}/proxy"
-
-
-def url_address(url: str) -> tuple[str, int]:
-    """(host, port) of a rerun+http://HOST:PORT/proxy URL."""
-    rest = url.split("://", 1)[-1].split("/", 1)[0]
-    host, _, port = rest.rpartition(":")
-    if not host or not port.isdigit():
-        raise ValueError(f"rerun URL {url!r}: expected rerun+http://HOST:PORT/proxy")
-    return host.strip("[]"), int(port)
-
-
-def reachable(host: str, port: int, seconds: float = 1.0) -> bool:
-    try:
-        with socket.create_connection((host, port), timeout=seconds):
-            return True
-    except OSError:
-        return False
-
-
-def port_or_free(host: str, port: int) -> int:
-    """`port` when it can be bound on `host`, else a free one (0 asks for a free one). rerun's server sink
-    does not report a taken port, so it is probed here first."""
-    with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET) as probe:
-        try:
-            probe.bind((host, port))
-        except OSError:
-            probe.bind((host, 0))
-        return probe.getsockname()[1]
 
 
 class Recorder:

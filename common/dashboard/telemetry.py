@@ -9,43 +9,25 @@ them into one recording. The same scalars go to `metrics.jsonl` for scripts and 
 from __future__ import annotations
 
 import collections
-import hashlib
-import json
+import dataclasses
+import logging
 import os
 import threading
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 
 import rerun as rr
 
+from common.addresses import endpoint_host, grpc_url, port_or_free, reachable, url_address
 from common.dashboard.layout import CURVES, FLEET_EVENTS, curve_entity, dashboard_blueprint
-from common.dashboard.recorder import APP_ID, Recorder, grpc_url, port_or_free, reachable, url_address
+from common.dashboard.recorder import APP_ID, Recorder
 from common.dashboard.scene_map import EPISODE_COLOURS, SceneMap
 from common.dashboard.viewer import RecordingSaver
+from common.env.episodes import Episode
+from common.run_folder import RunFolder, write_json_atomically
 from common.scenes.format import Scene
-from common.training.config import TrainConfig
-from common.wire.session import endpoint_host
 
-METRICS_FILE = "metrics.jsonl"
-RECORDING_FILE = "dashboard.rrd"
-SERVER_FILE = "dashboard.json"  # where a live run's rerun server is, for `usfnav dashboard --run`
-
-
-def recording_id(run: str, out: Path) -> str:
-    """The same for every process of a run, and across --resume; different for runs in other folders."""
-    return f"{run}-{hashlib.sha1(str(Path(out).resolve()).encode()).hexdigest()[:8]}"
-
-
-def recording_files(out: Path) -> list[Path]:
-    """The run's recordings: dashboard.rrd, then one more per --resume."""
-    return sorted(Path(out).glob("dashboard*.rrd"), key=lambda p: (len(p.name), p.name))
-
-
-def _new_recording_path(out: Path) -> Path:
-    path, k = out / RECORDING_FILE, 1
-    while path.exists():
-        path, k = out / f"dashboard-{k}.rrd", k + 1
-    return path
+LOG = logging.getLogger("usfnav.dashboard")
 
 
 class RunTelemetry:
@@ -53,57 +35,56 @@ class RunTelemetry:
 
     def __init__(
         self,
-        config: TrainConfig,
         scenes: Sequence[Scene],
         tasks: Sequence[tuple[int, int]],
         out: Path,
         run: str,
+        *,
+        enabled: bool = True,
+        port: int = 0,
+        memory_limit: str = "512MiB",
+        bottleneck: bool = False,
         serve_on: str | None = "127.0.0.1",
         save_remote: bool = False,
-        log: Callable[[str], None] = print,
     ):
-        """`serve_on`: the interface of the rerun gRPC server (None: none). `save_remote`: the recording
-        also receives other processes' streams (the actors'), so a saver process writes the file."""
+        """`enabled`: log to rerun at all (metrics.jsonl is always written). `port`: the rerun gRPC server's
+        (0 or a taken one: a free one), on the interface `serve_on` (None: no server). `memory_limit`: what
+        the server keeps for late viewers. `bottleneck`: show the variational bottleneck's beta and KL.
+        `save_remote`: the recording also receives other processes' streams (the actors'), so a saver
+        process writes the file."""
+        folder = RunFolder(out)
         self.scenes = [s.name for s in scenes]
-        self.vusfa = config.agent == "vusfa"
+        self.bottleneck = bottleneck
         self.views: list[str] = []
         self.url: str | None = None
         self.saver: RecordingSaver | None = None
-        self.recording_id = recording_id(run, out)
+        self.recording_id = folder.recording_id(run)
         stream = None
-        if config.dashboard:
+        if enabled:
             stream = rr.RecordingStream(APP_ID, recording_id=self.recording_id)
-            self.recording = _new_recording_path(out)
+            self.recording = folder.new_recording()
             sinks = [] if save_remote else [rr.FileSink(str(self.recording))]
             if serve_on is not None or save_remote:
                 serve_on = serve_on or "127.0.0.1"
-                port = port_or_free(serve_on, config.dashboard_port)
-                if config.dashboard_port and port != config.dashboard_port:
-                    log(f"dashboard: port {config.dashboard_port} is taken on {serve_on}; serving on {port}")
-                sinks.append(
-                    rr.GrpcServerSink(bind_ip=serve_on, port=port, server_memory_limit=config.dashboard_memory)
-                )
-                self.url = grpc_url(serve_on, port)
+                bound = port_or_free(serve_on, port)
+                if port and bound != port:
+                    LOG.warning(f"dashboard: port {port} is taken on {serve_on}; serving on {bound}")
+                sinks.append(rr.GrpcServerSink(bind_ip=serve_on, port=bound, server_memory_limit=memory_limit))
+                self.url = grpc_url(serve_on, bound)
             stream.set_sinks(*sinks, default_blueprint=self.blueprint())
             if save_remote:
                 self.saver = RecordingSaver(
-                    grpc_url("127.0.0.1" if serve_on in ("0.0.0.0", "::") else serve_on, port), self.recording
+                    grpc_url("127.0.0.1" if serve_on in ("0.0.0.0", "::") else serve_on, bound), self.recording
                 )
-            partial = out / f"{SERVER_FILE}.partial"
-            partial.write_text(
-                json.dumps(
-                    {
-                        "url": self.url,
-                        "recording_id": self.recording_id,
-                        "pid": os.getpid(),
-                        "recording": str(self.recording),
-                    },
-                    indent=2,
-                )
-            )
-            os.replace(partial, out / SERVER_FILE)
-        self.recorder = Recorder(stream, out / METRICS_FILE)
-        self.pending: list[tuple] = []
+            server = {
+                "url": self.url,
+                "recording_id": self.recording_id,
+                "pid": os.getpid(),
+                "recording": str(self.recording),
+            }
+            write_json_atomically(folder.dashboard_server, server)
+        self.recorder = Recorder(stream, folder.metrics)
+        self.pending: list[tuple[str, Episode, dict]] = []
         self.pending_lock = threading.Lock()
         goals: dict[int, list[int]] = {}
         for s, g in tasks:
@@ -130,7 +111,7 @@ class RunTelemetry:
         )
 
     def blueprint(self):
-        return dashboard_blueprint(self.scenes, self.views, self.vusfa)
+        return dashboard_blueprint(self.scenes, self.views, self.bottleneck)
 
     def add_views(self, views: Sequence[str]) -> None:
         """New traced environments: show their panels (the blueprint is sent again)."""
@@ -140,12 +121,10 @@ class RunTelemetry:
             blueprint = self.blueprint()
             self.recorder.call(lambda stream: stream.send_blueprint(blueprint, make_active=True, make_default=True))
 
-    def episode(
-        self, scene: str, goal: int, length: int, shortest: int, reward: float, max_value: float, times: dict
-    ) -> None:
+    def episode(self, scene: str, episode: Episode, times: dict) -> None:
         """Kept until the next `flush`: workers call this for every finished episode."""
         with self.pending_lock:
-            self.pending.append((scene, goal, length, shortest, reward, max_value, times))
+            self.pending.append((scene, episode, times))
 
     def flush(self) -> None:
         """The episodes finished since the last flush, as one send_columns per curve and goal."""
@@ -154,26 +133,19 @@ class RunTelemetry:
         if not pending:
             return
         by_goal = collections.defaultdict(list)
-        for episode in pending:
-            by_goal[episode[:2]].append(episode)
-        for (scene, goal), episodes in by_goal.items():
-            times = {name: [e[6][name] for e in episodes] for name in episodes[0][6]}
-            for column, curve in ((2, "length"), (4, "reward"), (5, "max_value")):
-                self.recorder.columns(curve_entity(curve, scene, goal), times, [e[column] for e in episodes])
-            self.recorder.columns(f"{curve_entity('length', scene, goal)}/optimal", times, [e[3] for e in episodes])
+        for scene, episode, times in pending:
+            by_goal[(scene, episode.goal)].append((episode, times))
+        for (scene, goal), group in by_goal.items():
+            times = {name: [t[name] for _, t in group] for name in group[0][1]}
+            for curve in ("length", "reward", "max_value"):
+                self.recorder.columns(curve_entity(curve, scene, goal), times, [getattr(e, curve) for e, _ in group])
+            self.recorder.columns(
+                f"{curve_entity('length', scene, goal)}/optimal", times, [e.shortest for e, _ in group]
+            )
         self.recorder.rows(
             [
-                {
-                    "kind": "episode",
-                    **e[6],
-                    "scene": e[0],
-                    "goal": e[1],
-                    "length": e[2],
-                    "shortest": e[3],
-                    "reward": e[4],
-                    "max_value": e[5],
-                }
-                for e in pending
+                {"kind": "episode", **times, **dataclasses.asdict(episode), "scene": scene}
+                for scene, episode, times in pending
             ]
         )
 
@@ -211,9 +183,7 @@ class RunTelemetry:
         return f"dashboard: {problems}" if problems else None
 
 
-def actor_recorder(
-    url: str, run_recording_id: str, connect: Sequence[str], log: Callable[[str], None]
-) -> Recorder | None:
+def actor_recorder(url: str, run_recording_id: str, connect: Sequence[str]) -> Recorder | None:
     """A recorder that streams to the learner's rerun server, or None (with one line saying why) when
     that server cannot be reached from this host: a sink that cannot connect would only cost time."""
     host, port = url_address(url)
@@ -221,7 +191,7 @@ def actor_recorder(
         host = endpoint_host(connect[0])
         url = grpc_url(host, port)
     if not reachable(host, port):
-        log(
+        LOG.warning(
             f"dashboard: the learner's rerun server {url} cannot be reached from here; this actor logs no "
             "trajectories (set the learner's dashboard interface with its --listen)"
         )

@@ -10,18 +10,20 @@ the file, which also writes the footer.
 from __future__ import annotations
 
 import json
+import logging
 import os
 import signal
 import subprocess
 import time
-from collections.abc import Callable
 from pathlib import Path
 
 import rerun_cli
 
-from common.dashboard.recorder import port_or_free, reachable, url_address
+from common.addresses import port_or_free, reachable, url_address
+from common.run_folder import RunFolder, atomic_write
 
 SETTLE_SECONDS = 0.5
+LOG = logging.getLogger("usfnav.dashboard")
 
 
 def rerun_binary() -> str:
@@ -79,16 +81,17 @@ class RecordingSaver:
             time.sleep(0.1)
         stop_process(self.process, signal.SIGINT)
         if self.path.exists():
-            compacted = self.path.with_suffix(".compacting")
-            done = subprocess.run(
-                [rerun_binary(), "rrd", "optimize", str(self.path), "-o", str(compacted)],
-                capture_output=True,
-                timeout=300,
-            )
-            if done.returncode == 0 and compacted.exists():
-                os.replace(compacted, self.path)
-            else:
-                compacted.unlink(missing_ok=True)  # the uncompacted file is still complete, only footer-less
+            try:
+                atomic_write(self.path, self._compact)
+            except (RuntimeError, subprocess.TimeoutExpired):
+                pass  # the uncompacted file is still complete, only footer-less
+
+    def _compact(self, into: Path) -> None:
+        done = subprocess.run(
+            [rerun_binary(), "rrd", "optimize", str(self.path), "-o", str(into)], capture_output=True, timeout=300
+        )
+        if done.returncode != 0 or not into.exists():
+            raise RuntimeError(f"rerun rrd optimize: {done.stderr.decode(errors='replace')[-500:]}")
 
 
 def has_display() -> bool:
@@ -97,9 +100,7 @@ def has_display() -> bool:
 
 def live_url(run: Path) -> str | None:
     """The run's rerun server, when dashboard.json names one that answers."""
-    from common.dashboard.telemetry import SERVER_FILE
-
-    info_path = run / SERVER_FILE
+    info_path = RunFolder(run).dashboard_server
     if not info_path.is_file():
         return None
     url = json.loads(info_path.read_text()).get("url")
@@ -108,24 +109,21 @@ def live_url(run: Path) -> str | None:
 
 def dashboard_sources(run: Path | None, connect: str | None) -> list[str]:
     """What the viewer opens: a live server, or the run's saved recordings."""
-    from common.dashboard.telemetry import recording_files
-
     if connect:
         url = connect if "://" in connect else f"rerun+http://{connect}/proxy"
         url_address(url)
         return [url]
     if run is None:
-        raise ValueError("give --run DIR or --connect HOST:PORT")
+        raise ValueError("give a run folder (RUN_DIR) or --connect HOST:PORT")
     if not run.is_dir():
-        raise ValueError(f"--run {run}: no such run folder")
+        raise ValueError(f"{run}: no such run folder")
     url = live_url(run)
     if url:
         return [url]
-    files = recording_files(run)
+    files = RunFolder(run).recordings()
     if not files:
         raise ValueError(
-            f"--run {run}: no live rerun server and no dashboard*.rrd in the folder (was it run with dashboard = "
-            "false?)"
+            f"{run}: no live rerun server and no dashboard*.rrd in the folder (was it run with dashboard = false?)"
         )
     return [str(f) for f in files]
 
@@ -154,16 +152,14 @@ def web_address(sources: list[str], web_port: int) -> str:
     return f"http://127.0.0.1:{web_port}/" + (f"?url={quote(live[0], safe='')}" if live else "")
 
 
-def start_viewer(
-    run: Path | None, connect: str | None, web: bool | None, web_port: int = 9090, log: Callable[[str], None] = print
-) -> subprocess.Popen:
+def start_viewer(run: Path | None, connect: str | None, web: bool | None, web_port: int = 9090) -> subprocess.Popen:
     """Open the viewer: native where there is a display (unless `web`), else the web viewer on loopback."""
     sources = dashboard_sources(run, connect)
     web = (not has_display()) if web is None else web
     if web:
         web_port = port_or_free("127.0.0.1", web_port)
     command = viewer_command(sources, web, web_port)
-    log(
+    LOG.info(
         f"dashboard: {'web viewer at ' + web_address(sources, web_port) if web else 'native viewer'} showing "
         f"{', '.join(sources)}"
     )

@@ -1,4 +1,5 @@
-"""The navigation rules of SPEC section 3, shared by the single and the vector environment."""
+"""The navigation rules of the reference code (rewards as in thesis section 4.1), shared by the single and the
+vector environment."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Fine-tuning transfer (SPEC section 6; thesis Figs. 7.3 and 8.5): how fast a trained agent adapts to new
+"""Fine-tuning transfer (thesis Figs. 7.3 and 8.5; docs/evaluation.md): how fast a trained agent adapts to new
 goals at shortest-path distance 1, 2 and 4 from its training goals, and to random new goals.
 
 Each trial picks its new goals with a fixed seed, the same seeds for every agent, and fine-tunes a copy of
@@ -9,7 +9,8 @@ frames, logging every episode's length against the frames trained so far.
 from __future__ import annotations
 
 import csv
-from collections.abc import Callable, Sequence
+import logging
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -21,6 +22,10 @@ from common.training.hogwild import HogwildTrainer
 
 DISTANCES = ("1", "2", "4", "random")
 TRIAL_SEEDS = (11, 23, 37, 41, 53)
+LOG = logging.getLogger("usfnav.finetune")
+# a trial's own trainer says only what went wrong: its status lines would drown the trials' results
+TRIAL_LOG = logging.getLogger("usfnav.finetune.trial")
+TRIAL_LOG.setLevel(logging.WARNING)
 CURVE_COLUMNS = ["agent", "trial", "distance", "scene", "goal", "from_goal", "frames", "length", "shortest"]
 
 
@@ -68,7 +73,8 @@ def finetune_trial(
     trainer.optimizer.load_state_dict(checkpoint["optimizer"])
     trainer.beta = checkpoint["beta"]
     trainer.curve = []
-    trainer.run(log=lambda line: None)
+    trainer.log = TRIAL_LOG
+    trainer.run()
     return trainer.curve
 
 
@@ -80,7 +86,6 @@ def finetune(
     trials: int = 5,
     distances: Sequence[str] = DISTANCES,
     overrides: dict | None = None,
-    log: Callable[[str], None] = print,
 ) -> Path:
     """Every (trial, distance) fine-tuning run; writes and returns curves.csv."""
     checkpoint = load_checkpoint(checkpoint_path)
@@ -107,7 +112,7 @@ def finetune(
                 for f, length, shortest in curve
             ]
             tail = [length / max(shortest, 1) for _, length, shortest in curve[-20:]]
-            log(
+            LOG.info(
                 f"trial {trial} distance {distance}: {scenes[s].name} goal {goal} (near training goal {near}), "
                 f"{len(curve)} episodes; last 20 at {np.mean(tail) if tail else float('nan'):.2f}x the shortest path"
             )

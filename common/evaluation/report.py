@@ -11,141 +11,26 @@ from __future__ import annotations
 
 import collections
 import concurrent.futures
+import dataclasses
 import json
+import logging
 import multiprocessing
 import os
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
 from common.evaluation.finetune import finetune, plot_curves, read_curves
-from common.evaluation.zero_shot import (
-    Policy,
-    episode_plan,
-    load_policy,
-    markdown_table,
-    random_policy,
-    run_episodes,
-    summarise,
-    write_outputs,
-)
+from common.evaluation.zero_shot import SUMMARY, TABLE, ZeroShotOptions, label_of, random_zero_shot, zero_shot
+from common.logs import configure_logging
+from common.run_folder import RunFolder
 from common.scenes.format import Scene, load_scene
 from common.training.checkpoint import load_checkpoint
 
 SETTINGS_FILE = "settings.json"  # what a protocol folder's results were made with
 RANDOM_LABEL = "random policy"
-
-
-def label_of(checkpoint: str | Path) -> str:
-    path = Path(checkpoint).resolve()
-    return path.parent.name if path.name == "checkpoint.pt" else path.stem
-
-
-def zero_shot_goals(
-    scenes: Sequence[Scene], goals_per_scene: int, seed: int, keep: Sequence[tuple[int, int]] = ()
-) -> list[tuple[int, int]]:
-    """Every state of every scene, or a seeded sample of `goals_per_scene` per scene. A sample also holds
-    the `keep` goals (the training goals), which a small sample would otherwise miss, so that training and
-    unseen goals are both reported."""
-    rng = np.random.default_rng(seed)
-    goals = []
-    for index, scene in enumerate(scenes):
-        states = np.arange(scene.num_states)
-        if goals_per_scene and goals_per_scene < scene.num_states:
-            states = np.union1d(rng.choice(states, goals_per_scene, replace=False), [g for s, g in keep if s == index])
-        goals += [(index, int(g)) for g in states]
-    return goals
-
-
-def _evaluate(
-    scenes: Sequence[Scene],
-    policy: Policy,
-    training: Sequence[tuple[int, int]],
-    history: int,
-    tables: list | None,
-    out: Path,
-    title: str,
-    goals_per_scene: int,
-    episodes: int,
-    max_steps: int,
-    batch: int,
-    seed: int,
-    progress: bool,
-) -> dict:
-    """The protocol's episodes for one policy; writes its files and returns the summary."""
-    plan = episode_plan(scenes, zero_shot_goals(scenes, goals_per_scene, seed, training), episodes, seed)
-    result = run_episodes(scenes, policy, plan, set(training), history, max_steps, batch, tables, progress)
-    summary = summarise(result)
-    write_outputs(result, summary, out, title)
-    return summary
-
-
-def zero_shot(
-    checkpoint: str | Path,
-    scenes: Sequence[Scene],
-    out: Path,
-    goals_per_scene: int = 0,
-    episodes: int = 10,
-    max_steps: int = 500,
-    greedy: bool = False,
-    batch: int = 1024,
-    seed: int = 0,
-    progress: bool = True,
-) -> tuple[dict, str]:
-    """Run the zero-shot protocol and write its files; returns the summary and the markdown table."""
-    policy, state, tables = load_policy(checkpoint, scenes, greedy, seed)
-    title = (
-        f"Zero-shot, {state['agent']} ({label_of(checkpoint)}), {'greedy' if greedy else 'sampled'} actions, "
-        f"{max_steps}-step cap"
-    )
-    training = [tuple(t) for t in state["tasks"]]
-    summary = _evaluate(
-        scenes,
-        policy,
-        training,
-        state["config"]["history"],
-        tables,
-        out,
-        title,
-        goals_per_scene,
-        episodes,
-        max_steps,
-        batch,
-        seed,
-        progress,
-    )
-    return summary, markdown_table(summary, title)
-
-
-def random_zero_shot(
-    scenes: Sequence[Scene],
-    training: Sequence[tuple[int, int]],
-    out: Path,
-    goals_per_scene: int = 0,
-    episodes: int = 10,
-    max_steps: int = 500,
-    batch: int = 1024,
-    seed: int = 0,
-    progress: bool = True,
-) -> dict:
-    """The floor every agent must clear: uniformly random actions on the episodes the agents get."""
-    title = f"Zero-shot, uniformly random actions, {max_steps}-step cap"
-    return _evaluate(
-        scenes,
-        random_policy(seed),
-        training,
-        1,
-        None,
-        out,
-        title,
-        goals_per_scene,
-        episodes,
-        max_steps,
-        batch,
-        seed,
-        progress,
-    )
+LOG = logging.getLogger("usfnav.report")
 
 
 def _is_done(folder: Path, settings: dict) -> bool:
@@ -166,23 +51,17 @@ def _run_protocol(
     torch.set_num_threads(threads)
     scenes = [load_scene(p) for p in scene_paths]
     label = label_of(checkpoint)
+    configure_logging(prefix=f"report: {label}: ")
     if protocol == "zero-shot":
-        summary, _ = zero_shot(checkpoint, scenes, Path(folder), **settings["options"], progress=False)
+        options = ZeroShotOptions(**settings["options"])
+        summary, _ = zero_shot(checkpoint, scenes, Path(folder), options, progress=False)
         overall = summary["overall"]["all"]
         _mark_done(Path(folder), settings)
         return (
             f"report: {label}: zero-shot done, success {100 * overall['success_rate']:.1f}% over "
             f"{overall['episodes']:,} episodes"
         )
-    finetune(
-        checkpoint,
-        scenes,
-        settings["frames"],
-        folder,
-        settings["trials"],
-        settings["distances"],
-        log=lambda line: print(f"report: {label}: {line}", flush=True),
-    )
+    finetune(checkpoint, scenes, settings["frames"], folder, settings["trials"], settings["distances"])
     _mark_done(Path(folder), settings)
     return f"report: {label}: fine-tuning done"
 
@@ -207,7 +86,7 @@ def training_table(checkpoints: Sequence[str | Path], labels: Sequence[str]) -> 
     ]
     found = False
     for checkpoint, label in zip(checkpoints, labels):
-        path = Path(checkpoint).parent / "summary.json"
+        path = RunFolder(Path(checkpoint).parent).summary
         if not path.is_file():
             continue
         found = True
@@ -345,13 +224,12 @@ def report(
     checkpoints: Sequence[str | Path],
     scenes: Sequence[Scene],
     out: str | Path,
-    zero_shot_options: dict,
+    zero_shot_options: ZeroShotOptions,
     finetune_frames: int,
     trials: int,
     distances: Sequence[str],
     finetune_per_agent: int = 0,
     jobs: int = 1,
-    log: Callable[[str], None] = print,
 ) -> Path:
     """Every checkpoint's protocols (up to `jobs` at a time, each in its own process), then OUT/report.md."""
     out = Path(out)
@@ -376,7 +254,7 @@ def report(
             "trained_frames": int(states[label]["frames"]),
             "updates": int(states[label]["updates"]),
         }
-        protocols = [("zero-shot", {**source, "options": zero_shot_options})]
+        protocols = [("zero-shot", {**source, "options": dataclasses.asdict(zero_shot_options)})]
         if label in tuned:
             protocols.append(
                 ("finetune", {**source, "frames": finetune_frames, "trials": trials, "distances": list(distances)})
@@ -384,30 +262,29 @@ def report(
         for protocol, settings in protocols:
             folder = out / label / protocol
             if _is_done(folder, settings):
-                log(f"report: {label}: collecting the {protocol} results already in {folder}")
+                LOG.info(f"report: {label}: collecting the {protocol} results already in {folder}")
             else:
                 work.append((protocol, str(checkpoint), [str(s.path) for s in scenes], str(folder), settings))
     if work:
         work.sort(key=lambda item: item[0] != "finetune")  # the long runs first, so that the pool ends together
         jobs = max(1, min(jobs, len(work)))
         threads = max(1, (os.cpu_count() or 1) // jobs)
-        log(f"report: {len(work)} protocol runs, {jobs} at a time")
+        LOG.info(f"report: {len(work)} protocol runs, {jobs} at a time")
         with concurrent.futures.ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
             for done in concurrent.futures.as_completed([pool.submit(_run_protocol, *item, threads) for item in work]):
-                log(done.result())
+                LOG.info(done.result())
 
-    summaries = {label: json.loads((out / label / "zero-shot" / "summary.json").read_text()) for label in labels}
+    summaries = {label: json.loads((out / label / "zero-shot" / SUMMARY).read_text()) for label in labels}
     baseline_settings = {
         "training": sorted([int(s), int(g)] for s, g in states[labels[0]]["tasks"]),
-        "options": {k: v for k, v in zero_shot_options.items() if k != "greedy"},
+        "options": {k: v for k, v in dataclasses.asdict(zero_shot_options).items() if k != "greedy"},
     }
     baseline = out / "random" / "zero-shot"
     if not _is_done(baseline, baseline_settings):
-        random_zero_shot(
-            scenes, [tuple(t) for t in baseline_settings["training"]], baseline, **baseline_settings["options"]
-        )
+        training = [tuple(t) for t in baseline_settings["training"]]
+        random_zero_shot(scenes, training, baseline, ZeroShotOptions(**baseline_settings["options"]))
         _mark_done(baseline, baseline_settings)
-    floor = json.loads((baseline / "summary.json").read_text())
+    floor = json.loads((baseline / SUMMARY).read_text())
     summaries_with_floor, agents_with_floor = {**summaries, RANDOM_LABEL: floor}, {**agents, RANDOM_LABEL: RANDOM_LABEL}
     zero_plot = plot_zero_shot(summaries, agents, floor, out / "zero_shot.png")
 
@@ -431,7 +308,7 @@ def report(
         "## Zero-shot success by checkpoint",
         "",
     ]
-    lines += [(out / label / "zero-shot" / "table.md").read_text() + "\n" for label in labels]
+    lines += [(out / label / "zero-shot" / TABLE).read_text() + "\n" for label in labels]
     curve_files = [
         out / label / "finetune" / "curves.csv"
         for label in labels

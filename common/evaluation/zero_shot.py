@@ -1,4 +1,4 @@
-"""Zero-shot evaluation (SPEC section 6; thesis Tables 4.3, 7.1, 8.1): how often an agent reaches goals,
+"""Zero-shot evaluation (thesis Tables 4.3, 7.1, 8.1; docs/evaluation.md): how often an agent reaches goals,
 trained on or never seen, from random starts within a step cap.
 
 Episodes run batched: one vector env holds up to `batch` episodes, each with its own (scene, goal) and a
@@ -21,13 +21,28 @@ from tqdm import tqdm
 
 from common.env.rules import valid_starts
 from common.env.vector import VectorNavigationEnv
-from common.scenes.format import Scene
+from common.run_folder import CHECKPOINT
+from common.scenes.format import NUM_ACTIONS, Scene
 from common.training.checkpoint import check_scenes, load_checkpoint
 from common.training.config import load_config
 from common.training.state import build_agent, pick_device
 
 # acts for the running episodes: (env, observation ids (B, H), running mask (B,)) -> actions (B,)
 Policy = Callable[[VectorNavigationEnv, np.ndarray, np.ndarray], np.ndarray]
+SUMMARY = "summary.json"  # in a protocol's output folder, beside episodes.csv, goals.csv and table.md
+TABLE = "table.md"
+
+
+@dataclasses.dataclass(frozen=True)
+class ZeroShotOptions:
+    """How the protocol runs (`usfnav eval zero-shot` and `usfnav report` options of the same names)."""
+
+    goals_per_scene: int = 0  # a seeded sample of this many goal states per scene (0: every state)
+    episodes: int = 10  # random starts per goal
+    max_steps: int = 500  # the step cap; reaching the goal within it is a success
+    greedy: bool = False  # argmax actions instead of sampling
+    batch: int = 1024  # episodes per vector env (one forward pass)
+    seed: int = 0  # starts, goal sample and action sampling
 
 
 @dataclasses.dataclass
@@ -86,7 +101,7 @@ def expert_policy(env: VectorNavigationEnv, ids: np.ndarray, running: np.ndarray
 
 def random_policy(seed: int = 0) -> Policy:
     rng = np.random.default_rng(seed)
-    return lambda env, ids, running: rng.integers(0, 4, env.num_envs)
+    return lambda env, ids, running: rng.integers(0, NUM_ACTIONS, env.num_envs)
 
 
 def episode_plan(
@@ -267,8 +282,8 @@ def write_outputs(episodes: Sequence[Episode], summary: dict, out: Path, title: 
                     f"{np.mean([e.collisions for e in group]):.2f}",
                 ]
             )
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    (out / "table.md").write_text(markdown_table(summary, title))
+    (out / SUMMARY).write_text(json.dumps(summary, indent=2))
+    (out / TABLE).write_text(markdown_table(summary, title))
 
 
 def load_policy(
@@ -282,3 +297,76 @@ def load_policy(
     net, tables = build_agent(config, scenes, device)
     net.load_state_dict(state["model"])
     return NetworkPolicy(net, device, greedy, seed), state, tables
+
+
+def label_of(checkpoint: str | Path) -> str:
+    """A checkpoint's name in tables: its run folder's, or the file's for a loose checkpoint."""
+    path = Path(checkpoint).resolve()
+    return path.parent.name if path.name == CHECKPOINT else path.stem
+
+
+def zero_shot_goals(
+    scenes: Sequence[Scene], goals_per_scene: int, seed: int, keep: Sequence[tuple[int, int]] = ()
+) -> list[tuple[int, int]]:
+    """Every state of every scene, or a seeded sample of `goals_per_scene` per scene. A sample also holds
+    the `keep` goals (the training goals), which a small sample would otherwise miss, so that training and
+    unseen goals are both reported."""
+    rng = np.random.default_rng(seed)
+    goals = []
+    for index, scene in enumerate(scenes):
+        states = np.arange(scene.num_states)
+        if goals_per_scene and goals_per_scene < scene.num_states:
+            states = np.union1d(rng.choice(states, goals_per_scene, replace=False), [g for s, g in keep if s == index])
+        goals += [(index, int(g)) for g in states]
+    return goals
+
+
+def evaluate_policy(
+    scenes: Sequence[Scene],
+    policy: Policy,
+    training: Sequence[tuple[int, int]],
+    history: int,
+    tables: list | None,
+    out: Path,
+    title: str,
+    options: ZeroShotOptions,
+    progress: bool = True,
+) -> dict:
+    """The protocol's episodes for one policy; writes its files to `out` and returns the summary."""
+    goals = zero_shot_goals(scenes, options.goals_per_scene, options.seed, training)
+    plan = episode_plan(scenes, goals, options.episodes, options.seed)
+    result = run_episodes(
+        scenes, policy, plan, set(training), history, options.max_steps, options.batch, tables, progress
+    )
+    summary = summarise(result)
+    write_outputs(result, summary, out, title)
+    return summary
+
+
+def zero_shot(
+    checkpoint: str | Path,
+    scenes: Sequence[Scene],
+    out: Path,
+    options: ZeroShotOptions = ZeroShotOptions(),
+    progress: bool = True,
+) -> tuple[dict, str]:
+    """Run the zero-shot protocol on a checkpoint and write its files; returns the summary and the table."""
+    policy, state, tables = load_policy(checkpoint, scenes, options.greedy, options.seed)
+    actions = "greedy" if options.greedy else "sampled"
+    title = f"Zero-shot, {state['agent']} ({label_of(checkpoint)}), {actions} actions, {options.max_steps}-step cap"
+    training = [tuple(t) for t in state["tasks"]]
+    history = state["config"]["history"]
+    summary = evaluate_policy(scenes, policy, training, history, tables, out, title, options, progress)
+    return summary, markdown_table(summary, title)
+
+
+def random_zero_shot(
+    scenes: Sequence[Scene],
+    training: Sequence[tuple[int, int]],
+    out: Path,
+    options: ZeroShotOptions = ZeroShotOptions(),
+    progress: bool = True,
+) -> dict:
+    """The floor every agent must clear: uniformly random actions on the episodes the agents get."""
+    title = f"Zero-shot, uniformly random actions, {options.max_steps}-step cap"
+    return evaluate_policy(scenes, random_policy(options.seed), training, 1, None, out, title, options, progress)

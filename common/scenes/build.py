@@ -14,6 +14,7 @@ import h5py
 import numpy as np
 from tqdm import tqdm
 
+from common.run_folder import atomic_write
 from common.scenes.features import FeatureExtractor, make_extractor
 from common.scenes.format import SceneFormatError, load_scene
 from common.scenes.layout import GRID, Layout, StateGraph, generate_layout, state_graph
@@ -115,13 +116,13 @@ def _write_scene(
     preset: str,
     progress: tqdm,
 ) -> None:
-    partial = path.with_suffix(".h5.partial")
-    try:
-        _fill(partial, spec, layout, graph, goals, chunks, size, samples, extractor_name, seed, preset, progress)
-    except BaseException:
-        partial.unlink(missing_ok=True)
-        raise
-    os.replace(partial, path)  # a crash never leaves a half-written scene under the real name
+    # a crash never leaves a half-written scene under the real name
+    atomic_write(
+        path,
+        lambda partial: _fill(
+            partial, spec, layout, graph, goals, chunks, size, samples, extractor_name, seed, preset, progress
+        ),
+    )
 
 
 def _fill(

@@ -22,7 +22,7 @@ ACTION_NAMES = ("MoveForward", "RotateRight", "RotateLeft", "MoveBackward")
 # Some public dumps mark unreachable pairs with 1000 instead of -1 (reference-code-notes 1.3).
 UNREACHABLE_CODES = (-1, 1000)
 
-# Training goals the reference code ran with (SPEC section 2); used for real dumps, which carry none.
+# Training goals the reference code ran with (docs/scenes.md); used for real dumps, which carry none.
 REFERENCE_TRAINING_GOALS = {
     ("bathroom_02", 180): (26, 37, 43, 53, 69),
     ("bedroom_04", 408): (134, 264, 320, 384, 387),

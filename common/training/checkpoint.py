@@ -5,22 +5,19 @@ They hold tensors and plain Python values only, so ``torch.load(path, weights_on
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import Any
 
 import torch
 
+from common.run_folder import atomic_write
+
 FORMAT = 1
 
 
 def save_checkpoint(path: str | Path, state: dict[str, Any]) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    partial = path.with_suffix(path.suffix + ".partial")
-    torch.save({"format": FORMAT, **state}, partial)
-    os.replace(partial, path)  # a crash mid-write leaves the previous checkpoint intact
-    return path
+    """A crash mid-write leaves the previous checkpoint intact."""
+    return atomic_write(path, lambda partial: torch.save({"format": FORMAT, **state}, partial))
 
 
 def check_scenes(state: dict[str, Any], scenes, path: str | Path) -> None:

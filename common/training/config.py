@@ -1,4 +1,5 @@
-"""Training hyperparameters: one dataclass, read from TOML, overridable from the command line."""
+"""Training hyperparameters (one dataclass, read from TOML, overridable from the command line), and the
+specs of the learner and the actor processes that run with them."""
 
 from __future__ import annotations
 
@@ -7,8 +8,14 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
-from common.agents.networks import AGENTS
+from common.addresses import DEFAULT_ENDPOINT, check_endpoint
+from common.agents.losses import LossWeights
+from common.agents.registry import AgentSpec, agent_spec
+from common.run_folder import RunFolder
 from common.scenes.format import Scene
+
+# what an actor pushes: its gradients (distributed A3C), or its rollouts for the learner to learn from
+GRADIENTS, ROLLOUTS = ACTOR_MODES = ("gradients", "rollouts")
 
 
 @dataclasses.dataclass
@@ -23,8 +30,8 @@ class TrainConfig:
     rmsprop_eps: float = 0.1
     grad_clip: float = 40.0  # per tensor
     entropy: float = 0.01
-    value_coef: float | None = None  # None: 0.5 for usf-hybrid (Algorithm 13), else 0.25
-    sf_coef: float | None = None  # None: 0.005 for sfdp, 0.1 for usf-ma and usf-hybrid, else 0.0005
+    value_coef: float | None = None  # None: the agent's default (0.5 for usf-hybrid, Algorithm 13, else 0.25)
+    sf_coef: float | None = None  # None: the agent's default (0.005 sfdp, 0.1 usf-ma and usf-hybrid, else 0.0005)
     hybrid_lambda: float = 1e-8  # usf-hybrid's weight of A_psi in its advantage
     pretrained: str = ""  # usf-ma, usf-hybrid: the file `usfnav pretrain` wrote
     info_budget: float = 0.2  # I_c
@@ -43,8 +50,7 @@ class TrainConfig:
     checkpoint_seconds: float = 120.0
     device: str = "auto"
     # --- the distributed service: usfnav learner, actor and launch --------------------------------
-    # what actors push: "gradients" (distributed A3C) or "rollouts" (the learner computes the gradients)
-    mode: str = "gradients"
+    mode: str = GRADIENTS  # what actors push: one of ACTOR_MODES
     vtrace: bool = True  # rollouts: V-trace off-policy correction of the learner's returns (rho_bar = c_bar = 1)
     actor_envs: int = 16  # tasks each actor steps at once in its vector env (batched inference)
     max_policy_lag: int = 100  # updates computed from weights more than this many versions old are dropped
@@ -65,10 +71,9 @@ class TrainConfig:
     metrics_seconds: float = 1.0  # how often learner and fleet scalars are logged
 
     def __post_init__(self):
-        if self.agent not in AGENTS:
-            raise ValueError(f"unknown agent {self.agent!r}; choose from {', '.join(AGENTS)}")
-        if self.mode not in ("gradients", "rollouts"):
-            raise ValueError(f"config: mode must be gradients or rollouts, got {self.mode!r}")
+        agent_spec(self.agent)
+        if self.mode not in ACTOR_MODES:
+            raise ValueError(f"config: mode must be {' or '.join(ACTOR_MODES)}, got {self.mode!r}")
         for name in (
             "history",
             "t_max",
@@ -96,16 +101,20 @@ class TrainConfig:
             )
 
     @property
-    def successor_coef(self) -> float:
-        if self.sf_coef is not None:
-            return self.sf_coef
-        return {"sfdp": 0.005, "usf-ma": 0.1, "usf-hybrid": 0.1}.get(self.agent, 0.0005)
+    def agent_spec(self) -> AgentSpec:
+        return agent_spec(self.agent)
 
     @property
-    def value_weight(self) -> float:
-        if self.value_coef is not None:
-            return self.value_coef
-        return 0.5 if self.agent == "usf-hybrid" else 0.25
+    def loss_weights(self) -> LossWeights:
+        """The loss coefficients: the config's, else the agent's defaults."""
+        spec = self.agent_spec
+        return LossWeights(
+            entropy=self.entropy,
+            value=spec.value_coef if self.value_coef is None else self.value_coef,
+            successor=spec.sf_coef if self.sf_coef is None else self.sf_coef,
+            info_budget=self.info_budget,
+            hybrid_lambda=self.hybrid_lambda,
+        )
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -181,3 +190,71 @@ def training_tasks(goals: str | None, scenes: list[Scene]) -> list[tuple[int, in
     if not tasks:
         raise ValueError("no training goals: the scenes store none, so pass --goals SCENE:STATE,...")
     return tasks
+
+
+def parse_overrides(items: list[str]) -> dict[str, str]:
+    """`--set KEY=VALUE` items as a dict (values stay strings; `load_config` converts them by field type)."""
+    overrides = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise ValueError(f"--set {item!r}: expected KEY=VALUE")
+        overrides[key.strip()] = value.strip()
+    return overrides
+
+
+def run_config(path: str | Path | None, out: str | Path, resume: bool, overrides: dict[str, Any]) -> TrainConfig:
+    """A run's config: the file at `path` (or, when resuming without one, the config.toml the run folder
+    holds), then `overrides`."""
+    saved = RunFolder(out).config
+    return load_config(path or (saved if resume and saved.is_file() else None), overrides)
+
+
+@dataclasses.dataclass(frozen=True)
+class LearnerSpec:
+    """Everything `run_learner` needs, by name: what `usfnav learner` builds and `usfnav launch` passes on."""
+
+    config: TrainConfig
+    scenes: str  # a folder of scene dumps, or one file
+    out: Path  # the run folder
+    goals: str | None = None  # SCENE:STATE,... (default: the training goals the scene files store)
+    run: str | None = None  # the run's key namespace (default: the run folder's name)
+    listen: tuple[str, ...] = (DEFAULT_ENDPOINT,)  # Zenoh endpoints the learner's router listens on
+    resume: bool = False  # continue from the run folder's checkpoint
+    zenoh_config: str | None = None  # a Zenoh json5 file to start from (deploy/zenoh/)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "out", Path(self.out))
+        object.__setattr__(self, "listen", tuple(check_endpoint(e) for e in self.listen))
+        if self.resume and not RunFolder(self.out).checkpoint.is_file():
+            raise ValueError(f"--resume: no checkpoint at {RunFolder(self.out).checkpoint}")
+
+    @property
+    def run_name(self) -> str:
+        return self.run or RunFolder(self.out).default_run_name
+
+
+@dataclasses.dataclass(frozen=True)
+class ActorSpec:
+    """Everything `run_actor` needs, by name: what `usfnav actor` builds and `usfnav launch` passes on. The
+    agent, scenes and tasks come from the learner's welcome, not from here."""
+
+    connect: tuple[str, ...]  # the learner's Zenoh endpoints
+    envs: int | None = None  # tasks stepped at once (default: the run's actor_envs)
+    mode: str | None = None  # what to push, one of ACTOR_MODES (default: the run's mode)
+    run: str | None = None  # the run to join (default: the only one on the router)
+    name: str | None = None  # its name in the run (default: HOST-PID)
+    scene_dirs: tuple[str, ...] = ()  # folders holding the learner's scene files, when they are elsewhere here
+    by_value: bool = False  # rollouts carry feature vectors instead of state ids
+    zenoh_config: str | None = None  # a Zenoh json5 file to start from (deploy/zenoh/)
+    threads: int = 1  # torch threads
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "connect", tuple(check_endpoint(e) for e in self.connect))
+        object.__setattr__(self, "scene_dirs", tuple(self.scene_dirs))
+        if not self.connect:
+            raise ValueError("an actor needs at least one learner endpoint (--connect)")
+        if self.mode is not None and self.mode not in ACTOR_MODES:
+            raise ValueError(f"--mode: expected one of {', '.join(ACTOR_MODES)}, got {self.mode!r}")
+        if self.envs is not None and self.envs < 1:
+            raise ValueError(f"--envs must be at least 1, got {self.envs}")

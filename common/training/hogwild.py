@@ -16,9 +16,8 @@ import torch
 
 from common.dashboard.trace import EnvTracer
 from common.env.vector import VectorNavigationEnv
-from common.training.rollout import RolloutCollector, rollout_gradients
+from common.training.rollout import RolloutCollector
 from common.training.state import TrainingState
-from common.wire.keys import default_run_name
 
 
 class HogwildTrainer(TrainingState):
@@ -65,24 +64,17 @@ class HogwildTrainer(TrainingState):
             self.telemetry.add_views(tracer.views)
             collector.on_step = tracer.step
         while not self.stop.is_set():
-            with torch.no_grad():  # sync the local copy with the shared parameters
-                for lp, gp in zip(local.parameters(), self.net.parameters()):
-                    lp.copy_(gp)
-            rollout = collector.collect(self.updates)
-            grads, loss = rollout_gradients(local, rollout, env.feature_table, cfg, self.weights, self.beta)
-            self.apply_update(grads, rollout.frames, loss.kl.item() if loss.kl is not None else None)
-            self.latest_losses = loss.scalars()
+            self.sync(local)
+            self.learn(local, collector.collect(self.updates), env.feature_table)
 
-    def run(self, log=print) -> dict:
+    def run(self) -> dict:
         """Train until the frame budget, the time limit, the target or Ctrl-C; returns the summary."""
         cfg = self.config
         self.errors = []
-        self.out.mkdir(parents=True, exist_ok=True)
-        (self.out / "config.toml").write_text(cfg.to_toml())
-        self.open_telemetry(default_run_name(self.out), "127.0.0.1", log=log)
+        self.begin(self.folder.default_run_name, "127.0.0.1")
         torch.set_num_threads(max(1, (torch.get_num_threads() or 1) // cfg.workers))
         start_frames, start = self.frames, time.perf_counter()
-        monitor = threading.Thread(target=self.monitor, args=(log, start), name="monitor", daemon=True)
+        monitor = threading.Thread(target=self.monitor, args=(start,), name="monitor", daemon=True)
         threads = [
             threading.Thread(target=self.run_worker, args=(i,), name=f"hogwild-{i}", daemon=True)
             for i in range(1, cfg.workers)
@@ -98,5 +90,5 @@ class HogwildTrainer(TrainingState):
             self.telemetry.close()
             raise self.errors[0]
         if self.interrupted:
-            log("interrupted: saving a checkpoint")
-        return self.finish(start_frames, start, log)
+            self.log.info("interrupted: saving a checkpoint")
+        return self.finish(start_frames, start)

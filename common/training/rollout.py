@@ -18,21 +18,19 @@ import numpy as np
 import torch
 
 from common.agents.losses import (
+    LossTargets,
     LossTerms,
     LossWeights,
-    a3c_loss,
     discounted_returns,
-    pretrained_successor_loss,
     successor_returns,
     vtrace_targets,
 )
-from common.agents.networks import PretrainedSuccessor, UniversalSuccessor
 from common.agents.optim import clip_per_tensor
+from common.env.episodes import Episode
 from common.env.vector import VectorNavigationEnv
 from common.training.config import TrainConfig
 
-# (scene index, goal state, episode length, shortest path from its start, episode reward, max value)
-EpisodeCallback = Callable[[int, int, int, int, float, float], None]
+EpisodeCallback = Callable[[Episode], None]
 # (actions, the env's step info, done, policy version): what a tracer sees after every step
 StepCallback = Callable[[np.ndarray, dict, np.ndarray, int], None]
 
@@ -135,12 +133,14 @@ class RolloutCollector:
                 for i in np.flatnonzero(done):
                     scene, goal = env.tasks[i]
                     self.on_episode(
-                        scene,
-                        goal,
-                        int(info["episode_length"][i]),
-                        int(self.start_distance[i]),
-                        float(info["episode_return"][i]),
-                        float(self.max_value[i]),
+                        Episode(
+                            scene,
+                            goal,
+                            int(info["episode_length"][i]),
+                            int(self.start_distance[i]),
+                            float(info["episode_return"][i]),
+                            float(self.max_value[i]),
+                        )
                     )
                 self.start_distance[done] = info["distance"][done]
                 self.max_value[done] = -np.inf
@@ -184,8 +184,9 @@ def rollout_loss(
     beta: float = 0.0,
     vtrace: bool = False,
 ) -> LossTerms:
-    """The agent's loss on one rollout (SPEC section 4): n-step or V-trace returns, SF returns, and the
-    time-limit bootstrap from the state an episode was cut in."""
+    """The agent's loss on one rollout (thesis sections 4.1 and 5.2): n-step or V-trace returns, SF returns,
+    and the time-limit bootstrap from the state an episode was cut in."""
+    agent = config.agent_spec
     device = next(net.parameters()).device
     steps, envs = rollout.actions.shape
     gamma = config.gamma
@@ -195,7 +196,7 @@ def rollout_loss(
     rewards = torch.as_tensor(rollout.rewards, device=device)
     done = torch.as_tensor(rollout.terminated, device=device)
     cut = torch.as_tensor(rollout.truncated, device=device)
-    successor = isinstance(net, (UniversalSuccessor, PretrainedSuccessor))
+    successor = agent.successor_features
     with torch.no_grad():
         boot = net(_observations(rollout.last_states, feature_table, device), goal, scene)
         if successor or cut.any():  # phi of every next state, or values where an episode was cut
@@ -205,7 +206,7 @@ def rollout_loss(
     out = net(_observations(rollout.states, feature_table, device).flatten(0, 1), goals, scenes)
     ended = done | cut
     advantage = None
-    if vtrace and not isinstance(net, PretrainedSuccessor):
+    if vtrace and agent.off_policy_correction:
         behaviour = torch.as_tensor(rollout.behaviour_logits, device=device)
         returns, advantage = vtrace_targets(
             behaviour,
@@ -223,26 +224,32 @@ def rollout_loss(
     if successor:
         next_phi = nxt.phi.view(steps, envs, -1) + gamma * cut[..., None] * nxt.psi.view(steps, envs, -1)
         sf_returns = successor_returns(next_phi, ended, boot.psi, gamma).flatten(0, 1)
-    taken = torch.as_tensor(rollout.actions, device=device).flatten()
-    if isinstance(net, PretrainedSuccessor):
-        hybrid = config.hybrid_lambda if net.hybrid else None
-        return pretrained_successor_loss(
-            out,
-            taken,
-            rewards.flatten(),
-            nxt.phi,
-            nxt.psi,
-            done.flatten(),
-            returns.flatten(),
-            sf_returns,
-            weights,
-            gamma,
-            hybrid,
-        )
-    return a3c_loss(out, taken, returns.flatten(), weights, sf_returns, beta, advantage)
+    targets = LossTargets(
+        actions=torch.as_tensor(rollout.actions, device=device).flatten(),
+        returns=returns.flatten(),
+        advantage=advantage,
+        sf_returns=sf_returns,
+        rewards=rewards.flatten(),
+        next_phi=nxt.phi if successor else None,
+        next_psi=nxt.psi if successor else None,
+        done=done.flatten(),
+        gamma=gamma,
+        beta=beta,
+    )
+    return agent.loss(out, targets, weights)
 
 
-def rollout_gradients(
+@dataclasses.dataclass(frozen=True)
+class Update:
+    """One learning step's worth of change, from one rollout: what the shared RMSProp applies."""
+
+    grads: list[torch.Tensor | None]  # per parameter, in `net.parameters()` order; None: it took no part
+    frames: int
+    kl: float | None  # the bottleneck's KL (agents with one), for the dual ascent on beta
+    losses: dict[str, float]  # the loss terms, for the status line and the dashboard
+
+
+def compute_update(
     net: torch.nn.Module,
     rollout: Rollout,
     feature_table: np.ndarray | None,
@@ -250,10 +257,11 @@ def rollout_gradients(
     weights: LossWeights,
     beta: float = 0.0,
     vtrace: bool = False,
-) -> tuple[list[torch.Tensor | None], LossTerms]:
+) -> Update:
     """Per-tensor clipped gradients of `rollout_loss` with respect to `net`'s parameters (None where a
     parameter took no part, such as another scene's branch)."""
     loss = rollout_loss(net, rollout, feature_table, config, weights, beta, vtrace)
     net.zero_grad(set_to_none=True)
     loss.total.backward()
-    return clip_per_tensor([p.grad for p in net.parameters()], config.grad_clip), loss
+    grads = clip_per_tensor([p.grad for p in net.parameters()], config.grad_clip)
+    return Update(grads, rollout.frames, loss.kl.item() if loss.kl is not None else None, loss.scalars())

@@ -7,26 +7,26 @@ checkpoint, config.toml and summary.json look the same whichever of them produce
 
 from __future__ import annotations
 
-import collections
-import json
+import logging
 import math
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from common.agents.losses import LossWeights, dual_ascent_beta
-from common.agents.networks import PRETRAINED_AGENTS, build_network, input_tables
+from common.agents.losses import dual_ascent_beta
 from common.agents.optim import SharedRMSProp, annealed_lr
 from common.dashboard.telemetry import RunTelemetry
+from common.env.episodes import Episode
+from common.run_folder import RunFolder, write_json_atomically, write_text_atomically
 from common.scenes.format import Scene
 from common.training.checkpoint import load_checkpoint, save_checkpoint
 from common.training.config import TrainConfig
-
-EPISODE_WINDOW = 100
+from common.training.episode_log import EPISODE_WINDOW, EpisodeLog
+from common.training.rollout import Rollout, Update, compute_update
 
 
 def pick_device(name: str) -> torch.device:
@@ -39,68 +39,18 @@ def build_agent(
     config: TrainConfig, scenes: Sequence[Scene], device: torch.device | str = "cpu"
 ) -> tuple[torch.nn.Module, list | None]:
     """The configured agent for these scenes, and the per-scene input tables it reads (None: features)."""
-    tables = input_tables(config.agent, scenes)
+    agent = config.agent_spec
+    tables = agent.input_tables(scenes)
     feature_dim = tables[0].shape[1] if tables else scenes[0].feature_dim
-    pretrained = load_checkpoint(config.pretrained) if config.agent in PRETRAINED_AGENTS and config.pretrained else None
-    return build_network(config.agent, feature_dim, config.history, len(scenes), pretrained).to(device), tables
-
-
-class EpisodeLog:
-    """Finished episodes per (scene, goal): what the status line and summary.json report."""
-
-    def __init__(self):
-        self.lock = threading.Lock()
-        self.by_task: dict[tuple[str, int], collections.deque] = collections.defaultdict(
-            lambda: collections.deque(maxlen=EPISODE_WINDOW)
-        )
-        self.count = 0
-        self.frozen = False
-
-    def freeze(self) -> None:
-        """Keep the statistics as they were when the run ended: episodes that workers or actors finish
-        after the stopping decision would otherwise change a target that was already met."""
-        with self.lock:
-            self.frozen = True
-
-    def add(self, scene: str, goal: int, length: int, shortest: int, reward: float, max_value: float) -> None:
-        with self.lock:
-            if self.frozen:
-                return
-            self.by_task[(scene, goal)].append((length, shortest, reward, max_value))
-            self.count += 1
-
-    def per_task(self) -> dict[tuple[str, int], tuple[int, float, float, float, float]]:
-        """(scene, goal) -> (episodes in window, mean length, mean shortest path from the same starts,
-        mean episode reward, mean of each episode's max value)."""
-        with self.lock:
-            return self._per_task()
-
-    def _per_task(self) -> dict[tuple[str, int], tuple[int, float, float, float, float]]:
-        return {
-            k: (len(v), *(float(np.mean([e[i] for e in v])) for i in range(4))) for k, v in self.by_task.items() if v
-        }
-
-    def freeze_if(self, test: Callable[[dict], bool]) -> bool:
-        """Freeze when `test` holds for the current per-task statistics, atomically: no episode can
-        slip in between the check and the freeze."""
-        with self.lock:
-            if not self.frozen and test(self._per_task()):
-                self.frozen = True
-            return self.frozen
-
-    def per_scene(self) -> dict[str, tuple[float, float]]:
-        with self.lock:
-            grouped = collections.defaultdict(list)
-            for (scene, _), episodes in self.by_task.items():
-                grouped[scene].extend(episodes)
-            return {
-                s: (float(np.mean([e[0] for e in v])), float(np.mean([e[1] for e in v]))) for s, v in grouped.items()
-            }
+    pretrained = load_checkpoint(config.pretrained) if agent.pretrained and config.pretrained else None
+    return agent.build(feature_dim, config.history, len(scenes), pretrained).to(device), tables
 
 
 class TrainingState:
     """Shared parameters and everything a checkpoint restores. `updates` doubles as the policy version:
     it counts applied updates, is saved, and so keeps increasing across `--resume`."""
+
+    log = logging.getLogger("usfnav.train")  # status lines and the end of the run
 
     def __init__(
         self,
@@ -113,7 +63,7 @@ class TrainingState:
         self.config = config
         self.scenes = list(scenes)
         self.tasks = list(tasks)
-        self.out = Path(out)
+        self.folder = RunFolder(out)
         self.device = pick_device(config.device)
         self.net, self.input_tables = build_agent(config, self.scenes, self.device)
         self.optimizer = SharedRMSProp(self.net.parameters(), config.rmsprop_alpha, config.rmsprop_eps)
@@ -124,41 +74,68 @@ class TrainingState:
         self.counter_lock = threading.Lock()
         self.stop = threading.Event()
         self.latest_losses: dict[str, float] = {}
-        self.curve: list[tuple[int, int, int]] | None = (
-            None  # set to a list to keep (frames, length, shortest) per episode
-        )
+        # set to a list to keep (frames, length, shortest) per episode
+        self.curve: list[tuple[int, int, int]] | None = None
         self.telemetry: RunTelemetry | None = None
-        self.weights = LossWeights(config.entropy, config.value_weight, config.successor_coef, config.info_budget)
+        self.loss_weights = config.loss_weights
         if resume:
-            self.restore(self.out / "checkpoint.pt")
+            self.restore(self.folder.checkpoint)
 
-    def record_episode(
-        self, scene: int, goal: int, length: int, shortest: int, reward: float, max_value: float
-    ) -> None:
-        self.episodes.add(self.scenes[scene].name, goal, length, shortest, reward, max_value)
+    def record_episode(self, episode: Episode) -> None:
+        scene = self.scenes[episode.scene].name
+        self.episodes.add(scene, episode)
         telemetry = self.telemetry
         if telemetry is not None:
-            telemetry.episode(self.scenes[scene].name, goal, length, shortest, reward, max_value, self.times())
+            telemetry.episode(scene, episode, self.times())
         if self.curve is not None:
-            self.curve.append((self.frames, length, shortest))
+            self.curve.append((self.frames, episode.length, episode.shortest))
 
-    def apply_update(self, grads: Sequence[torch.Tensor | None], frames: int, kl: float | None = None) -> int:
+    def apply_update(self, update: Update) -> int:
         """One shared-RMSProp step at the annealed rate, the dual-ascent beta, the counters; no lock, so
         concurrent callers race on the parameters exactly as Hogwild allows. Returns the new version."""
         cfg = self.config
-        self.optimizer.step(grads, annealed_lr(cfg.lr, self.frames, cfg.lr_anneal_frames))
-        if kl is not None:
-            self.beta = dual_ascent_beta(self.beta, kl, cfg.info_budget, cfg.beta_step)
+        self.optimizer.step(update.grads, annealed_lr(cfg.lr, self.frames, cfg.lr_anneal_frames))
+        if update.kl is not None:
+            self.beta = dual_ascent_beta(self.beta, update.kl, cfg.info_budget, cfg.beta_step)
+        self.latest_losses = update.losses or self.latest_losses
         with self.counter_lock:
-            self.frames += frames
+            self.frames += update.frames
             self.updates += 1
             return self.updates
 
+    def sync(self, local: torch.nn.Module) -> None:
+        """A worker's copy of the network takes the shared parameters."""
+        with torch.no_grad():
+            for mine, shared in zip(local.parameters(), self.net.parameters()):
+                mine.copy_(shared)
+
+    def learn(
+        self, local: torch.nn.Module, rollout: Rollout, feature_table: np.ndarray | None, vtrace: bool = False
+    ) -> int:
+        """One learning step from one rollout, as the trainer's workers and the learner's appliers take it:
+        the gradients of `local` (synced before) on the rollout, applied to the shared parameters."""
+        update = compute_update(local, rollout, feature_table, self.config, self.loss_weights, self.beta, vtrace)
+        return self.apply_update(update)
+
     # --- telemetry: the dashboard's recording and metrics.jsonl ----------------------------------
-    def open_telemetry(
-        self, run: str, serve_on: str | None, save_remote: bool = False, log: Callable[[str], None] = print
-    ) -> RunTelemetry:
-        self.telemetry = RunTelemetry(self.config, self.scenes, self.tasks, self.out, run, serve_on, save_remote, log)
+    def begin(self, run: str, serve_on: str | None, save_remote: bool = False) -> RunTelemetry:
+        """The run folder with the run's config.toml, and its telemetry (the dashboard's server on the
+        interface `serve_on`; `save_remote`: other processes log into the recording too)."""
+        cfg = self.config
+        self.folder.path.mkdir(parents=True, exist_ok=True)
+        write_text_atomically(self.folder.config, cfg.to_toml())
+        self.telemetry = RunTelemetry(
+            self.scenes,
+            self.tasks,
+            self.folder.path,
+            run,
+            enabled=cfg.dashboard,
+            port=cfg.dashboard_port,
+            memory_limit=cfg.dashboard_memory,
+            bottleneck=cfg.agent_spec.bottleneck,
+            serve_on=serve_on,
+            save_remote=save_remote,
+        )
         return self.telemetry
 
     def times(self) -> dict:
@@ -176,7 +153,7 @@ class TrainingState:
             "loss/successor_features": losses.get("sf_loss"),
             "entropy": losses.get("entropy"),
         }
-        if self.config.agent == "vusfa":
+        if self.config.agent_spec.bottleneck:
             values.update({"vusfa/beta": float(self.beta), "vusfa/kl": losses.get("kl")})
         return values
 
@@ -208,7 +185,7 @@ class TrainingState:
         self.beta, self.frames, self.updates = state["beta"], state["frames"], state["updates"]
 
     def checkpoint(self) -> Path:
-        return save_checkpoint(self.out / "checkpoint.pt", self.state())
+        return save_checkpoint(self.folder.checkpoint, self.state())
 
     # --- progress, stopping rules and the summary ----------------------------------------------
     def reached_target(self, per_task: dict | None = None) -> bool:
@@ -237,11 +214,11 @@ class TrainingState:
                 f"entropy {losses['entropy']:.3f} loss pi {losses['policy_loss']:.3f} v {losses['value_loss']:.3f}"
                 + (f" sf {losses['sf_loss']:.4f}" if losses["sf_loss"] else "")
             )
-        if self.config.agent == "vusfa":
+        if self.config.agent_spec.bottleneck:
             parts.append(f"beta {self.beta:.2e} kl {losses.get('kl', float('nan')):.3f}")
         return " | ".join(parts)
 
-    def monitor(self, log: Callable[[str], None], start: float) -> None:
+    def monitor(self, start: float) -> None:
         """Status lines, periodic checkpoints and the stopping rules, until `stop` is set."""
         cfg = self.config
         deadline = start + cfg.minutes * 60 if cfg.minutes else math.inf
@@ -258,25 +235,25 @@ class TrainingState:
                 )
                 last_metrics, metrics_frames, metrics_updates = now, self.frames, self.updates
             if now - last_status >= cfg.status_seconds:
-                log(self.status_line((self.frames - last_frames) / (now - last_status)))
+                self.log.info(self.status_line((self.frames - last_frames) / (now - last_status)))
                 last_status, last_frames = now, self.frames
             if now - last_checkpoint >= cfg.checkpoint_seconds:
                 self.checkpoint()
                 last_checkpoint = now
         self.episodes.freeze()
 
-    def finish(self, start_frames: int, start: float, log: Callable[[str], None]) -> dict:
+    def finish(self, start_frames: int, start: float) -> dict:
         """The final checkpoint and summary.json."""
         wall = time.perf_counter() - start
         path = self.checkpoint()
         summary = self.summary(wall, (self.frames - start_frames) / wall, path)
-        (self.out / "summary.json").write_text(json.dumps(summary, indent=2))
-        log(self.status_line(summary["frames_per_second"]))
+        write_json_atomically(self.folder.summary, summary)
+        self.log.info(self.status_line(summary["frames_per_second"]))
         if self.telemetry is not None:
             self.telemetry.event(f"run finished: {self.frames:,} frames, {self.updates:,} updates", self.times())
             problems = self.telemetry.close()
             if problems:
-                log(problems)
+                self.log.warning(problems)
         return summary
 
     def summary(self, wall: float, fps: float, checkpoint: Path) -> dict:
@@ -304,3 +281,26 @@ class TrainingState:
             "mean_reward_last_100": reward,
             "mean_max_value_last_100": max_value,
         }
+
+
+def summary_lines(summary: dict) -> list[str]:
+    """What `usfnav train`, `learner` and `launch` print of a run's summary.json when it ends."""
+    lines = [
+        f"done: {summary['frames']:,} frames in {summary['wall_seconds']:.0f} s ({summary['frames_per_second']:,.0f} "
+        f"frames/s), {summary['updates']:,} updates; checkpoint {summary['checkpoint']}"
+    ]
+    if "policy_lag" in summary and summary["policy_lag"]["mean"] is not None:
+        lag, latency = summary["policy_lag"], summary["weight_latency_ms"]
+        reach = f"; weights reach actors in {latency['p50']:.0f} ms (p50), {latency['p99']:.0f} ms (p99)"
+        lines.append(
+            f"  policy lag min/mean/max {lag['min']:.0f}/{lag['mean']:.1f}/{lag['max']:.0f} versions; dropped "
+            f"{sum(summary['dropped'].values())}, rejected {sum(summary['rejected'].values())}; "
+            f"{summary['bytes_per_frame']:,.0f} bytes/frame received" + (reach if latency else "")
+        )
+    for task in summary["tasks"]:
+        if task["episodes"]:
+            lines.append(
+                f"  {task['scene']}:{task['goal']}  mean length {task['mean_length_last_100']:.1f} over "
+                f"{task['episodes']} episodes, shortest {task['mean_shortest_last_100']:.1f}"
+            )
+    return lines

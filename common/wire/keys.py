@@ -15,15 +15,9 @@ usfnav/<run>/alive/actors/<actor> liveliness an actor is up
 from __future__ import annotations
 
 import re
-from pathlib import Path
 
 ROOT = "usfnav"
 NAME = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
-
-
-def default_run_name(out: str | Path) -> str:
-    """The run folder's name, made into a valid key chunk: runs in different folders get different keys."""
-    return re.sub(r"[^A-Za-z0-9_.-]", "-", Path(out).resolve().name)[:64] or "run"
 
 
 def check_name(kind: str, name: str) -> str:

@@ -1,6 +1,7 @@
 """The wire protocol between actors and the learner: msgpack maps with an explicit, versioned schema.
 
-Every message is a map with ``v`` (the protocol version), ``type`` and ``run``. Arrays travel as
+Every message is a map with ``v`` (the protocol version), ``type`` and ``run``. Each type has a frozen
+dataclass and an encode/decode pair here; senders call the encoder, receivers the decoder. Arrays travel as
 ``{"dtype": "<f4", "shape": [...], "data": <raw bytes>}``. Decoding is strict: a size limit per type,
 known fields of the right kinds, dtype and shape checked against the model or the scenes, finite
 values, a known run and version. Anything else raises `ProtocolError` with the reason, which the
@@ -9,6 +10,7 @@ learner counts and logs; nothing half-checked is ever applied. docs/protocol.md 
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Mapping
 from typing import Any
@@ -17,16 +19,20 @@ import msgpack
 import numpy as np
 import torch
 
+from common.env.episodes import Episode
+from common.scenes.format import NUM_ACTIONS
+from common.training.config import ACTOR_MODES, TrainConfig, load_config
 from common.training.rollout import Rollout
 
 PROTOCOL_VERSION = 1
-NUM_ACTIONS = 4
 MAX_HELLO_BYTES = 64 * 1024
+MAX_WELCOME_BYTES = 16 * 1024 * 1024
+MAX_CONTROL_BYTES = 64 * 1024
+MAX_STATUS_BYTES = 1 << 30
 MAX_STATS_BYTES = 1024 * 1024
 MAX_ROLLOUT_BYTES = 64 * 1024 * 1024
 MAX_ROLLOUT_STEPS = 10_000
 MAX_EPISODES_PER_STATS = 100_000
-ACTOR_MODES = ("gradients", "rollouts")
 
 
 class ProtocolError(ValueError):
@@ -122,7 +128,7 @@ def array(
     return values
 
 
-# --- typed messages --------------------------------------------------------------------------------
+# --- tensors checked against the model --------------------------------------------------------------
 class ModelSpec:
     """Names, shapes and dtypes of a model's tensors: what gradients and weights are checked against."""
 
@@ -142,21 +148,123 @@ class ModelSpec:
         return {key: torch.from_numpy(array(table, key, ("<f4",), shapes[key], finite=True).copy()) for key in table}
 
 
-def decode_gradient(payload: bytes, run: str, spec: ModelSpec) -> dict:
-    message = unpack(payload, "gradient", run, spec.parameter_bytes + 1024 * 1024)
-    kl = message.get("kl")
-    return {
-        "actor": field(message, "actor", str),
-        "incarnation": field(message, "incarnation", str),
-        "version": count(message, "version"),
-        "frames": count(message, "frames", 1, 10_000_000),
-        "kl": None if kl is None else field(message, "kl", float),
-        "losses": {k: float(v) for k, v in field(message, "losses", dict).items() if isinstance(v, (int, float))},
-        "grads": spec.tensors(message, "grads", spec.parameters),
-    }
+# --- hello and welcome: an actor registers ---------------------------------------------------------
+@dataclasses.dataclass(frozen=True)
+class Hello:
+    actor: str
+    mode: str  # one of ACTOR_MODES
+    envs: int
+    host: str
+    pid: int
 
 
-def decode_weights(payload: bytes, run: str, spec: ModelSpec) -> dict:
+def encode_hello(run: str, hello: Hello) -> bytes:
+    return pack("hello", run, **dataclasses.asdict(hello))
+
+
+def decode_hello(payload: bytes, run: str) -> Hello:
+    message = unpack(payload, "hello", run, MAX_HELLO_BYTES)
+    mode = field(message, "mode", str)
+    if mode not in ACTOR_MODES:
+        raise ProtocolError(f"field 'mode': {mode!r}, expected one of {', '.join(ACTOR_MODES)}")
+    return Hello(
+        actor=field(message, "actor", str),
+        mode=mode,
+        envs=count(message, "envs", 1, 100_000),
+        host=field(message, "host", str),
+        pid=count(message, "pid"),
+    )
+
+
+@dataclasses.dataclass(frozen=True)
+class SceneRef:
+    """A scene of the run, found on an actor's host by its content."""
+
+    name: str
+    content_hash: str
+    states: int
+    path: str  # where the learner read it
+
+
+@dataclasses.dataclass(frozen=True)
+class DashboardRef:
+    url: str  # the learner's rerun gRPC server
+    recording_id: str
+
+
+@dataclasses.dataclass(frozen=True)
+class Welcome:
+    incarnation: str
+    actor_index: int
+    config: TrainConfig
+    scenes: tuple[SceneRef, ...]
+    tasks: tuple[tuple[int, int], ...]
+    version: int
+    dashboard: DashboardRef | None
+
+
+def encode_welcome(run: str, welcome: Welcome) -> bytes:
+    fields = dataclasses.asdict(welcome)
+    fields["config"] = welcome.config.to_dict()
+    return pack("welcome", run, **fields)
+
+
+def decode_welcome(payload: bytes, run: str) -> Welcome:
+    message = unpack(payload, "welcome", run, MAX_WELCOME_BYTES)
+    try:
+        config = load_config(None, field(message, "config", dict))
+    except (TypeError, ValueError) as exc:
+        raise ProtocolError(f"field 'config': {exc}") from None
+    scenes = []
+    for entry in field(message, "scenes", list):
+        if not isinstance(entry, dict):
+            raise ProtocolError("field 'scenes': each entry is a map")
+        scenes.append(
+            SceneRef(
+                field(entry, "name", str),
+                field(entry, "content_hash", str),
+                count(entry, "states", 1),
+                field(entry, "path", str),
+            )
+        )
+    tasks = field(message, "tasks", list)
+    if not all(
+        isinstance(t, list) and len(t) == 2 and all(isinstance(v, int) and not isinstance(v, bool) for v in t)
+        for t in tasks
+    ):
+        raise ProtocolError("field 'tasks': each entry is [scene, goal]")
+    dashboard = message.get("dashboard")
+    if dashboard is not None:
+        if not isinstance(dashboard, dict):
+            raise ProtocolError("field 'dashboard': expected a map or nil")
+        dashboard = DashboardRef(field(dashboard, "url", str), field(dashboard, "recording_id", str))
+    return Welcome(
+        incarnation=field(message, "incarnation", str),
+        actor_index=count(message, "actor_index"),
+        config=config,
+        scenes=tuple(scenes),
+        tasks=tuple((s, g) for s, g in tasks),
+        version=count(message, "version"),
+        dashboard=dashboard,
+    )
+
+
+# --- weights: the learner to every actor -----------------------------------------------------------
+@dataclasses.dataclass(frozen=True)
+class Weights:
+    incarnation: str
+    version: int
+    beta: float
+    published: float  # the learner's wall clock when it encoded them, for the weight latency
+    consumed: dict[str, int]  # per actor: its updates the learner has taken off its queue (flow control)
+    state: dict[str, torch.Tensor]
+
+
+def encode_weights(run: str, weights: Weights) -> bytes:
+    return pack("weights", run, **{f.name: getattr(weights, f.name) for f in dataclasses.fields(weights)})
+
+
+def decode_weights(payload: bytes, run: str, spec: ModelSpec) -> Weights:
     message = unpack(payload, "weights", run, spec.state_bytes + 1024 * 1024)
     state = spec.tensors(message, "state", spec.state)
     if set(state) != set(spec.state):
@@ -165,30 +273,74 @@ def decode_weights(payload: bytes, run: str, spec: ModelSpec) -> dict:
     if beta < 0:
         raise ProtocolError(f"field 'beta': negative ({beta})")
     consumed = {k: v for k, v in field(message, "consumed", dict).items() if isinstance(k, str) and isinstance(v, int)}
-    return {
-        "incarnation": field(message, "incarnation", str),
-        "version": count(message, "version"),
-        "beta": beta,
-        "published": field(message, "published", float),
-        "consumed": consumed,
-        "state": state,
-    }
+    return Weights(
+        incarnation=field(message, "incarnation", str),
+        version=count(message, "version"),
+        beta=beta,
+        published=field(message, "published", float),
+        consumed=consumed,
+        state=state,
+    )
 
 
-def encode_rollout(rollout: Rollout, run: str, actor: str, incarnation: str) -> bytes:
+# --- updates: an actor's gradient or rollout -------------------------------------------------------
+@dataclasses.dataclass(frozen=True)
+class Gradient:
+    actor: str
+    incarnation: str
+    version: int  # the policy version it was computed from
+    frames: int
+    kl: float | None  # the bottleneck's KL, for the learner's dual ascent on beta
+    losses: dict[str, float]
+    grads: dict[str, torch.Tensor]  # by parameter name; parameters that took no part are left out
+
+
+def encode_gradient(run: str, gradient: Gradient) -> bytes:
+    return pack("gradient", run, **{f.name: getattr(gradient, f.name) for f in dataclasses.fields(gradient)})
+
+
+def decode_gradient(payload: bytes, run: str, spec: ModelSpec) -> Gradient:
+    message = unpack(payload, "gradient", run, spec.parameter_bytes + 1024 * 1024)
+    kl = message.get("kl")
+    return Gradient(
+        actor=field(message, "actor", str),
+        incarnation=field(message, "incarnation", str),
+        version=count(message, "version"),
+        frames=count(message, "frames", 1, 10_000_000),
+        kl=None if kl is None else field(message, "kl", float),
+        losses={k: float(v) for k, v in field(message, "losses", dict).items() if isinstance(v, (int, float))},
+        grads=spec.tensors(message, "grads", spec.parameters),
+    )
+
+
+@dataclasses.dataclass(frozen=True)
+class RolloutMessage:
+    actor: str
+    incarnation: str
+    rollout: Rollout
+
+    @property
+    def version(self) -> int:
+        return self.rollout.version
+
+    @property
+    def frames(self) -> int:
+        return self.rollout.frames
+
+
+def encode_rollout(run: str, message: RolloutMessage) -> bytes:
     """By reference the observation fields are int32 state ids, a few bytes per frame; by value they are
     float32 features."""
+    rollout = message.rollout
     observations = ("states", "next_states", "last_states", "goals")
-    fields = {
-        name: getattr(rollout, name).astype(np.int32 if rollout.by_reference else np.float32) for name in observations
-    }
+    dtype = np.int32 if rollout.by_reference else np.float32
     return pack(
         "rollout",
         run,
-        actor=actor,
-        incarnation=incarnation,
+        actor=message.actor,
+        incarnation=message.incarnation,
         version=rollout.version,
-        **fields,
+        **{name: getattr(rollout, name).astype(dtype) for name in observations},
         scene_index=rollout.scene_index.astype(np.int32),
         actions=rollout.actions.astype(np.uint8),
         rewards=rollout.rewards.astype(np.float32),
@@ -198,7 +350,9 @@ def encode_rollout(rollout: Rollout, run: str, actor: str, incarnation: str) -> 
     )
 
 
-def decode_rollout(payload: bytes, run: str, num_states: int, num_scenes: int, history: int, feature_dim: int) -> dict:
+def decode_rollout(
+    payload: bytes, run: str, num_states: int, num_scenes: int, history: int, feature_dim: int
+) -> RolloutMessage:
     message = unpack(payload, "rollout", run, MAX_ROLLOUT_BYTES)
     by_reference = isinstance(message.get("states"), dict) and message["states"].get("dtype") == "<i4"
     tail = (history,) if by_reference else (history, feature_dim)
@@ -234,16 +388,29 @@ def decode_rollout(payload: bytes, run: str, num_states: int, num_scenes: int, h
         behaviour_logits=array(message, "behaviour_logits", ("<f4",), (steps, envs, NUM_ACTIONS), finite=True).copy(),
         version=count(message, "version"),
     )
-    return {
-        "actor": field(message, "actor", str),
-        "incarnation": field(message, "incarnation", str),
-        "version": rollout.version,
-        "frames": rollout.frames,
-        "rollout": rollout,
-    }
+    return RolloutMessage(field(message, "actor", str), field(message, "incarnation", str), rollout)
 
 
-def decode_stats(payload: bytes, run: str, num_scenes: int) -> dict:
+# --- stats: an actor's finished episodes and rates --------------------------------------------------
+@dataclasses.dataclass(frozen=True)
+class Stats:
+    actor: str
+    frames: int  # acted since the actor started
+    frames_per_second: float
+    bytes_sent: int
+    version: int  # the policy version it acts with
+    episodes: tuple[Episode, ...]  # finished since its last stats
+    weight_latencies: tuple[float, ...]  # seconds from the learner's publishing to the actor's loading
+
+
+def encode_stats(run: str, stats: Stats) -> bytes:
+    fields = dataclasses.asdict(stats)
+    # an episode travels as [scene, goal, length, shortest, reward, max_value]: a few bytes each
+    fields["episodes"] = [dataclasses.astuple(e) for e in stats.episodes]
+    return pack("stats", run, **fields)
+
+
+def decode_stats(payload: bytes, run: str, num_scenes: int) -> Stats:
     message = unpack(payload, "stats", run, MAX_STATS_BYTES)
     episodes = field(message, "episodes", list)
     if len(episodes) > MAX_EPISODES_PER_STATS:
@@ -267,30 +434,72 @@ def decode_stats(payload: bytes, run: str, num_scenes: int) -> dict:
             raise ProtocolError(f"field 'episodes': bad entry {entry!r}")
         if not (math.isfinite(reward) and (math.isfinite(max_value) or max_value == -math.inf)):
             raise ProtocolError("field 'episodes': reward or max value not finite")
-        checked.append((scene, goal, length, shortest, float(reward), float(max_value)))
+        checked.append(Episode(scene, goal, length, shortest, float(reward), float(max_value)))
     latencies = field(message, "weight_latencies", list)
     if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in latencies):
         raise ProtocolError("field 'weight_latencies': expected finite numbers")
-    return {
-        "actor": field(message, "actor", str),
-        "frames": count(message, "frames"),
-        "frames_per_second": field(message, "frames_per_second", float),
-        "bytes_sent": count(message, "bytes_sent"),
-        "version": count(message, "version"),
-        "episodes": checked,
-        "weight_latencies": [float(v) for v in latencies],
-    }
+    return Stats(
+        actor=field(message, "actor", str),
+        frames=count(message, "frames"),
+        frames_per_second=field(message, "frames_per_second", float),
+        bytes_sent=count(message, "bytes_sent"),
+        version=count(message, "version"),
+        episodes=tuple(checked),
+        weight_latencies=tuple(float(v) for v in latencies),
+    )
 
 
-def decode_hello(payload: bytes, run: str) -> dict:
-    message = unpack(payload, "hello", run, MAX_HELLO_BYTES)
-    mode = field(message, "mode", str)
-    if mode not in ACTOR_MODES:
-        raise ProtocolError(f"field 'mode': {mode!r}, expected one of {', '.join(ACTOR_MODES)}")
-    return {
-        "actor": field(message, "actor", str),
-        "mode": mode,
-        "envs": count(message, "envs", 1, 100_000),
-        "host": field(message, "host", str),
-        "pid": count(message, "pid"),
-    }
+# --- the learner's status and its end-of-run announcement -----------------------------------------
+@dataclasses.dataclass(frozen=True)
+class Status:
+    """What the learner's status queryable answers: counters, the fleet, lag, drops and rejections."""
+
+    incarnation: str
+    version: int
+    frames: int
+    updates: int
+    beta: float
+    actors: dict[str, dict]  # by name: index, host, pid, mode, envs, alive, joined, last_seen, frames, lag
+    policy_lag: dict[str, float | None]  # min, mean, max over the actors' recent updates
+    rejected: dict[str, int]  # by message kind
+    rejections: list[dict]  # the latest: sender, kind, reason, time
+    dropped: dict[str, int]  # by reason: stale, previous learner, queue full
+    frames_dropped: int
+    bytes_received: dict[str, int]  # by message kind
+    queue_depth: int
+    losses: dict[str, float]
+
+
+def encode_status(run: str, status: Status) -> bytes:
+    return pack("status", run, **dataclasses.asdict(status))
+
+
+def decode_status(payload: bytes, run: str) -> Status:
+    message = unpack(payload, "status", run, MAX_STATUS_BYTES)
+    maps = ("actors", "policy_lag", "rejected", "dropped", "bytes_received", "losses")
+    return Status(
+        incarnation=field(message, "incarnation", str),
+        version=count(message, "version"),
+        frames=count(message, "frames"),
+        updates=count(message, "updates"),
+        beta=field(message, "beta", float),
+        **{name: field(message, name, dict) for name in maps},
+        rejections=field(message, "rejections", list),
+        frames_dropped=count(message, "frames_dropped"),
+        queue_depth=count(message, "queue_depth"),
+    )
+
+
+@dataclasses.dataclass(frozen=True)
+class Finished:
+    """The learner ended the run (on its control key): actors stop."""
+
+    version: int
+
+
+def encode_finished(run: str, finished: Finished) -> bytes:
+    return pack("finished", run, version=finished.version)
+
+
+def decode_finished(payload: bytes, run: str) -> Finished:
+    return Finished(count(unpack(payload, "finished", run, MAX_CONTROL_BYTES), "version"))

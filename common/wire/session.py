@@ -14,7 +14,6 @@ from pathlib import Path
 
 import zenoh
 
-DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 SHM_POOL_BYTES = 256 * 1024 * 1024
 
 
@@ -43,14 +42,3 @@ def zenoh_config(
             "connect/retry", json.dumps({"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 2})
         )
     return config
-
-
-def endpoint_host(endpoint: str) -> str:
-    """The host of a Zenoh endpoint: tcp/127.0.0.1:7447 -> 127.0.0.1, tcp/[::1]:7447 -> ::1."""
-    return check_endpoint(endpoint).split("/", 1)[1].rsplit(":", 1)[0].strip("[]")
-
-
-def check_endpoint(endpoint: str) -> str:
-    if "/" not in endpoint or not endpoint.split("/", 1)[1]:
-        raise ValueError(f"endpoint {endpoint!r}: expected PROTOCOL/ADDRESS:PORT such as {DEFAULT_ENDPOINT}")
-    return endpoint

@@ -8,12 +8,25 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
-from common.agents.networks import AGENTS
+from common.addresses import DEFAULT_ENDPOINT
+from common.agents.registry import AGENT_NAMES
+from common.evaluation.zero_shot import ZeroShotOptions
+from common.logs import configure_logging
+from common.run_folder import RECORDING, RunFolder
 from common.scenes.features import DEFAULT_EXTRACTOR, EXTRACTORS, FeatureExtractorError
-from common.scenes.format import ROTATIONS, Scene, SceneFormatError, load_scene, scene_paths
-from common.wire.session import DEFAULT_ENDPOINT
+from common.scenes.format import SceneFormatError, load_scene, scene_paths
+from common.scenes.preview import contact_sheet, describe
+from common.training.config import (
+    ACTOR_MODES,
+    ActorSpec,
+    LearnerSpec,
+    TrainConfig,
+    load_config,
+    parse_overrides,
+    run_config,
+    training_tasks,
+)
+from common.training.state import summary_lines
 
 USER_ERRORS = (SceneFormatError, FeatureExtractorError, ValueError, FileNotFoundError)
 
@@ -28,47 +41,11 @@ def _size(text: str) -> tuple[int, int]:
     return h, w
 
 
-def describe(scene: Scene) -> list[str]:
-    """The lines `usfnav scenes info` prints for one scene."""
-    n = scene.num_states
-    x, z = scene.location[:, 0], scene.location[:, 1]
-    locations = len(np.unique(scene.location, axis=0))
-    rotations = sorted(set(scene.rotation.tolist()))
-    moves = scene.graph >= 0
-    reachable = scene.distance >= 0
-    off_diagonal = n * n - n
-    reachable_pairs = (reachable.sum() - n) / off_diagonal if off_diagonal else 1.0
-    lines = [
-        f"{scene.path}",
-        f"  name              {scene.name}" + (f" ({scene.attrs['room_type']})" if "room_type" in scene.attrs else ""),
-        f"  states            {n} ({locations} locations x {len(rotations)} rotations)",
-        f"  location extent   x {x.min():.2f} .. {x.max():.2f} m, z {z.min():.2f} .. {z.max():.2f} m",
-        f"  rotations         {', '.join(str(r) for r in rotations)} degrees"
-        + ("" if set(rotations) == set(ROTATIONS) else f" (missing {sorted(set(ROTATIONS) - set(rotations))})"),
-        f"  features          {tuple(scene.features.shape)} float32, extractor: {scene.feature_extractor}"
-        + (
-            ""
-            if "feature_extractor" in scene.attrs
-            else " (no attribute; public dumps hold ImageNet ResNet-50 features)"
-        ),
-        f"  graph             {int(moves.sum())} of {moves.size} moves possible ({1 - moves.mean():.0%} blocked)",
-        f"  reachability      {reachable_pairs:.1%} of ordered state pairs; longest shortest path "
-        f"{int(scene.distance.max())} steps",
-        "  training goals    "
-        f"{' '.join(str(g) for g in scene.training_goals) if scene.training_goals else 'none stored'}",
-        f"  content hash      {scene.content_hash}",
-    ]
-    if "generator" in scene.attrs:
-        lines.append(f"  generator         {scene.attrs['generator']}, seed {scene.attrs.get('seed')}")
-    lines += [f"  warning           {w}" for w in scene.warnings]
-    return lines
-
-
 def cmd_scenes_info(args) -> int:
     failed = 0
-    for spec in args.files:
+    for files in args.files:
         try:
-            for path in scene_paths(spec):
+            for path in scene_paths(files):
                 try:
                     print("\n".join(describe(load_scene(path))))
                 except SceneFormatError as exc:
@@ -104,33 +81,15 @@ def cmd_scenes_build(args) -> int:
 def cmd_scenes_features(args) -> int:
     from common.scenes.build import rewrite_features
 
-    for spec in args.files:
-        for path in scene_paths(spec):
+    for files in args.files:
+        for path in scene_paths(files):
             name = rewrite_features(path, args.extractor, args.weights)
             print(f"{path}: resnet_feature rewritten by {name}")
     return 0
 
 
 def cmd_scenes_preview(args) -> int:
-    from PIL import Image
-
-    scene = load_scene(args.file, check_consistency=False)
-    # Evenly spaced states, cycling through headings, so the sheet shows several walls of the room.
-    cells = np.unique(scene.location, axis=0)
-    picks = []
-    for k, cell in enumerate(cells[np.linspace(0, len(cells) - 1, args.count).astype(int)]):
-        here = np.flatnonzero((scene.location == cell).all(axis=1))
-        picks.append(int(here[k % len(here)]))
-    frames = scene.observations(picks)
-    tiles = [
-        Image.fromarray(f).resize((args.width, args.width * f.shape[0] // f.shape[1]), Image.Resampling.LANCZOS)
-        for f in frames
-    ]
-    columns = min(4, len(tiles))
-    rows = -(-len(tiles) // columns)
-    sheet = Image.new("RGB", (columns * tiles[0].width, rows * tiles[0].height))
-    for i, tile in enumerate(tiles):
-        sheet.paste(tile, ((i % columns) * tile.width, (i // columns) * tile.height))
+    sheet, picks = contact_sheet(load_scene(args.file, check_consistency=False), args.count, args.width)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     sheet.save(args.out)
     print(f"wrote {args.out}: states {picks}")
@@ -141,7 +100,6 @@ def cmd_demo(args) -> int:
     """The main job on the embedded default: build the tiny preset, then train zhu on it with a local
     learner and two actor processes (usfnav launch) for a bounded time."""
     from common.scenes.build import build_preset
-    from common.training.config import load_config
     from deploy.launch import launch
 
     out = Path(args.out)
@@ -149,81 +107,41 @@ def cmd_demo(args) -> int:
     for path in paths:
         print("\n".join(describe(load_scene(path))))
     # the tiny scene learns quickly at a higher rate and without frame stacking (docs/agents.md)
-    config = load_config(
-        None,
-        {
-            "agent": "zhu",
-            "history": 1,
-            "lr": 0.002,
-            "minutes": args.minutes,
-            "target_ratio": 1.5,
-            "seed": args.seed,
-            "status_seconds": 10,
-        },
-    )
-    _print_summary(
-        launch(config, str(out / "scenes"), out / "run", args.actors, log=lambda line: print(line, flush=True))
-    )
-    print(
-        f"the run's rerun recording: {out / 'run' / 'dashboard.rrd'}; open it with usfnav dashboard --run {out / 'run'}"
-    )
+    settings = {"agent": "zhu", "history": 1, "lr": 0.002, "minutes": args.minutes, "target_ratio": 1.5}
+    config = load_config(None, {**settings, "seed": args.seed, "status_seconds": 10})
+    run = RunFolder(out / "run")
+    spec = LearnerSpec(config, str(out / "scenes"), run.path, listen=())
+    print("\n".join(summary_lines(launch(spec, args.actors))))
+    print(f"the run's rerun recording: {run.path / RECORDING}; open it with usfnav dashboard {run.path}")
     return 0
 
 
-def _set_overrides(items: list[str]) -> dict[str, str]:
-    """--set KEY=VALUE items as a dict (values stay strings; load_config converts them by field type)."""
-    overrides = {}
-    for item in items:
-        key, sep, value = item.partition("=")
-        if not sep:
-            raise ValueError(f"--set {item!r}: expected KEY=VALUE")
-        overrides[key.strip()] = value.strip()
-    return overrides
-
-
-def _run_config(args):
+def _run_config(args) -> TrainConfig:
     """--config (or, with --resume and no --config, the run folder's config.toml), then the flags."""
-    from common.training.config import load_config
-
-    overrides = _set_overrides(args.set)
+    overrides = parse_overrides(args.set)
     for key in ("agent", "frames", "minutes", "mode"):
         if getattr(args, key, None):
             overrides[key] = getattr(args, key)
     if getattr(args, "envs", None):
         overrides["actor_envs"] = args.envs
-    saved = Path(args.out) / "config.toml"
-    path = args.config or (saved if args.resume and saved.is_file() else None)
-    return load_config(path, overrides)
+    return run_config(args.config, args.out, args.resume, overrides)
 
 
-def _print_summary(summary: dict) -> None:
-    print(
-        f"done: {summary['frames']:,} frames in {summary['wall_seconds']:.0f} s ({summary['frames_per_second']:,.0f} "
-        f"frames/s), {summary['updates']:,} updates; checkpoint {summary['checkpoint']}"
+def _learner_spec(args, listen: tuple[str, ...]) -> LearnerSpec:
+    return LearnerSpec(
+        config=_run_config(args),
+        scenes=args.scenes,
+        out=Path(args.out),
+        goals=args.goals,
+        run=args.run,
+        listen=listen,
+        resume=args.resume,
+        zenoh_config=args.zenoh_config,
     )
-    if "policy_lag" in summary and summary["policy_lag"]["mean"] is not None:
-        lag, latency = summary["policy_lag"], summary["weight_latency_ms"]
-        print(
-            f"  policy lag min/mean/max {lag['min']:.0f}/{lag['mean']:.1f}/{lag['max']:.0f} versions; dropped "
-            f"{sum(summary['dropped'].values())}, rejected {sum(summary['rejected'].values())}; "
-            f"{summary['bytes_per_frame']:,.0f} bytes/frame received"
-            + (
-                f"; weights reach actors in {latency['p50']:.0f} ms (p50), {latency['p99']:.0f} ms (p99)"
-                if latency
-                else ""
-            )
-        )
-    for task in summary["tasks"]:
-        if task["episodes"]:
-            print(
-                f"  {task['scene']}:{task['goal']}  mean length {task['mean_length_last_100']:.1f} over "
-                f"{task['episodes']} episodes, shortest {task['mean_shortest_last_100']:.1f}"
-            )
 
 
 def cmd_train(args) -> int:
     """Train an agent in this process with Hogwild worker threads."""
-    from common.training.config import training_tasks
     from common.training.hogwild import HogwildTrainer
 
     config = _run_config(args)
@@ -232,9 +150,10 @@ def cmd_train(args) -> int:
     trainer = HogwildTrainer(config, scenes, tasks, args.out, resume=args.resume)
     print(
         f"training {config.agent} on {len(tasks)} tasks in {len(scenes)} scenes with {config.workers} workers x "
-        f"{config.envs_per_worker} envs; run folder {args.out}"
+        f"{config.envs_per_worker} envs; run folder {args.out}",
+        flush=True,
     )
-    _print_summary(trainer.run(log=lambda line: print(line, flush=True)))
+    print("\n".join(summary_lines(trainer.run())))
     return 0
 
 
@@ -242,18 +161,8 @@ def cmd_learner(args) -> int:
     """The parameter-server learner: a Zenoh router that applies actors' updates and publishes weights."""
     from learner.parameter_server import run_learner
 
-    summary = run_learner(
-        _run_config(args),
-        args.scenes,
-        args.out,
-        args.goals,
-        args.run,
-        args.listen or [DEFAULT_ENDPOINT],
-        args.resume,
-        args.zenoh_config,
-        log=lambda line: print(line, flush=True),
-    )
-    _print_summary(summary)
+    summary = run_learner(_learner_spec(args, tuple(args.listen or [DEFAULT_ENDPOINT])))
+    print("\n".join(summary_lines(summary)))
     return 0
 
 
@@ -262,16 +171,17 @@ def cmd_actor(args) -> int:
     from actor.worker import run_actor
 
     run_actor(
-        args.connect,
-        args.envs,
-        args.mode,
-        args.run,
-        args.name,
-        args.scenes,
-        args.by_value,
-        args.zenoh_config,
-        args.threads,
-        log=lambda line: print(line, flush=True),
+        ActorSpec(
+            connect=tuple(args.connect),
+            envs=args.envs,
+            mode=args.mode,
+            run=args.run,
+            name=args.name,
+            scene_dirs=tuple(args.scenes),
+            by_value=args.by_value,
+            zenoh_config=args.zenoh_config,
+            threads=args.threads,
+        )
     )
     return 0
 
@@ -280,21 +190,8 @@ def cmd_launch(args) -> int:
     """A learner and N actors on this machine."""
     from deploy.launch import launch
 
-    config = _run_config(args)
-    summary = launch(
-        config,
-        args.scenes,
-        args.out,
-        args.actors,
-        args.goals,
-        args.listen,
-        args.run,
-        args.resume,
-        args.zenoh_config,
-        dashboard=args.dashboard,
-        log=lambda line: print(line, flush=True),
-    )
-    _print_summary(summary)
+    summary = launch(_learner_spec(args, tuple(args.listen or ())), args.actors, dashboard=args.dashboard)
+    print("\n".join(summary_lines(summary)))
     return 0
 
 
@@ -309,7 +206,8 @@ def cmd_dashboard(args) -> int:
     # ignored (a background job), and neither orphans the rerun viewer process
     signal.signal(signal.SIGTERM, stop)
     signal.signal(signal.SIGINT, stop)
-    viewer = start_viewer(Path(args.run) if args.run else None, args.connect, True if args.web else None, args.web_port)
+    run = Path(args.run_dir) if args.run_dir else None
+    viewer = start_viewer(run, args.connect, True if args.web else None, args.web_port)
     try:
         return viewer.wait()
     except KeyboardInterrupt:
@@ -325,24 +223,17 @@ def cmd_plot(args) -> int:
     return 0
 
 
-def _zero_shot_options(args) -> dict:
-    return {
-        "goals_per_scene": args.goals_per_scene,
-        "episodes": args.episodes,
-        "max_steps": args.max_steps,
-        "greedy": args.greedy,
-        "batch": args.batch,
-        "seed": args.seed,
-    }
+def _zero_shot_options(args) -> ZeroShotOptions:
+    return ZeroShotOptions(args.goals_per_scene, args.episodes, args.max_steps, args.greedy, args.batch, args.seed)
 
 
 def cmd_eval_zero_shot(args) -> int:
     """Zero-shot success of a checkpoint on every (or a sample of) goal state, from random starts."""
-    from common.evaluation.report import zero_shot
+    from common.evaluation.zero_shot import zero_shot
 
     scenes = [load_scene(p) for p in scene_paths(args.scenes)]
     start = time.perf_counter()
-    summary, table = zero_shot(args.checkpoint, scenes, Path(args.out), **_zero_shot_options(args))
+    summary, table = zero_shot(args.checkpoint, scenes, Path(args.out), _zero_shot_options(args))
     print(table)
     print(
         f"{summary['overall']['all']['episodes']:,} episodes in {time.perf_counter() - start:.0f} s; wrote "
@@ -366,7 +257,6 @@ def cmd_report(args) -> int:
         [d.strip() for d in args.distances.split(",")],
         args.finetune_per_agent,
         args.jobs,
-        log=lambda line: print(line, flush=True),
     )
     print(f"wrote {path}")
     return 0
@@ -377,16 +267,8 @@ def cmd_eval_finetune(args) -> int:
     from common.evaluation.finetune import finetune, plot_curves, read_curves
 
     scenes = [load_scene(p) for p in scene_paths(args.scenes)]
-    path = finetune(
-        args.checkpoint,
-        scenes,
-        args.frames,
-        args.out,
-        args.trials,
-        [d.strip() for d in args.distances.split(",")],
-        _set_overrides(args.set),
-        log=lambda line: print(line, flush=True),
-    )
+    distances = [d.strip() for d in args.distances.split(",")]
+    path = finetune(args.checkpoint, scenes, args.frames, args.out, args.trials, distances, parse_overrides(args.set))
     plot = plot_curves(read_curves([path]), Path(args.out) / "finetune.png")
     print(f"wrote {path} and {plot}")
     return 0
@@ -396,7 +278,6 @@ def cmd_pretrain(args) -> int:
     """Algorithm 11: pre-train phi (autoencoder with dynamics losses) and omega on expert rollouts."""
     from common.agents.pretrain import pretrain
     from common.training.checkpoint import save_checkpoint
-    from common.training.config import training_tasks
 
     scenes = [load_scene(p) for p in scene_paths(args.scenes)]
     tasks = training_tasks(args.goals, scenes)
@@ -414,7 +295,7 @@ def _add_run_options(parser: argparse.ArgumentParser, out: str, agent_required: 
     parser.add_argument(
         "--agent",
         required=agent_required,
-        choices=AGENTS,
+        choices=AGENT_NAMES,
         help="which agent" + ("" if agent_required else " (default: the config's, else zhu)"),
     )
     parser.add_argument("--scenes", required=True, help="folder of scene dumps, or one file")
@@ -539,7 +420,7 @@ def build_parser() -> argparse.ArgumentParser:
         help=f"the learner's endpoint, e.g. {DEFAULT_ENDPOINT} (repeatable)",
     )
     actor.add_argument("--envs", type=int, help="tasks stepped at once (default: the run's actor_envs)")
-    actor.add_argument("--mode", choices=["gradients", "rollouts"], help="what to push (default: the run's mode)")
+    actor.add_argument("--mode", choices=ACTOR_MODES, help="what to push (default: the run's mode)")
     actor.add_argument("--run", help="run name (default: the only run on the router)")
     actor.add_argument("--name", help="actor name (default: HOST-PID)")
     actor.add_argument(
@@ -566,11 +447,11 @@ def build_parser() -> argparse.ArgumentParser:
     _add_service_options(launch)
     launch.add_argument("--actors", type=int, default=2, help="actor processes")
     launch.add_argument("--envs", type=int, help="tasks per actor (config key actor_envs)")
-    launch.add_argument("--mode", choices=["gradients", "rollouts"], help="what actors push (config key mode)")
+    launch.add_argument("--mode", choices=ACTOR_MODES, help="what actors push (config key mode)")
     launch.add_argument(
         "--dashboard",
         action="store_true",
-        help="also open the rerun dashboard for the run (usfnav dashboard --run OUT)",
+        help="also open the rerun dashboard for the run (usfnav dashboard OUT)",
     )
     launch.set_defaults(func=cmd_launch)
 
@@ -578,14 +459,14 @@ def build_parser() -> argparse.ArgumentParser:
         "dashboard",
         help="open the live rerun dashboard of a run, or a finished run's recording",
         description="Open the rerun viewer with the dashboard layout (scene maps with trajectories, what the traced "
-        "agents see, per-goal curves, learner curves, the fleet). With --run, it connects to the run's "
-        "live rerun server when the run is going (RUN/dashboard.json), else opens RUN/dashboard*.rrd. "
+        "agents see, per-goal curves, learner curves, the fleet). Given a run folder, it connects to the run's "
+        "live rerun server when the run is going (RUN_DIR/dashboard.json), else opens RUN_DIR/dashboard*.rrd. "
         "The native viewer opens where there is a display; elsewhere, or with --web, the web viewer is "
         "served on 127.0.0.1 and its address printed. Ctrl-C closes it. See docs/dashboard.md.",
         formatter_class=fmt,
     )
     where = board.add_mutually_exclusive_group(required=True)
-    where.add_argument("--run", help="run folder of usfnav train, learner or launch")
+    where.add_argument("run_dir", nargs="?", metavar="RUN_DIR", help="run folder of usfnav train, learner or launch")
     where.add_argument(
         "--connect", metavar="ENDPOINT", help="a rerun server: rerun+http://HOST:PORT/proxy or HOST:PORT"
     )
@@ -629,7 +510,8 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate = sub.add_parser(
         "eval",
         help="evaluate a checkpoint with the thesis's protocols",
-        description="Evaluations of trained checkpoints (SPEC section 6).",
+        description="Evaluations of trained checkpoints: the thesis's zero-shot and fine-tuning protocols "
+        "(Tables 7.1 and 8.1, Figs. 7.3 and 8.5; docs/evaluation.md).",
         formatter_class=fmt,
     )
     eval_sub = evaluate.add_subparsers(dest="eval_command", required=True, metavar="PROTOCOL")
@@ -795,6 +677,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    configure_logging()
     try:
         return args.func(args)
     except USER_ERRORS as exc:

@@ -1,0 +1,16 @@
+"""The record of one finished training episode: what the collector reports, the trainer's statistics keep,
+an actor's stats message carries, the dashboard draws and metrics.jsonl stores."""
+
+from __future__ import annotations
+
+import dataclasses
+
+
+@dataclasses.dataclass(frozen=True)
+class Episode:
+    scene: int  # index of the scene in the run's scene list
+    goal: int  # the goal's state id in that scene
+    length: int  # steps taken
+    shortest: int  # shortest-path length from the episode's start to the goal
+    reward: float  # the episode's summed reward
+    max_value: float  # the highest value the acting policy predicted in the episode (-inf: none)

@@ -1,0 +1,98 @@
+"""A run folder: the name of every file a run writes, how each is written, and the names derived from it.
+
+`usfnav train`, `learner` and `launch` write the same layout, so every tool that reads a run (resume,
+report, dashboard, plot) finds its files here. A leaf module: it imports nothing of the project.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import re
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+CONFIG = "config.toml"  # the run's hyperparameters, as it ran
+CHECKPOINT = "checkpoint.pt"  # weights, optimiser statistics, counters (common/training/checkpoint.py)
+SUMMARY = "summary.json"  # written when the run ends
+LEARNER_READY = "learner.json"  # a distributed learner's endpoints, run name and incarnation, once it listens
+METRICS = "metrics.jsonl"  # every scalar and finished episode, one JSON object a line
+DASHBOARD_SERVER = "dashboard.json"  # where a live run's rerun server is, for `usfnav dashboard`
+RECORDING = "dashboard.rrd"  # the rerun recording; each --resume adds dashboard-<k>.rrd
+
+
+@dataclasses.dataclass(frozen=True)
+class RunFolder:
+    path: Path
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "path", Path(self.path))
+
+    @property
+    def config(self) -> Path:
+        return self.path / CONFIG
+
+    @property
+    def checkpoint(self) -> Path:
+        return self.path / CHECKPOINT
+
+    @property
+    def summary(self) -> Path:
+        return self.path / SUMMARY
+
+    @property
+    def learner_ready(self) -> Path:
+        return self.path / LEARNER_READY
+
+    @property
+    def metrics(self) -> Path:
+        return self.path / METRICS
+
+    @property
+    def dashboard_server(self) -> Path:
+        return self.path / DASHBOARD_SERVER
+
+    def recordings(self) -> list[Path]:
+        """The run's recordings: dashboard.rrd, then one more per --resume."""
+        return sorted(self.path.glob("dashboard*.rrd"), key=lambda p: (len(p.name), p.name))
+
+    def new_recording(self) -> Path:
+        """The next recording file: dashboard.rrd, else the first free dashboard-<k>.rrd."""
+        path, k = self.path / RECORDING, 1
+        while path.exists():
+            path, k = self.path / f"dashboard-{k}.rrd", k + 1
+        return path
+
+    @property
+    def default_run_name(self) -> str:
+        """The folder's name, made into a valid key chunk: runs in different folders get different keys."""
+        return re.sub(r"[^A-Za-z0-9_.-]", "-", self.path.resolve().name)[:64] or "run"
+
+    def recording_id(self, run: str) -> str:
+        """The same for every process of a run, and across --resume; different for runs in other folders."""
+        return f"{run}-{hashlib.sha1(str(self.path.resolve()).encode()).hexdigest()[:8]}"
+
+
+def atomic_write(path: str | Path, write: Callable[[Path], Any]) -> Path:
+    """`write(partial)` fills PATH.partial, which then replaces PATH in one rename: a crash mid-write leaves
+    the previous file (or none) under the real name, never half of one. A failed write leaves no partial."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    partial = path.with_name(path.name + ".partial")
+    try:
+        write(partial)
+        os.replace(partial, path)
+    finally:
+        partial.unlink(missing_ok=True)
+    return path
+
+
+def write_text_atomically(path: str | Path, text: str) -> Path:
+    return atomic_write(path, lambda partial: partial.write_text(text))
+
+
+def write_json_atomically(path: str | Path, value: Any) -> Path:
+    return write_text_atomically(path, json.dumps(value, indent=2))
