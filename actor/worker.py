@@ -297,9 +297,7 @@ class Actor:
     def encode_update(self, keys: Keys, rollout) -> bytes:
         """What this actor pushes for one rollout: its gradients, or the rollout itself."""
         if self.mode == GRADIENTS:
-            update = compute_update(
-                self.net, rollout, self.env.feature_table, self.config, self.config.loss_weights, self.beta
-            )
+            update = compute_update(self.net, rollout, self.env.feature_table, self.config, self.beta)
             named = {name: g for (name, _), g in zip(self.net.named_parameters(), update.grads) if g is not None}
             gradient = Gradient(
                 self.name, self.incarnation, self.version, update.frames, update.kl, update.losses, named

@@ -6,6 +6,7 @@ import argparse
 import signal
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 from common.addresses import DEFAULT_ENDPOINT
@@ -353,20 +354,28 @@ class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
         return super()._get_help_string(action)
 
 
+def _command(parent, name: str, func: Callable[[argparse.Namespace], int] | None = None, **texts: str):
+    """A command (or a group of them) with the project's help formatting, run by `func`."""
+    parser = parent.add_parser(name, formatter_class=_HelpFormatter, **texts)
+    if func is not None:
+        parser.set_defaults(func=func)
+    return parser
+
+
 def build_parser() -> argparse.ArgumentParser:
-    fmt = _HelpFormatter
     parser = argparse.ArgumentParser(
         prog="usfnav",
         description="Distributed deep RL for target-driven visual navigation (Universal Successor Features agents).",
-        formatter_class=fmt,
+        formatter_class=_HelpFormatter,
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    demo = sub.add_parser(
+    demo = _command(
+        sub,
         "demo",
         help="the main job: build the tiny preset and train on it with a local learner and actors",
         description=cmd_demo.__doc__,
-        formatter_class=fmt,
+        func=cmd_demo,
     )
     demo.add_argument("--out", default="runs/demo", help="folder for the scenes (OUT/scenes) and the run (OUT/run)")
     demo.add_argument("--seed", type=int, default=0, help="scene and training seed")
@@ -377,40 +386,40 @@ def build_parser() -> argparse.ArgumentParser:
         help="training time (it stops earlier once every goal is within 1.5x of its shortest path)",
     )
     demo.add_argument("--actors", type=int, default=2, help="actor processes")
-    demo.set_defaults(func=cmd_demo)
 
-    train = sub.add_parser(
+    train = _command(
+        sub,
         "train",
         help="train an agent in one process (Hogwild worker threads)",
         description="Train an agent on scene dumps with Hogwild A3C workers in this process. Hyperparameters come "
         "from --config (TOML; see deploy/configs/) and --set overrides; the config, checkpoints "
         "(checkpoint.pt) and summary.json go to --out.",
-        formatter_class=fmt,
+        func=cmd_train,
     )
     _add_run_options(train, "runs/train", agent_required=True)
-    train.set_defaults(func=cmd_train)
 
-    learner = sub.add_parser(
+    learner = _command(
+        sub,
         "learner",
         help="the parameter-server learner of a distributed run (a Zenoh router)",
         description="Serve a distributed run: a Zenoh router listening on --listen that registers actors, applies "
         "their gradients (or learns from their rollouts) Hogwild-style with the shared RMSProp, and "
         "publishes versioned weights. Writes config.toml, learner.json (endpoint, run name), periodic "
         "checkpoints and summary.json to --out. See docs/protocol.md and deploy/README.md.",
-        formatter_class=fmt,
+        func=cmd_learner,
     )
     _add_run_options(learner, "runs/learner", agent_required=False)
     _add_service_options(learner)
-    learner.set_defaults(func=cmd_learner)
 
-    actor = sub.add_parser(
+    actor = _command(
+        sub,
         "actor",
         help="an actor of a distributed run: acts in the env, pushes updates",
         description="Connect to a learner (retrying while it is away), register, fetch weights, and act in N tasks "
         "with batched inference, pushing gradients (distributed A3C) or rollouts. Survives learner "
         "restarts. The agent, scenes and tasks come from the learner; scene files are found by content "
         "at the learner's paths or in --scenes.",
-        formatter_class=fmt,
+        func=cmd_actor,
     )
     actor.add_argument(
         "--connect",
@@ -433,15 +442,15 @@ def build_parser() -> argparse.ArgumentParser:
     actor.add_argument("--by-value", action="store_true", help="rollouts carry feature vectors instead of state ids")
     actor.add_argument("--threads", type=int, default=1, help="torch threads")
     actor.add_argument("--zenoh-config", help="a Zenoh json5 config to start from (see deploy/zenoh/)")
-    actor.set_defaults(func=cmd_actor)
 
-    launch = sub.add_parser(
+    launch = _command(
+        sub,
         "launch",
         help="the main job: a learner and N actor processes on this machine",
         description="Start a learner and N actors (spawned processes) on this machine and train until --frames, "
         "--minutes or the config's target; Ctrl-C stops everything cleanly. Prints and writes the same "
         "summary.json as usfnav train.",
-        formatter_class=fmt,
+        func=cmd_launch,
     )
     _add_run_options(launch, "runs/launch", agent_required=False)
     _add_service_options(launch)
@@ -453,9 +462,9 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="also open the rerun dashboard for the run (usfnav dashboard OUT)",
     )
-    launch.set_defaults(func=cmd_launch)
 
-    board = sub.add_parser(
+    board = _command(
+        sub,
         "dashboard",
         help="open the live rerun dashboard of a run, or a finished run's recording",
         description="Open the rerun viewer with the dashboard layout (scene maps with trajectories, what the traced "
@@ -463,7 +472,7 @@ def build_parser() -> argparse.ArgumentParser:
         "live rerun server when the run is going (RUN_DIR/dashboard.json), else opens RUN_DIR/dashboard*.rrd. "
         "The native viewer opens where there is a display; elsewhere, or with --web, the web viewer is "
         "served on 127.0.0.1 and its address printed. Ctrl-C closes it. See docs/dashboard.md.",
-        formatter_class=fmt,
+        func=cmd_dashboard,
     )
     where = board.add_mutually_exclusive_group(required=True)
     where.add_argument("run_dir", nargs="?", metavar="RUN_DIR", help="run folder of usfnav train, learner or launch")
@@ -474,28 +483,28 @@ def build_parser() -> argparse.ArgumentParser:
         "--web", action="store_true", help="serve the web viewer on 127.0.0.1 even where there is a display"
     )
     board.add_argument("--web-port", type=int, default=9090, help="the web viewer's HTTP port (a free one if taken)")
-    board.set_defaults(func=cmd_dashboard)
 
-    plot = sub.add_parser(
+    plot = _command(
+        sub,
         "plot",
         help="draw a run's per-goal training curves as a PNG",
         description="Read RUN/metrics.jsonl and draw, per scene, the episode length (optimal dashed), episode reward "
         "and max value of each training goal against frames, like the thesis's Figs. 4.2 and 4.3.",
-        formatter_class=fmt,
+        func=cmd_plot,
     )
     plot.add_argument("run", help="run folder")
     plot.add_argument("--out", help="PNG path (default: RUN/curves.png)")
     plot.add_argument("--smooth", type=int, default=20, help="mean over this many episodes")
-    plot.set_defaults(func=cmd_plot)
 
-    pre = sub.add_parser(
+    pre = _command(
+        sub,
         "pretrain",
         help="pre-train phi and omega for usf-ma and usf-hybrid (Algorithm 11)",
         description="Collect every shortest path from every start to each training goal, then train the "
         "convolutional autoencoder (reconstruction + forward- + inverse-dynamics losses, Eq. 6.4) and "
         "the omega network (reward regression, Eq. 6.6) on them with Adam. usf-ma and usf-hybrid load "
         "the file: usfnav train --agent usf-ma --set pretrained=FILE.",
-        formatter_class=fmt,
+        func=cmd_pretrain,
     )
     pre.add_argument("--scenes", required=True, help="folder of scene dumps with observations, or one file")
     pre.add_argument("--out", required=True, help="file to write (e.g. runs/pretrained.pt)")
@@ -505,17 +514,17 @@ def build_parser() -> argparse.ArgumentParser:
     pre.add_argument("--batch", type=int, default=64, help="transitions per step")
     pre.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate")
     pre.add_argument("--seed", type=int, default=0)
-    pre.set_defaults(func=cmd_pretrain)
 
-    evaluate = sub.add_parser(
+    evaluate = _command(
+        sub,
         "eval",
         help="evaluate a checkpoint with the thesis's protocols",
         description="Evaluations of trained checkpoints: the thesis's zero-shot and fine-tuning protocols "
         "(Tables 7.1 and 8.1, Figs. 7.3 and 8.5; docs/evaluation.md).",
-        formatter_class=fmt,
     )
     eval_sub = evaluate.add_subparsers(dest="eval_command", required=True, metavar="PROTOCOL")
-    zero = eval_sub.add_parser(
+    zero = _command(
+        eval_sub,
         "zero-shot",
         help="success rate, length, SPL and collisions on every goal state",
         description="Every state of every scene as a goal (or --goals-per-scene of them), --episodes random starts "
@@ -523,15 +532,15 @@ def build_parser() -> argparse.ArgumentParser:
         "actions unless --greedy. Batched: one forward pass acts for up to --batch episodes. Writes "
         "episodes.csv, goals.csv, table.md (laid out like the thesis's Table 7.1) and summary.json, with "
         "training goals reported apart from unseen ones.",
-        formatter_class=fmt,
+        func=cmd_eval_zero_shot,
     )
     zero.add_argument("--checkpoint", required=True, help="checkpoint.pt of a run")
     zero.add_argument("--scenes", required=True, help="the scene dumps it was trained on (same content and order)")
     zero.add_argument("--out", default="runs/eval/zero-shot", help="output folder")
     _add_zero_shot_options(zero)
-    zero.set_defaults(func=cmd_eval_zero_shot)
 
-    tune = eval_sub.add_parser(
+    tune = _command(
+        eval_sub,
         "finetune",
         help="fine-tuning transfer to new goals at distance 1, 2, 4 and random",
         description="For each of --trials fixed seeds (the same for every agent) and each distance, pick a new goal "
@@ -539,7 +548,7 @@ def build_parser() -> argparse.ArgumentParser:
         "checkpoint on it for --frames frames with the in-process trainer, and log episode length "
         "against frames. Writes curves.csv and finetune.png (mean episode length against frames, one "
         "standard deviation shaded, one panel per distance, like the thesis's Fig. 7.3).",
-        formatter_class=fmt,
+        func=cmd_eval_finetune,
     )
     tune.add_argument("--checkpoint", required=True, help="checkpoint.pt of a run")
     tune.add_argument("--scenes", required=True, help="the scene dumps it was trained on")
@@ -554,9 +563,9 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="KEY=VALUE",
         help="override a training setting for fine-tuning, e.g. --set envs_per_worker=16",
     )
-    tune.set_defaults(func=cmd_eval_finetune)
 
-    rep = sub.add_parser(
+    rep = _command(
+        sub,
         "report",
         help="zero-shot and fine-tuning results of several checkpoints in one markdown report",
         description="Run (or collect, when OUT/<run>/<protocol>/ already holds results made with the same settings) "
@@ -564,7 +573,7 @@ def build_parser() -> argparse.ArgumentParser:
         "OUT/report.md: per agent, the zero-shot figures as mean +- standard deviation over its "
         "checkpoints (seeds) next to a uniformly random policy on the same episodes, a success plot, "
         "each checkpoint's table, and the fine-tuning plot and table of all of them.",
-        formatter_class=fmt,
+        func=cmd_report,
     )
     rep.add_argument(
         "checkpoints", nargs="+", metavar="CKPT", help="checkpoint.pt files (labelled by their run folder)"
@@ -593,34 +602,34 @@ def build_parser() -> argparse.ArgumentParser:
         default=1,
         help="protocol runs at a time, each in its own process with its share of the cores",
     )
-    rep.set_defaults(func=cmd_report)
 
-    scenes = sub.add_parser(
+    scenes = _command(
+        sub,
         "scenes",
         help="inspect, generate and featurise scene dumps",
         description="Scene dumps in the AI2-THOR HDF5 layout (one row per grid location and heading).",
-        formatter_class=fmt,
     )
     scenes_sub = scenes.add_subparsers(dest="scenes_command", required=True, metavar="SUBCOMMAND")
 
-    info = scenes_sub.add_parser(
+    info = _command(
+        scenes_sub,
         "info",
         help="validate dumps and print what they hold",
         description="Validate each dump (keys, shapes, dtypes, index ranges) and print its states, extent, "
         "rotations, features, reachability and training goals. A bad file gets one line naming the file, "
         "key, expected and found value, and the exit code is 1.",
-        formatter_class=fmt,
+        func=cmd_scenes_info,
     )
     info.add_argument("files", nargs="+", metavar="FILE", help="scene .h5 files or folders of them")
-    info.set_defaults(func=cmd_scenes_info)
 
-    build = scenes_sub.add_parser(
+    build = _command(
+        scenes_sub,
         "build",
         help="generate furnished rooms rendered with MuJoCo",
         description="Generate procedural rooms (bathroom, bedroom, kitchen, living room) on a 0.5 m grid, render "
         "every state headless with MuJoCo (MUJOCO_GL=egl by default; osmesa also works) and write dumps "
         "in the public layout. The same seed gives identical files.",
-        formatter_class=fmt,
+        func=cmd_scenes_build,
     )
     build.add_argument(
         "--preset",
@@ -647,31 +656,30 @@ def build_parser() -> argparse.ArgumentParser:
     )
     build.add_argument("--weights", help="local ResNet-50 ImageNet weights for --extractor resnet50")
     build.add_argument("--jobs", type=int, default=None, help="render processes (default: number of cores, at most 4)")
-    build.set_defaults(func=cmd_scenes_build)
 
-    feats = scenes_sub.add_parser(
+    feats = _command(
+        scenes_sub,
         "features",
         help="recompute resnet_feature from a dump's observations",
         description="Replace a dump's resnet_feature with another extractor's output (one sample per state) and "
         "record the extractor in the file's attributes.",
-        formatter_class=fmt,
+        func=cmd_scenes_features,
     )
     feats.add_argument("files", nargs="+", metavar="FILE", help="scene .h5 files or folders of them")
     feats.add_argument("--extractor", choices=EXTRACTORS, default=DEFAULT_EXTRACTOR, help="feature extractor")
     feats.add_argument("--weights", help="local ResNet-50 ImageNet weights for --extractor resnet50")
-    feats.set_defaults(func=cmd_scenes_features)
 
-    preview = scenes_sub.add_parser(
+    preview = _command(
+        scenes_sub,
         "preview",
         help="save a contact sheet of a dump's first-person frames",
         description="Save a PNG of first-person frames from evenly spread states, cycling through headings.",
-        formatter_class=fmt,
+        func=cmd_scenes_preview,
     )
     preview.add_argument("file", help="scene .h5 file")
     preview.add_argument("--out", required=True, help="PNG path")
     preview.add_argument("--count", type=int, default=8, help="number of frames")
     preview.add_argument("--width", type=int, default=200, help="width of each frame in the sheet")
-    preview.set_defaults(func=cmd_scenes_preview)
     return parser
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import dataclasses
+import functools
 import multiprocessing
 import os
 from collections.abc import Iterator
@@ -102,31 +103,7 @@ def _version() -> str:
         return "0+unknown"
 
 
-def _write_scene(
-    path: Path,
-    spec: SceneSpec,
-    layout: Layout,
-    graph: StateGraph,
-    goals: np.ndarray,
-    chunks: Iterator,
-    size: tuple[int, int],
-    samples: int,
-    extractor_name: str,
-    seed: int,
-    preset: str,
-    progress: tqdm,
-) -> None:
-    # a crash never leaves a half-written scene under the real name
-    atomic_write(
-        path,
-        lambda partial: _fill(
-            partial, spec, layout, graph, goals, chunks, size, samples, extractor_name, seed, preset, progress
-        ),
-    )
-
-
 def _fill(
-    partial: Path,
     spec: SceneSpec,
     layout: Layout,
     graph: StateGraph,
@@ -138,6 +115,7 @@ def _fill(
     seed: int,
     preset: str,
     progress: tqdm,
+    partial: Path,
 ) -> None:
     import mujoco
 
@@ -231,20 +209,9 @@ def build_preset(
             ]
             path = out / f"{spec.name}.h5"
             progress.set_postfix_str(spec.name)
-            _write_scene(
-                path,
-                spec,
-                layout,
-                graph,
-                goals,
-                pool.map(_render_chunk, tasks),
-                size,
-                samples,
-                extractor_name,
-                seed,
-                preset,
-                progress,
-            )
+            chunks = pool.map(_render_chunk, tasks)
+            scene = (spec, layout, graph, goals, chunks, size, samples, extractor_name, seed, preset, progress)
+            atomic_write(path, functools.partial(_fill, *scene))  # a crash never leaves half a scene under its name
             load_scene(path)  # every written file must pass the same validation as a user's dump
             paths.append(path)
     return paths

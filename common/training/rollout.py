@@ -20,7 +20,6 @@ import torch
 from common.agents.losses import (
     LossTargets,
     LossTerms,
-    LossWeights,
     discounted_returns,
     successor_returns,
     vtrace_targets,
@@ -180,7 +179,6 @@ def rollout_loss(
     rollout: Rollout,
     feature_table: np.ndarray | None,
     config: TrainConfig,
-    weights: LossWeights,
     beta: float = 0.0,
     vtrace: bool = False,
 ) -> LossTerms:
@@ -236,7 +234,7 @@ def rollout_loss(
         gamma=gamma,
         beta=beta,
     )
-    return agent.loss(out, targets, weights)
+    return agent.loss(out, targets, config.loss_weights)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -254,13 +252,12 @@ def compute_update(
     rollout: Rollout,
     feature_table: np.ndarray | None,
     config: TrainConfig,
-    weights: LossWeights,
     beta: float = 0.0,
     vtrace: bool = False,
 ) -> Update:
     """Per-tensor clipped gradients of `rollout_loss` with respect to `net`'s parameters (None where a
     parameter took no part, such as another scene's branch)."""
-    loss = rollout_loss(net, rollout, feature_table, config, weights, beta, vtrace)
+    loss = rollout_loss(net, rollout, feature_table, config, beta, vtrace)
     net.zero_grad(set_to_none=True)
     loss.total.backward()
     grads = clip_per_tensor([p.grad for p in net.parameters()], config.grad_clip)

@@ -77,7 +77,6 @@ class TrainingState:
         # set to a list to keep (frames, length, shortest) per episode
         self.curve: list[tuple[int, int, int]] | None = None
         self.telemetry: RunTelemetry | None = None
-        self.loss_weights = config.loss_weights
         if resume:
             self.restore(self.folder.checkpoint)
 
@@ -114,7 +113,7 @@ class TrainingState:
     ) -> int:
         """One learning step from one rollout, as the trainer's workers and the learner's appliers take it:
         the gradients of `local` (synced before) on the rollout, applied to the shared parameters."""
-        update = compute_update(local, rollout, feature_table, self.config, self.loss_weights, self.beta, vtrace)
+        update = compute_update(local, rollout, feature_table, self.config, self.beta, vtrace)
         return self.apply_update(update)
 
     # --- telemetry: the dashboard's recording and metrics.jsonl ----------------------------------
