@@ -1,10 +1,12 @@
-"""Training frames/s: the reference design against batched acting, side by side in one run.
+"""Training frames/s: the reference design against batched acting, in float32 and in bfloat16, side by
+side in one run.
 
     python bench/train_throughput.py --scenes scenes/thesis [--agent zhu] [--seconds 60]
 
 Reference design: one task per Hogwild worker thread (20 workers for the thesis preset's 20 goals),
-batch-1 acting, 5-step gradients. Batched: 2 workers, each stepping 16 tasks in the vector env and taking
-one gradient over 5 x 16 frames. Both use the same trainer; only the config differs.
+batch-1 acting, 5-step gradients, float32. Batched: 2 workers, each stepping 16 tasks in the vector env and
+taking one gradient over 5 x 16 frames, once in float32 and once with the networks in bfloat16 (config
+`precision`; float32 master weights). All use the same trainer; only the config differs.
 """
 
 from __future__ import annotations
@@ -37,11 +39,21 @@ def main() -> None:
     tasks = [(i, g) for i, s in enumerate(scenes) for g in s.training_goals]
     runs = {
         "reference (1 task/worker, batch-1 acting)": measure(
-            args.agent, scenes, tasks, args.seconds, workers=len(tasks), envs_per_worker=1, tasks_per_worker=1
+            args.agent,
+            scenes,
+            tasks,
+            args.seconds,
+            workers=len(tasks),
+            envs_per_worker=1,
+            tasks_per_worker=1,
+            precision="fp32",
         ),
-        "batched (2 workers x 16 envs)": measure(
-            args.agent, scenes, tasks, args.seconds, workers=2, envs_per_worker=16, tasks_per_worker=0
-        ),
+        **{
+            f"batched (2 workers x 16 envs), {precision}": measure(
+                args.agent, scenes, tasks, args.seconds, workers=2, envs_per_worker=16, precision=precision
+            )
+            for precision in ("fp32", "bf16")
+        },
     }
     base = None
     print(f"agent {args.agent}, {len(tasks)} tasks in {len(scenes)} scenes, {args.seconds:.0f} s each")

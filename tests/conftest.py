@@ -14,6 +14,9 @@ import numpy as np
 import pytest
 
 os.environ.setdefault("MUJOCO_GL", "egl")
+# pytest runs one test process per core (xdist), so each of them and every process a test starts computes on
+# one thread: two OpenMP teams spinning on two cores slowed one fine-tuning test from 20 s to 5 minutes
+os.environ.setdefault("OMP_NUM_THREADS", "1")
 # the rerun binary keeps its settings (analytics, first-run banner) under XDG folders: not the user's in tests
 _RERUN_HOME = tempfile.mkdtemp(prefix="usfnav-tests-xdg-")
 atexit.register(shutil.rmtree, _RERUN_HOME, ignore_errors=True)
@@ -71,6 +74,12 @@ def write_dump(path: Path, arrays: dict[str, np.ndarray], drop: tuple[str, ...] 
             if key not in drop:
                 f.create_dataset(key, data=value)
     return path
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """The learning tests first: each keeps both cores busy for minutes, and a long test started last would
+    leave the other test process idle at the end of the run."""
+    items.sort(key=lambda item: item.get_closest_marker("learning") is None)
 
 
 @pytest.fixture(scope="session")

@@ -233,3 +233,31 @@ def test_an_agent_is_one_row_and_its_network(monkeypatch, tiny_dir, tmp_path):
     assert set(checkpoint["model"]) == {"head.weight", "head.bias"}
     evaluated, _ = zero_shot(tmp_path / "run" / "checkpoint.pt", scenes, tmp_path / "eval", ZeroShotOptions(2, 2, 20))
     assert evaluated["overall"]["all"]["episodes"] > 0
+
+
+@pytest.mark.parametrize("agent", ["zhu", "sfdp", "vusfa"])
+def test_bfloat16_gradients_point_where_float32_gradients_do(agent, tiny_dir):
+    """The same rollout's update in both precisions: every tensor's gradient has the same direction within
+    rounding (cosine > 0.99), and the same parameters take part."""
+    from common.env.vector import VectorNavigationEnv
+    from common.scenes.format import load_scene
+    from common.training.config import load_config
+    from common.training.rollout import RolloutCollector, compute_update
+
+    scenes = [load_scene(p) for p in sorted(tiny_dir.glob("*.h5"))]
+    tasks = [(0, g) for g in scenes[0].training_goals]
+    configs = {p: load_config(None, {"agent": agent, "history": 1, "precision": p}) for p in ("fp32", "bf16")}
+    torch.manual_seed(0)
+    net = build_network(agent, scenes[0].feature_dim, 1, 1)
+    env = VectorNavigationEnv(scenes, [tasks[k % len(tasks)] for k in range(16)], history=1)
+    rollout = RolloutCollector(env, net, configs["fp32"], torch.device("cpu"), 0, lambda episode: None).collect()
+    updates = {}
+    for precision, config in configs.items():
+        torch.manual_seed(1)  # vusfa samples its goal code: the same noise in both
+        updates[precision] = compute_update(net, rollout, env.feature_table, config)
+    for (name, _), exact, rounded in zip(net.named_parameters(), updates["fp32"].grads, updates["bf16"].grads):
+        assert (exact is None) == (rounded is None), name
+        if exact is not None and exact.norm() > 1e-6:
+            cosine = torch.nn.functional.cosine_similarity(exact.flatten(), rounded.flatten(), dim=0)
+            assert cosine > 0.99, (name, float(cosine))
+    assert updates["fp32"].losses.keys() == updates["bf16"].losses.keys()

@@ -22,6 +22,9 @@ from common.dashboard.telemetry import actor_recorder
 from common.scenes.format import load_scene
 from tests.service import output, wait_for
 
+# one launch (the module's fixture) serves every test
+pytestmark = pytest.mark.xdist_group("dashboard")
+
 LAUNCH = (
     "--dashboard",
     "--actors",

@@ -19,10 +19,10 @@ from tests.service import Processes, alive, connect_observer, output, read_json,
 
 FAST = ["--set", "history=1", "--set", "status_seconds=1", "--set", "actor_envs=8"]
 # The agents issue's CI learning threshold (every training goal within 3x of its shortest path over its
-# last 100 episodes, history 1), with two actors of 16 envs each. Gradient mode runs at lr 0.001: at the
-# in-process tests' 0.002, a policy lag of about 3 versions (two actors) kept it from learning in 8
+# last 100 episodes, history 1), with two actors of 32 envs each. Gradient mode runs at lr 0.001: at the
+# in-process tests' 0.002, a policy lag of about 3 versions (two actors) kept it from learning in 7
 # minutes. Rollout mode keeps 0.002 with V-trace, one applier and two rollouts per learner gradient.
-# Measured: both reach the target in about 3.5 minutes on the 2-core machine (docs/benchmarks.md).
+# Measured alone on the 2-core machine: 2 min and 1.3 min (docs/benchmarks.md).
 LEARNING = {
     "gradients": ["--set", "lr=0.001"],
     "rollouts": ["--set", "lr=0.002", "--set", "appliers=1", "--set", "learner_batch=2"],
@@ -38,6 +38,7 @@ def processes(tmp_path):
         started.close()
 
 
+@pytest.mark.learning
 @pytest.mark.parametrize("mode", ["gradients", "rollouts"])
 def test_launch_learns_the_tiny_scene_through_the_distributed_path(mode, tiny_dir, tmp_path, processes):
     run = tmp_path / "run"
@@ -55,7 +56,7 @@ def test_launch_learns_the_tiny_scene_through_the_distributed_path(mode, tiny_di
         "--minutes",
         "7",
         "--envs",
-        "16",
+        "32",
         "--set",
         "history=1",
         "--set",

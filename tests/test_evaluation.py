@@ -15,6 +15,9 @@ from common.evaluation.zero_shot import episode_plan, expert_policy, random_poli
 from common.scenes.format import load_scene
 from tests.service import usfnav
 
+# one trained checkpoint (the module's fixture) serves every test
+pytestmark = pytest.mark.xdist_group("evaluation")
+
 
 def test_the_expert_reaches_every_goal_on_a_shortest_path(tiny_path):
     scene = load_scene(tiny_path)

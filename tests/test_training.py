@@ -157,11 +157,13 @@ def train_side_by_side(agents: list[str], tiny_dir, out, ratio: float, minutes: 
     return summaries
 
 
-# A random policy needs about 25x the shortest path on the tiny scene. Within CI's budget, zhu, sfdp and
-# vusfa get to 3x side by side on the 2 cores; the 1.5x takes each agent 7 to 30 minutes
-# (docs/agents.md has the measured runs) and runs under -m slow.
-def test_zhu_sfdp_and_vusfa_learn_the_tiny_scene(tiny_dir, tmp_path):
-    train_side_by_side(["zhu", "sfdp", "vusfa"], tiny_dir, tmp_path, ratio=3.0, minutes=12)
+# A random policy needs about 25x the shortest path on the tiny scene. Within CI's budget, sfdp and vusfa
+# get to 3x side by side, one core each, in the in-process trainer; zhu gets there through the distributed
+# path (tests/test_distributed.py), whose learner and actors take the same learning step. The 1.5x
+# takes each agent 7 to 30 minutes (docs/agents.md has the measured runs) and runs under -m slow.
+@pytest.mark.learning
+def test_sfdp_and_vusfa_learn_the_tiny_scene(tiny_dir, tmp_path):
+    train_side_by_side(["sfdp", "vusfa"], tiny_dir, tmp_path, ratio=3.0, minutes=12)
 
 
 # usf-ma is the agent of Ma et al. that the thesis could not train (section 6.1.3, Fig. 6.7); here too its

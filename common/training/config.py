@@ -13,6 +13,7 @@ from common.agents.losses import LossWeights
 from common.agents.registry import AgentSpec, agent_spec
 from common.run_folder import RunFolder
 from common.scenes.format import Scene
+from common.training.precision import PRECISIONS
 
 # what an actor pushes: its gradients (distributed A3C), or its rollouts for the learner to learn from
 GRADIENTS, ROLLOUTS = ACTOR_MODES = ("gradients", "rollouts")
@@ -49,6 +50,7 @@ class TrainConfig:
     status_seconds: float = 5.0
     checkpoint_seconds: float = 120.0
     device: str = "auto"
+    precision: str = "auto"  # the networks' number format: auto (bf16 where the hardware computes it fast), fp32, bf16
     # --- the distributed service: usfnav learner, actor and launch --------------------------------
     mode: str = GRADIENTS  # what actors push: one of ACTOR_MODES
     vtrace: bool = True  # rollouts: V-trace off-policy correction of the learner's returns (rho_bar = c_bar = 1)
@@ -72,6 +74,8 @@ class TrainConfig:
 
     def __post_init__(self):
         agent_spec(self.agent)
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"config: precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
         if self.mode not in ACTOR_MODES:
             raise ValueError(f"config: mode must be {' or '.join(ACTOR_MODES)}, got {self.mode!r}")
         for name in (

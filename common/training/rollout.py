@@ -24,10 +24,12 @@ from common.agents.losses import (
     successor_returns,
     vtrace_targets,
 )
+from common.agents.networks import AgentOutput
 from common.agents.optim import clip_per_tensor
 from common.env.episodes import Episode
 from common.env.vector import VectorNavigationEnv
 from common.training.config import TrainConfig
+from common.training.precision import compute
 
 EpisodeCallback = Callable[[Episode], None]
 # (actions, the env's step info, done, policy version): what a tracer sees after every step
@@ -111,17 +113,22 @@ class RolloutCollector:
         self.scene = torch.from_numpy(env.scene_index).to(device)
         self.start_distance = info["distance"].copy()
         self.max_value = np.full(env.num_envs, -np.inf)
-        self.last_observation = self.ids
 
     def collect(self, version: int = 0) -> Rollout:
+        # one autocast region for the whole rollout: the weights do not change within it, so each is cast
+        # to bfloat16 once, and the goals, which stay, are encoded once
+        with torch.no_grad(), compute(self.config.precision, self.device):
+            return self._collect(version)
+
+    def _collect(self, version: int) -> Rollout:
         env = self.env
         states, actions, rewards, terminated, truncated, next_states, logits = [], [], [], [], [], [], []
+        goal_code = self.net.encode_goal(self.goal)
         for _ in range(self.config.t_max):
-            with torch.no_grad():
-                out = self.net(torch.from_numpy(env.features(self.ids)).to(self.device), self.goal, self.scene)
+            out = self.net(torch.from_numpy(env.features(self.ids)).to(self.device), None, self.scene, goal_code)
             step_logits = out.logits.float().cpu()
             action = torch.multinomial(torch.softmax(step_logits, dim=1), 1, generator=self.rng).squeeze(1).numpy()
-            self.max_value = np.maximum(self.max_value, out.value.cpu().numpy())
+            self.max_value = np.maximum(self.max_value, out.value.float().cpu().numpy())
             new_ids, reward, term, trunc, info = env.step(action)
             done = term | trunc
             if self.on_step is not None:
@@ -168,6 +175,15 @@ class RolloutCollector:
         )
 
 
+def _detached(code: tuple[torch.Tensor, ...]) -> tuple[torch.Tensor, ...]:
+    return tuple(c.detach() for c in code)
+
+
+def _float32(out: AgentOutput) -> AgentOutput:
+    """The loss is computed in float32 whatever the forward pass ran in."""
+    return AgentOutput(*(None if t is None else t.float() for t in out))
+
+
 def _observations(array: np.ndarray, feature_table: np.ndarray | None, device: torch.device) -> torch.Tensor:
     if np.issubdtype(array.dtype, np.integer):
         array = feature_table[array]
@@ -188,20 +204,27 @@ def rollout_loss(
     device = next(net.parameters()).device
     steps, envs = rollout.actions.shape
     gamma = config.gamma
-    goal = _observations(rollout.goals, feature_table, device)
     scene = torch.as_tensor(rollout.scene_index, device=device)
-    goals, scenes = goal.repeat(steps, 1, 1), scene.repeat(steps)
+    scenes = scene.repeat(steps)
     rewards = torch.as_tensor(rollout.rewards, device=device)
     done = torch.as_tensor(rollout.terminated, device=device)
     cut = torch.as_tensor(rollout.truncated, device=device)
     successor = agent.successor_features
-    with torch.no_grad():
-        boot = net(_observations(rollout.last_states, feature_table, device), goal, scene)
-        if successor or cut.any():  # phi of every next state, or values where an episode was cut
-            nxt = net(_observations(rollout.next_states, feature_table, device).flatten(0, 1), goals, scenes)
+    with compute(config.precision, device):
+        # each env's goal is encoded once, and its code serves all T steps (its gradient sums over them)
+        goal_code = net.encode_goal(_observations(rollout.goals, feature_table, device))
+        every_step = tuple(c.repeat(steps, *([1] * (c.dim() - 1))) for c in goal_code)
+        with torch.no_grad():
+            boot = net(_observations(rollout.last_states, feature_table, device), None, scene, _detached(goal_code))
+            if successor or cut.any():  # phi of every next state, or values where an episode was cut
+                next_states = _observations(rollout.next_states, feature_table, device).flatten(0, 1)
+                nxt = _float32(net(next_states, None, scenes, _detached(every_step)))
+            boot = _float32(boot)
+        out = _float32(
+            net(_observations(rollout.states, feature_table, device).flatten(0, 1), None, scenes, every_step)
+        )
     if cut.any():  # a time-limit truncation is not a terminal: bootstrap from the state it stopped in
         rewards = rewards + gamma * cut * nxt.value.view(steps, envs)
-    out = net(_observations(rollout.states, feature_table, device).flatten(0, 1), goals, scenes)
     ended = done | cut
     advantage = None
     if vtrace and agent.off_policy_correction:

@@ -1,0 +1,38 @@
+"""The number format the networks compute in: bfloat16 where the hardware has units for it (AMX or
+AVX512-BF16 on a CPU, a GPU that computes bfloat16), float32 elsewhere or when asked.
+
+Weights, the optimiser's statistics and checkpoints stay float32 ("master weights"); `torch.autocast` runs
+the forward passes' matrix products in bfloat16 and their reductions in float32, and the loss is computed
+from float32 copies of the outputs. docs/benchmarks.md has the measured speed of each, and
+docs/agents.md the learning runs that compare them.
+"""
+
+from __future__ import annotations
+
+import contextlib
+
+import torch
+
+PRECISIONS = ("auto", "fp32", "bf16")
+
+
+def fast_bf16(device: torch.device) -> bool:
+    """Whether `device` computes bfloat16 matrix products faster than float32."""
+    if device.type == "cuda":
+        return torch.cuda.is_bf16_supported()
+    if device.type == "cpu":
+        return torch.cpu._is_amx_tile_supported() or torch.cpu._is_avx512_bf16_supported()
+    return False
+
+
+def uses_bf16(precision: str, device: torch.device) -> bool:
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
+    return precision == "bf16" or (precision == "auto" and fast_bf16(device))
+
+
+def compute(precision: str, device: torch.device) -> contextlib.AbstractContextManager:
+    """The context forward passes run in: autocast to bfloat16, or nothing."""
+    if uses_bf16(precision, device):
+        return torch.autocast(device.type, dtype=torch.bfloat16)
+    return contextlib.nullcontext()
