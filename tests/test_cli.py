@@ -11,6 +11,7 @@ import pytest
 from PIL import Image
 
 from common.scenes.format import load_scene
+from deploy.cli import main
 from tests.service import usfnav
 
 COMMANDS = [
@@ -36,13 +37,15 @@ COMMANDS = [
 
 
 @pytest.mark.parametrize("command", COMMANDS, ids=lambda c: " ".join(c) or "usfnav")
-def test_every_command_explains_itself(command):
-    result = usfnav(*command, "--help")
-    assert result.returncode == 0 and "usage: usfnav" in result.stdout
-    assert len(result.stdout.splitlines()) > 4
-    assert "(default: None)" not in " ".join(
-        result.stdout.split()
-    )  # an option without a default says in its help what happens
+def test_every_command_explains_itself(command, capsys):
+    # in this process: the other tests here run the installed command; 18 interpreters importing torch only
+    # to print help would cost 40 s of CI
+    with pytest.raises(SystemExit) as exited:
+        main([*command, "--help"])
+    help_text = capsys.readouterr().out
+    assert exited.value.code == 0 and "usage: usfnav" in help_text
+    assert len(help_text.splitlines()) > 4
+    assert "(default: None)" not in " ".join(help_text.split())  # an option without a default says what happens
 
 
 def test_info_summarises_a_generated_scene(tiny_path):

@@ -153,19 +153,10 @@ def test_finetuning_near_a_trained_goal_lowers_its_episode_length(tiny_dir, tmp_
 
     scenes = [load_scene(p) for p in sorted(tiny_dir.glob("*.h5"))]
     tasks = [(0, g) for g in scenes[0].training_goals]
-    # the learning tests' settings, trained for 40 s: about halfway to 3x the shortest path on this scene
-    config = load_config(
-        None,
-        {
-            "agent": "zhu",
-            "history": 1,
-            "workers": 1,
-            "envs_per_worker": 32,
-            "lr": 0.002,
-            "minutes": 40 / 60,
-            "status_seconds": 1e9,
-        },
-    )
+    # the learning tests' settings for 100k frames (40 s of float32 training before): about halfway to 3x the
+    # shortest path on this scene
+    settings = {"agent": "zhu", "history": 1, "workers": 1, "envs_per_worker": 32, "lr": 0.002}
+    config = load_config(None, {**settings, "frames": 100_000, "status_seconds": 1e9})
     HogwildTrainer(config, scenes, tasks, tmp_path / "run").run()
     curves = read_curves(
         [

@@ -290,11 +290,13 @@ def summary_lines(summary: dict) -> list[str]:
     ]
     if "policy_lag" in summary and summary["policy_lag"]["mean"] is not None:
         lag, latency = summary["policy_lag"], summary["weight_latency_ms"]
-        reach = f"; weights reach actors in {latency['p50']:.0f} ms (p50), {latency['p99']:.0f} ms (p99)"
+        reach = (
+            f"; weights reach actors in {latency['p50']:.0f} ms (p50), {latency['p99']:.0f} ms (p99)" if latency else ""
+        )
         lines.append(
             f"  policy lag min/mean/max {lag['min']:.0f}/{lag['mean']:.1f}/{lag['max']:.0f} versions; dropped "
             f"{sum(summary['dropped'].values())}, rejected {sum(summary['rejected'].values())}; "
-            f"{summary['bytes_per_frame']:,.0f} bytes/frame received" + (reach if latency else "")
+            f"{summary['bytes_per_frame']:,.0f} bytes/frame received{reach}"
         )
     for task in summary["tasks"]:
         if task["episodes"]:
