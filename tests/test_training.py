@@ -76,7 +76,7 @@ def test_goals_on_the_command_line_and_bad_input(tiny_dir, tmp_path):
     assert [t["goal"] for t in json.loads((tmp_path / "one" / "summary.json").read_text())["tasks"]] == [3]
 
 
-# The measured settings of docs/agents.md: history 1, one worker of 32 batched envs; vusfa destabilises at 0.002.
+# The measured settings of docs/agents.md: history 1, one worker of 128 batched envs; vusfa is run at 0.0015.
 LEARNING_RATES = {agent: 0.0015 if agent == "vusfa" else 0.002 for agent in AGENT_NAMES}
 
 
@@ -92,7 +92,7 @@ def train_side_by_side(agents: list[str], tiny_dir, out, ratio: float, minutes: 
             settings = [
                 "history=1",
                 "workers=1",
-                "envs_per_worker=32",
+                "envs_per_worker=128",
                 f"lr={LEARNING_RATES[agent]}",
                 f"target_ratio={ratio}",
                 "status_seconds=30",
@@ -159,8 +159,8 @@ def train_side_by_side(agents: list[str], tiny_dir, out, ratio: float, minutes: 
 
 # A random policy needs about 25x the shortest path on the tiny scene. Within CI's budget, sfdp and vusfa
 # get to 3x side by side, one core each, in the in-process trainer; zhu gets there through the distributed
-# path (tests/test_distributed.py), whose learner and actors take the same learning step. The 1.5x
-# takes each agent 7 to 30 minutes (docs/agents.md has the measured runs) and runs under -m slow.
+# path (tests/test_distributed.py), whose learner and actors take the same learning step. The 1.5x bound
+# takes each agent minutes to half an hour (docs/agents.md has the measured runs) and runs under -m slow.
 @pytest.mark.learning
 def test_sfdp_and_vusfa_learn_the_tiny_scene(tiny_dir, tmp_path):
     train_side_by_side(["sfdp", "vusfa"], tiny_dir, tmp_path, ratio=3.0, minutes=12)

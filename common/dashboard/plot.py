@@ -18,12 +18,13 @@ from common.run_folder import RunFolder
 ROWS = (("length", "episode length"), ("reward", "episode reward"), ("max_value", "max value per episode"))
 
 
-def read_episodes(run: Path) -> dict[str, dict[int, dict[str, np.ndarray]]]:
-    """scene -> goal -> column -> values, in the order the episodes finished."""
+def episode_rows(run: Path) -> list[dict]:
+    """Every finished episode of a run (frames, version, wall, scene, goal, length, shortest, reward,
+    max_value), in the order they were logged."""
     path = RunFolder(run).metrics
     if not path.is_file():
         raise ValueError(f"{path} does not exist: is {run} a run folder (usfnav train, learner or launch)?")
-    columns: dict = collections.defaultdict(lambda: collections.defaultdict(lambda: collections.defaultdict(list)))
+    rows = []
     with open(path) as f:
         for number, line in enumerate(f, 1):
             try:
@@ -33,10 +34,18 @@ def read_episodes(run: Path) -> dict[str, dict[int, dict[str, np.ndarray]]]:
                     raise ValueError(f"{path}:{number}: not a JSON line") from None
                 break  # the last line of a run that was killed while writing it
             if row.get("kind") == "episode":
-                for key in ("frames", "length", "shortest", "reward", "max_value"):
-                    columns[row["scene"]][row["goal"]][key].append(row[key])
-    if not columns:
+                rows.append(row)
+    if not rows:
         raise ValueError(f"{path} holds no finished episodes yet")
+    return rows
+
+
+def read_episodes(run: Path) -> dict[str, dict[int, dict[str, np.ndarray]]]:
+    """scene -> goal -> column -> values, in the order the episodes finished."""
+    columns: dict = collections.defaultdict(lambda: collections.defaultdict(lambda: collections.defaultdict(list)))
+    for row in episode_rows(run):
+        for key in ("frames", "length", "shortest", "reward", "max_value"):
+            columns[row["scene"]][row["goal"]][key].append(row[key])
     return {
         s: {g: {k: np.asarray(v, dtype=float) for k, v in cols.items()} for g, cols in goals.items()}
         for s, goals in columns.items()

@@ -37,8 +37,11 @@ class TrainConfig:
     pretrained: str = ""  # usf-ma, usf-hybrid: the file `usfnav pretrain` wrote
     info_budget: float = 0.2  # I_c
     beta_step: float = 1e-6  # alpha_beta of the dual ascent
-    workers: int = 2  # Hogwild threads
-    envs_per_worker: int = 1  # 1: the reference design (batch-1 acting); more: batched acting
+    # one worker stepping 128 tasks at once (batched acting, one gradient over t_max x 128 frames) reached
+    # 1.5x on the tiny preset 2.4x sooner than 32 tasks, in as many frames (docs/agents.md); the reference
+    # design (batch-1 acting, a Hogwild thread per task) is deploy/configs/reference.toml
+    workers: int = 1  # Hogwild threads
+    envs_per_worker: int = 128  # tasks each worker steps at once; 1: the reference design's batch-1 acting
     tasks_per_worker: int = 0  # 0: every worker runs every task; 1: the reference's one task per worker
     max_episode_steps: int = 5000
     time_limit_terminal: bool = True
@@ -54,7 +57,7 @@ class TrainConfig:
     # --- the distributed service: usfnav learner, actor and launch --------------------------------
     mode: str = GRADIENTS  # what actors push: one of ACTOR_MODES
     vtrace: bool = True  # rollouts: V-trace off-policy correction of the learner's returns (rho_bar = c_bar = 1)
-    actor_envs: int = 16  # tasks each actor steps at once in its vector env (batched inference)
+    actor_envs: int = 32  # tasks each actor steps at once in its vector env (batched inference)
     max_policy_lag: int = 100  # updates computed from weights more than this many versions old are dropped
     weights_seconds: float = 0.05  # how often the learner publishes new weights (when they changed)
     max_updates_in_flight: int = 2  # an actor waits while this many of its updates are not yet consumed by the learner

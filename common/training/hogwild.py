@@ -54,7 +54,8 @@ class HogwildTrainer(TrainingState):
             time_limit_terminal=cfg.time_limit_terminal,
             input_tables=self.input_tables,
         )
-        local = copy.deepcopy(self.net)
+        # a lone worker acts and learns on the shared parameters themselves: a copy would only cost time
+        local = self.net if cfg.workers == 1 else copy.deepcopy(self.net)
         local.train()
         collector = RolloutCollector(
             env, local, cfg, self.device, seed=cfg.seed * 1000 + index * env.num_envs, on_episode=self.record_episode

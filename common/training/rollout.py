@@ -1,8 +1,9 @@
 """Rollouts: acting in the vector env, and the loss and gradients of one rollout.
 
-One definition serves every trainer. The in-process Hogwild workers collect and learn in the same thread.
-A distributed actor in gradient mode collects and computes gradients, then pushes them. In rollout mode
-it pushes the rollout itself and the learner computes the gradients with these same functions.
+One definition serves every trainer: `compute_update` is the one learning step. The in-process Hogwild
+workers collect and learn in the same thread (`TrainingState.learn`). A distributed actor in gradient mode
+collects and computes the update, then pushes it. In rollout mode it pushes the rollout itself and the
+learner takes the same learning step on it.
 
 A rollout holds state *ids* (indices into the feature table built from the scene files), so it can travel
 by reference: the learner loads the same scenes and looks the features up itself. A rollout that carries

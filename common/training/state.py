@@ -104,6 +104,8 @@ class TrainingState:
 
     def sync(self, local: torch.nn.Module) -> None:
         """A worker's copy of the network takes the shared parameters."""
+        if local is self.net:
+            return
         with torch.no_grad():
             for mine, shared in zip(local.parameters(), self.net.parameters()):
                 mine.copy_(shared)

@@ -1,0 +1,118 @@
+"""Time to learn: train until every training goal's mean episode length over its last 100 episodes is within
+`--ratio` of its shortest path, and report the wall time and frames it took.
+
+    python bench/time_to_learn.py --scenes scenes/tiny --agent sfdp [--ratio 1.5] [--minutes 60]
+        [--set KEY=VALUE ...] [--launch [--actors 2]] [--out DIR]
+
+It runs `usfnav train` (or, with --launch, `usfnav launch`: a learner and actors on this machine) as a
+user would, its status lines showing progress, then reads the run folder and prints one line: agent, seed,
+frames, wall time, whether the target was reached. It writes OUT/time_to_learn.png (the worst goal's ratio
+against frames and against wall time; the target dashed) and OUT/time_to_learn.json (the same figures).
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from common.dashboard.plot import episode_rows  # noqa: E402
+from common.run_folder import RunFolder, write_json_atomically  # noqa: E402
+from common.training.episode_log import EPISODE_WINDOW  # noqa: E402
+
+
+def worst_goal_curve(rows: list[dict], goals: int) -> tuple[list[int], list[float], list[float]]:
+    """(frames, seconds since the first episode, worst goal's mean length / mean shortest path over its last
+    EPISODE_WINDOW episodes), at every episode once each of the `goals` training goals has finished one."""
+    windows: dict[tuple[str, int], collections.deque] = collections.defaultdict(
+        lambda: collections.deque(maxlen=EPISODE_WINDOW)
+    )
+    frames, seconds, worst = [], [], []
+    start = rows[0]["wall"]
+    for row in rows:
+        windows[(row["scene"], row["goal"])].append((row["length"], row["shortest"]))
+        if len(windows) < goals:
+            continue
+        ratios = [sum(e[0] for e in w) / max(sum(e[1] for e in w), 1) for w in windows.values()]
+        frames.append(row["frames"])
+        seconds.append(row["wall"] - start)
+        worst.append(max(ratios))
+    return frames, seconds, worst
+
+
+def plot(frames: list[int], seconds: list[float], worst: list[float], ratio: float, title: str, out: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib import pyplot as plt
+
+    figure, axes = plt.subplots(1, 2, figsize=(10, 3.6), sharey=True)
+    for axis, x, label in ((axes[0], frames, "frames"), (axes[1], [s / 60 for s in seconds], "wall time (min)")):
+        axis.plot(x, worst)
+        axis.axhline(ratio, linestyle="--", color="grey")
+        axis.set_xlabel(label)
+        axis.set_yscale("log")
+        axis.grid(alpha=0.3)
+    axes[0].set_ylabel(f"worst goal: mean length / shortest\n(last {EPISODE_WINDOW} episodes)")
+    figure.suptitle(title)
+    figure.tight_layout()
+    figure.savefig(out, dpi=110)
+    plt.close(figure)
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--scenes", required=True, help="folder of scene dumps")
+    parser.add_argument("--agent", default="zhu")
+    parser.add_argument("--ratio", type=float, default=1.5, help="target: every goal within this of its shortest")
+    parser.add_argument("--minutes", type=float, default=60.0, help="give up after this long")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a config override")
+    parser.add_argument("--launch", action="store_true", help="train with usfnav launch instead of usfnav train")
+    parser.add_argument("--actors", type=int, default=2, help="with --launch: actor processes")
+    parser.add_argument("--out", default="runs/time-to-learn", help="run folder")
+    args = parser.parse_args()
+    command = ["launch", "--actors", str(args.actors)] if args.launch else ["train"]
+    overrides = [f"target_ratio={args.ratio}", *args.set]
+    command += ["--agent", args.agent, "--scenes", args.scenes, "--minutes", str(args.minutes), "--out", args.out]
+    command += [arg for item in overrides for arg in ("--set", item)]
+    print("usfnav " + " ".join(command), flush=True)
+    done = subprocess.run([sys.executable, "-m", "deploy.cli", *command])
+    if done.returncode != 0:
+        sys.exit(done.returncode)
+    folder = RunFolder(args.out)
+    summary = json.loads(folder.summary.read_text())
+    frames, seconds, worst = worst_goal_curve(episode_rows(folder.path), len(summary["tasks"]))
+    reached = bool(summary["reached_target"])
+    seed = next((item.split("=", 1)[1] for item in args.set if item.startswith("seed=")), "0")
+    mode = f"launch, {args.actors} actors" if args.launch else "train"
+    title = f"{args.agent} (seed {seed}, {mode}): {'reached' if reached else 'not reached'} {args.ratio}x"
+    png = plot(frames, seconds, worst, args.ratio, title, folder.path / "time_to_learn.png")
+    result = {
+        "agent": args.agent,
+        "seed": int(seed),
+        "command": "usfnav " + " ".join(command),
+        "ratio": args.ratio,
+        "reached": reached,
+        "frames": summary["frames"],
+        "wall_seconds": summary["wall_seconds"],
+        "frames_per_second": summary["frames_per_second"],
+        "worst_ratio_at_end": worst[-1] if worst else None,
+        "curve": {"frames": frames, "seconds": seconds, "worst_ratio": worst},
+    }
+    write_json_atomically(folder.path / "time_to_learn.json", result)
+    minutes, rest = divmod(summary["wall_seconds"], 60)
+    print(
+        f"time to learn: {args.agent}, seed {seed}, {mode}: {'reached' if reached else 'NOT reached'} {args.ratio}x "
+        f"in {summary['frames']:,} frames, {int(minutes)} min {rest:.0f} s "
+        f"({summary['frames_per_second']:,.0f} frames/s); worst goal at the end {worst[-1]:.2f}x; {png}"
+    )
+
+
+if __name__ == "__main__":
+    main()
