@@ -74,6 +74,13 @@ def test_a_random_policy_matches_an_independent_monte_carlo_estimate(tiny_path):
     assert abs(evaluated - estimated) < tolerance, (evaluated, estimated, tolerance)
 
 
+def evaluate(protocol: str, checkpoint, scene_dir, out, *options: str):
+    """`usfnav eval PROTOCOL` on a checkpoint and its scenes, writing to `out`."""
+    return usfnav(
+        "eval", protocol, "--checkpoint", str(checkpoint), "--scenes", str(scene_dir), "--out", str(out), *options
+    )
+
+
 @pytest.fixture(scope="module")
 def checkpoint(tiny_dir, tmp_path_factory):
     run = tmp_path_factory.mktemp("run")
@@ -98,15 +105,11 @@ def checkpoint(tiny_dir, tmp_path_factory):
 
 def test_zero_shot_command_on_a_checkpoint(checkpoint, tiny_dir, tmp_path):
     out = tmp_path / "eval"
-    result = usfnav(
-        "eval",
+    result = evaluate(
         "zero-shot",
-        "--checkpoint",
-        str(checkpoint),
-        "--scenes",
-        str(tiny_dir),
-        "--out",
-        str(out),
+        checkpoint,
+        tiny_dir,
+        out,
         "--goals-per-scene",
         "6",
         "--episodes",
@@ -200,15 +203,11 @@ def test_finetune_command_writes_curves_and_a_plot(checkpoint, tiny_dir, tmp_pat
     from PIL import Image
 
     out = tmp_path / "tune"
-    result = usfnav(
-        "eval",
+    result = evaluate(
         "finetune",
-        "--checkpoint",
-        str(checkpoint),
-        "--scenes",
-        str(tiny_dir),
-        "--out",
-        str(out),
+        checkpoint,
+        tiny_dir,
+        out,
         "--frames",
         "1500",
         "--trials",
@@ -227,18 +226,7 @@ def test_finetune_command_writes_curves_and_a_plot(checkpoint, tiny_dir, tmp_pat
     assert all(r["agent"] == "sfdp" for r in rows)
     with Image.open(out / "finetune.png") as image:
         assert image.width > 600
-    bad = usfnav(
-        "eval",
-        "finetune",
-        "--checkpoint",
-        str(checkpoint),
-        "--scenes",
-        str(tiny_dir),
-        "--out",
-        str(out),
-        "--distances",
-        "3",
-    )
+    bad = evaluate("finetune", checkpoint, tiny_dir, out, "--distances", "3")
     assert bad.returncode == 2 and "--distances" in bad.stderr
 
 

@@ -76,6 +76,12 @@ def test_goals_on_the_command_line_and_bad_input(tiny_dir, tmp_path):
     assert [t["goal"] for t in json.loads((tmp_path / "one" / "summary.json").read_text())["tasks"]] == [3]
 
 
+def pretrain(scene_dir, out, steps: int, *options: str, timeout: float = 600):
+    """`usfnav pretrain` at history 1, the learning tests' history."""
+    command = ["pretrain", "--scenes", str(scene_dir), "--out", str(out), "--history", "1", "--steps", str(steps)]
+    return usfnav(*command, *options, timeout=timeout)
+
+
 # The measured settings of docs/agents.md: history 1, one worker of 128 batched envs; vusfa is run at 0.0015.
 LEARNING_RATES = {agent: 0.0015 if agent == "vusfa" else 0.002 for agent in AGENT_NAMES}
 
@@ -100,22 +106,8 @@ def train_side_by_side(agents: list[str], tiny_dir, out, ratio: float, minutes: 
             ]
             if AGENTS[agent].pretrained:
                 pretrained = out / "pretrained.pt"
-                if not pretrained.exists():
-                    assert (
-                        usfnav(
-                            "pretrain",
-                            "--scenes",
-                            str(tiny_dir),
-                            "--out",
-                            str(pretrained),
-                            "--history",
-                            "1",
-                            "--steps",
-                            "300",
-                            timeout=3600,
-                        ).returncode
-                        == 0
-                    )  # docs/agents.md: losses at 0.001 to 0.04 by then
+                if not pretrained.exists():  # docs/agents.md: losses at 0.001 to 0.04 by 300 steps
+                    assert pretrain(tiny_dir, pretrained, 300, timeout=3600).returncode == 0
                 settings.append(f"pretrained={pretrained}")
             command = [
                 *USFNAV,
@@ -181,19 +173,7 @@ def test_agent_reaches_one_and_a_half_times_the_shortest_path(agent, tiny_dir, t
 
 def test_pretraining_feeds_usf_ma_and_usf_hybrid(tiny_dir, tmp_path):
     pretrained = tmp_path / "pretrained.pt"
-    result = usfnav(
-        "pretrain",
-        "--scenes",
-        str(tiny_dir),
-        "--out",
-        str(pretrained),
-        "--history",
-        "1",
-        "--steps",
-        "40",
-        "--batch",
-        "16",
-    )
+    result = pretrain(tiny_dir, pretrained, 40, "--batch", "16")
     assert result.returncode == 0, result.stderr
     assert "pretraining phi and omega" in result.stderr  # progress bar
     saved = torch.load(pretrained, weights_only=True)
