@@ -33,6 +33,7 @@ from common.env.vector import VectorNavigationEnv
 from common.logs import configure_logging
 from common.scenes.format import Scene, load_scene, scene_paths
 from common.training.config import GRADIENTS, ROLLOUTS, ActorSpec
+from common.training.precision import for_the_wire
 from common.training.rollout import RolloutCollector, compute_update
 from common.training.state import build_agent, pick_device
 from common.wire.keys import Keys, check_name
@@ -298,7 +299,11 @@ class Actor:
         """What this actor pushes for one rollout: its gradients, or the rollout itself."""
         if self.mode == GRADIENTS:
             update = compute_update(self.net, rollout, self.env.feature_table, self.config, self.beta)
-            named = {name: g for (name, _), g in zip(self.net.named_parameters(), update.grads) if g is not None}
+            named = {
+                name: for_the_wire(g, self.config.wire_precision)
+                for (name, _), g in zip(self.net.named_parameters(), update.grads)
+                if g is not None
+            }
             gradient = Gradient(
                 self.name, self.incarnation, self.version, update.frames, update.kl, update.losses, named
             )

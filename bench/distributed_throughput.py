@@ -1,12 +1,14 @@
 """The distributed service against the in-process reference design, side by side in one run.
 
     python bench/distributed_throughput.py --scenes scenes/thesis [--agent zhu] [--seconds 60] [--actors 2]
+        [--wire bf16,fp32]
 
-Three configurations, one after the other on this machine:
+These configurations, one after the other on this machine:
 - the in-process reference design (one task per Hogwild worker thread, batch-1 acting, 5-step gradients),
   as in bench/train_throughput.py;
 - `usfnav launch` in gradient mode: a learner and N actor processes, actors push A3C gradients;
-- `usfnav launch` in rollout mode: actors push rollouts by reference, the learner computes the gradients.
+- `usfnav launch` in rollout mode: actors push rollouts by reference, the learner computes the gradients;
+each launch once per `--wire` precision (weights and gradients in bfloat16 or float32 on the wire).
 For each it prints frames/s (frames the learner applied, per second of the learner's run), the ratio to
 the reference design, bytes on the wire per frame, learner updates/s, weight-broadcast latency p50/p99
 (from publishing to an actor acting with the new version) and policy lag.
@@ -25,15 +27,19 @@ from train_throughput import measure  # noqa: E402
 
 from common.scenes.format import load_scene, scene_paths  # noqa: E402
 from common.training.config import LearnerSpec, load_config  # noqa: E402
+from common.training.precision import WIRE_PRECISIONS  # noqa: E402
 from deploy.launch import launch  # noqa: E402
 
 
-def distributed(agent: str, scene_dir: str, seconds: float, actors: int, mode: str, envs: int) -> dict:
+def distributed(
+    agent: str, scene_dir: str, seconds: float, actors: int, mode: str, envs: int, wire_precision: str = "bf16"
+) -> dict:
     config = load_config(
         None,
         {
             "agent": agent,
             "mode": mode,
+            "wire_precision": wire_precision,
             "actor_envs": envs,
             "minutes": seconds / 60,
             "status_seconds": 1e9,
@@ -58,7 +64,12 @@ def launch_arguments(description: str) -> argparse.ArgumentParser:
 
 
 def main() -> None:
-    args = launch_arguments(__doc__).parse_args()
+    parser = launch_arguments(__doc__)
+    parser.add_argument("--wire", default="bf16,fp32", help="comma-separated wire precisions to run launch with")
+    args = parser.parse_args()
+    wires = args.wire.split(",")
+    if not set(wires) <= set(WIRE_PRECISIONS):
+        parser.error(f"--wire: expected some of {', '.join(WIRE_PRECISIONS)}, got {args.wire!r}")
     scenes = [load_scene(p, check_consistency=False) for p in scene_paths(args.scenes)]
     tasks = [(i, g) for i, s in enumerate(scenes) for g in s.training_goals]
     runs = {
@@ -67,7 +78,10 @@ def main() -> None:
         )
     }
     for mode in ("gradients", "rollouts"):
-        runs[f"launch, {mode} mode"] = distributed(args.agent, args.scenes, args.seconds, args.actors, mode, args.envs)
+        for wire in wires:
+            runs[f"launch, {mode}, {wire} wire"] = distributed(
+                args.agent, args.scenes, args.seconds, args.actors, mode, args.envs, wire
+            )
     print(
         f"agent {args.agent}, {len(tasks)} tasks in {len(scenes)} scenes, {args.seconds:.0f} s each; distributed: "
         f"{args.actors} actors x {args.envs} envs"

@@ -40,6 +40,7 @@ from common.logs import configure_logging
 from common.run_folder import write_json_atomically
 from common.scenes.format import load_scene, scene_paths
 from common.training.config import GRADIENTS, ROLLOUTS, LearnerSpec, training_tasks
+from common.training.precision import for_the_wire
 from common.training.rollout import Rollout, Update
 from common.training.state import TrainingState
 from common.wire.keys import Keys
@@ -225,7 +226,7 @@ class ParameterServer(TrainingState):
     # --- weights -------------------------------------------------------------------------------------
     def encode_weights(self) -> bytes:
         version = self.updates
-        state = {k: v.detach().float().cpu() for k, v in self.net.state_dict().items()}
+        state = {k: for_the_wire(v, self.config.wire_precision) for k, v in self.net.state_dict().items()}
         self.weights_version = version
         weights = Weights(self.incarnation, version, float(self.beta), time.time(), dict(self.fleet.consumed), state)
         return encode_weights(self.keys.run, weights)

@@ -11,6 +11,7 @@ from common.agents.losses import discounted_returns, vtrace_targets
 from common.agents.registry import build_network
 from common.env.episodes import Episode
 from common.training.config import load_config
+from common.training.precision import for_the_wire
 from common.training.rollout import Rollout
 from common.wire.keys import Keys
 from common.wire.messages import (
@@ -115,6 +116,31 @@ def test_gradient_round_trip_and_rejections():
     future = msgpack.packb({"v": 99, "type": "gradient", "run": RUN})
     with pytest.raises(ProtocolError, match="protocol version 99"):
         decode_gradient(future, RUN, spec)
+
+
+def test_bfloat16_tensors_travel_in_half_the_bytes_and_arrive_as_float32():
+    net = small_net()
+    spec = ModelSpec(net)
+    grads = {n: torch.randn_like(p) for n, p in net.named_parameters()}
+    full = encode_gradient(RUN, Gradient("a0", "i0", 3, 80, None, {}, grads))
+    half = encode_gradient(
+        RUN, Gradient("a0", "i0", 3, 80, None, {}, {n: for_the_wire(g, "bf16") for n, g in grads.items()})
+    )
+    assert len(half) < 0.55 * len(full)
+    decoded = decode_gradient(half, RUN, spec)
+    for name, g in grads.items():
+        assert decoded.grads[name].dtype == torch.float32
+        assert torch.equal(decoded.grads[name], g.to(torch.bfloat16).float())
+        assert torch.allclose(decoded.grads[name], g, rtol=2**-8, atol=0)
+
+    name, param = next(iter(net.named_parameters()))
+    nan = torch.full_like(param, float("nan"), dtype=torch.bfloat16)
+    with pytest.raises(ProtocolError, match="NaN"):
+        decode_gradient(pack("gradient", RUN, **gradient_message(net, grads={name: nan})), RUN, spec)
+    short = msgpack.unpackb(half)
+    short["grads"][name]["data"] = short["grads"][name]["data"][:-2]
+    with pytest.raises(ProtocolError, match="data bytes"):
+        decode_gradient(msgpack.packb(short), RUN, spec)
 
 
 def test_rollout_by_reference_and_by_value():

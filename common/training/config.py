@@ -13,7 +13,7 @@ from common.agents.losses import LossWeights
 from common.agents.registry import AgentSpec, agent_spec
 from common.run_folder import RunFolder
 from common.scenes.format import Scene
-from common.training.precision import PRECISIONS
+from common.training.precision import PRECISIONS, WIRE_PRECISIONS
 
 # what an actor pushes: its gradients (distributed A3C), or its rollouts for the learner to learn from
 GRADIENTS, ROLLOUTS = ACTOR_MODES = ("gradients", "rollouts")
@@ -56,6 +56,7 @@ class TrainConfig:
     precision: str = "auto"  # the networks' number format: auto (bf16 where the hardware computes it fast), fp32, bf16
     # --- the distributed service: usfnav learner, actor and launch --------------------------------
     mode: str = GRADIENTS  # what actors push: one of ACTOR_MODES
+    wire_precision: str = "bf16"  # weights and gradients on the wire: bf16 (half the bytes) or fp32; masters stay fp32
     vtrace: bool = True  # rollouts: V-trace off-policy correction of the learner's returns (rho_bar = c_bar = 1)
     actor_envs: int = 32  # tasks each actor steps at once in its vector env (batched inference)
     max_policy_lag: int = 100  # updates computed from weights more than this many versions old are dropped
@@ -79,6 +80,10 @@ class TrainConfig:
         agent_spec(self.agent)
         if self.precision not in PRECISIONS:
             raise ValueError(f"config: precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
+        if self.wire_precision not in WIRE_PRECISIONS:
+            raise ValueError(
+                f"config: wire_precision must be one of {', '.join(WIRE_PRECISIONS)}, got {self.wire_precision!r}"
+            )
         if self.mode not in ACTOR_MODES:
             raise ValueError(f"config: mode must be {' or '.join(ACTOR_MODES)}, got {self.mode!r}")
         for name in (

@@ -5,6 +5,10 @@ Weights, the optimiser's statistics and checkpoints stay float32 ("master weight
 the forward passes' matrix products in bfloat16 and their reductions in float32, and the loss is computed
 from float32 copies of the outputs. docs/benchmarks.md has the measured speed of each, and
 docs/agents.md the learning runs that compare them.
+
+Between machines, weights and gradients travel in bfloat16 by default (`wire_precision`): half the bytes
+of float32, the compression PyTorch's DDP offers as `bf16_compress_hook`. The receiver widens them back to
+float32 before anything is applied.
 """
 
 from __future__ import annotations
@@ -14,6 +18,15 @@ import contextlib
 import torch
 
 PRECISIONS = ("auto", "fp32", "bf16")
+WIRE_PRECISIONS = ("bf16", "fp32")
+
+
+def for_the_wire(tensor: torch.Tensor, wire_precision: str) -> torch.Tensor:
+    """A float tensor as it is sent (a detached CPU copy in the wire's format); other tensors as they are."""
+    tensor = tensor.detach()
+    if tensor.is_floating_point():
+        tensor = tensor.to(torch.bfloat16 if wire_precision == "bf16" else torch.float32)
+    return tensor.cpu()
 
 
 def fast_bf16(device: torch.device) -> bool:

@@ -2,7 +2,8 @@
 
 Every message is a map with ``v`` (the protocol version), ``type`` and ``run``. Each type has a frozen
 dataclass and an encode/decode pair here; senders call the encoder, receivers the decoder. Arrays travel as
-``{"dtype": "<f4", "shape": [...], "data": <raw bytes>}``. Decoding is strict: a size limit per type,
+``{"dtype": "<f4", "shape": [...], "data": <raw bytes>}``; bfloat16 tensors as dtype ``"bf16"`` (numpy has
+no such type), which the receiver widens to float32. Decoding is strict: a size limit per type,
 known fields of the right kinds, dtype and shape checked against the model or the scenes, finite
 values, a known run and version. Anything else raises `ProtocolError` with the reason, which the
 learner counts and logs; nothing half-checked is ever applied. docs/protocol.md describes every message.
@@ -40,9 +41,17 @@ class ProtocolError(ValueError):
 
 
 # --- encoding --------------------------------------------------------------------------------------
+BF16 = "bf16"
+ITEM_SIZES = {BF16: 2}
+
+
 def _encode_default(obj: Any) -> Any:
     if isinstance(obj, torch.Tensor):
-        obj = obj.detach().cpu().numpy()
+        obj = obj.detach().cpu()
+        if obj.dtype == torch.bfloat16:
+            data = obj.contiguous().view(torch.int16).numpy().astype("<i2", copy=False)
+            return {"dtype": BF16, "shape": list(obj.shape), "data": data.data if data.size else b""}
+        obj = obj.numpy()
     if isinstance(obj, np.ndarray):
         array = np.ascontiguousarray(obj)
         return {"dtype": array.dtype.str, "shape": list(array.shape), "data": array.data if array.size else b""}
@@ -101,6 +110,32 @@ def array(
     finite: bool = False,
 ) -> np.ndarray:
     """A read-only array view; None in `shape` accepts any length on that axis."""
+    dtype, found, data = checked_array(message, name, dtypes, shape)
+    values = np.frombuffer(data, dtype=np.dtype(dtype)).reshape(found)
+    if finite and not np.isfinite(values).all():
+        raise ProtocolError(f"field {name!r}: holds NaN or infinity")
+    return values
+
+
+def float_tensor(message: Mapping, name: str, shape: tuple[int, ...]) -> torch.Tensor:
+    """A finite float32 or bfloat16 array as a new float32 tensor."""
+    dtype, found, data = checked_array(message, name, ("<f4", BF16), shape)
+    if not data:
+        return torch.zeros(found)
+    if dtype == BF16:  # a bfloat16 is the upper half of the float32 it rounds
+        widened = np.frombuffer(data, dtype="<u2").astype("<u4") << 16
+        tensor = torch.from_numpy(widened.view("<f4"))
+    else:
+        tensor = torch.from_numpy(np.frombuffer(data, dtype=np.float32).copy())
+    if not torch.isfinite(tensor).all():
+        raise ProtocolError(f"field {name!r}: holds NaN or infinity")
+    return tensor.reshape(found)
+
+
+def checked_array(
+    message: Mapping, name: str, dtypes: tuple[str, ...], shape: tuple[int | None, ...] | None
+) -> tuple[str, list[int], bytes]:
+    """An array map's dtype, shape and data, once they agree with each other and with what is expected."""
     spec = message.get(name)
     if not isinstance(spec, dict) or set(spec) != {"dtype", "shape", "data"}:
         raise ProtocolError(f"field {name!r}: expected an array map with dtype, shape and data")
@@ -117,15 +152,13 @@ def array(
         raise ProtocolError(
             f"field {name!r}: shape {tuple(found)}, expected {tuple('*' if s is None else s for s in shape)}"
         )
-    if not isinstance(data, bytes) or len(data) != math.prod(found) * np.dtype(dtype).itemsize:
+    item_size = ITEM_SIZES.get(dtype) or np.dtype(dtype).itemsize
+    if not isinstance(data, bytes) or len(data) != math.prod(found) * item_size:
         raise ProtocolError(
             f"field {name!r}: {len(data) if isinstance(data, bytes) else type(data).__name__} data bytes for shape "
             f"{tuple(found)} of {dtype}"
         )
-    values = np.frombuffer(data, dtype=np.dtype(dtype)).reshape(found)
-    if finite and not np.isfinite(values).all():
-        raise ProtocolError(f"field {name!r}: holds NaN or infinity")
-    return values
+    return dtype, found, data
 
 
 # --- tensors checked against the model --------------------------------------------------------------
@@ -145,7 +178,7 @@ class ModelSpec:
         unknown = set(table) - set(shapes)
         if unknown:
             raise ProtocolError(f"field {name!r}: unknown tensors {sorted(map(str, unknown))[:3]}")
-        return {key: torch.from_numpy(array(table, key, ("<f4",), shapes[key], finite=True).copy()) for key in table}
+        return {key: float_tensor(table, key, shapes[key]) for key in table}
 
 
 # --- hello and welcome: an actor registers ---------------------------------------------------------
