@@ -93,6 +93,9 @@ def main() -> None:
     mode = f"launch, {args.actors} actors" if args.launch else "train"
     title = f"{args.agent} (seed {seed}, {mode}): {'reached' if reached else 'not reached'} {args.ratio}x"
     png = plot(frames, seconds, worst, args.ratio, title, folder.path / "time_to_learn.png")
+    within = [
+        t for t in summary["tasks"] if t["mean_length_last_100"] <= args.ratio * max(t["mean_shortest_last_100"], 1)
+    ]
     result = {
         "agent": args.agent,
         "seed": int(seed),
@@ -103,6 +106,8 @@ def main() -> None:
         "wall_seconds": summary["wall_seconds"],
         "frames_per_second": summary["frames_per_second"],
         "worst_ratio_at_end": worst[-1] if worst else None,
+        "goals": len(summary["tasks"]),
+        "goals_within_ratio": len(within),  # over each goal's last 100 episodes (fewer if it has fewer)
         "curve": {"frames": frames, "seconds": seconds, "worst_ratio": worst},
     }
     write_json_atomically(folder.path / "time_to_learn.json", result)
@@ -110,7 +115,8 @@ def main() -> None:
     print(
         f"time to learn: {args.agent}, seed {seed}, {mode}: {'reached' if reached else 'NOT reached'} {args.ratio}x "
         f"in {summary['frames']:,} frames, {int(minutes)} min {rest:.0f} s "
-        f"({summary['frames_per_second']:,.0f} frames/s); worst goal at the end {worst[-1]:.2f}x; {png}"
+        f"({summary['frames_per_second']:,.0f} frames/s); {len(within)} of {len(summary['tasks'])} goals within "
+        f"{args.ratio}x, the worst at {worst[-1]:.2f}x; {png}"
     )
 
 

@@ -208,3 +208,19 @@ def test_pretraining_feeds_usf_ma_and_usf_hybrid(tiny_dir, tmp_path):
         "train", "--agent", "usf-ma", "--scenes", str(tiny_dir), "--frames", "100", "--out", str(tmp_path / "x"), *FAST
     )
     assert missing.returncode == 2 and "usfnav pretrain" in missing.stderr
+
+
+def test_standardized_inputs_are_what_every_role_feeds_the_network(tiny_path):
+    """With `standardize_inputs`, the trainer, actor, learner and evaluator (all through build_agent) see each
+    feature dimension at mean 0 and sd 1 over the scene's states; without it, the stored features as they are."""
+    from common.training.state import build_agent
+
+    scene = load_scene(tiny_path)
+    raw = scene.features[:, 0, :]
+    _, tables = build_agent(load_config(None, {"agent": "zhu", "history": 1}), [scene])
+    assert tables is None
+    _, (table,) = build_agent(load_config(None, {"agent": "zhu", "history": 1, "standardize_inputs": True}), [scene])
+    assert abs(table.mean(axis=0)).max() < 1e-4
+    assert abs(table.std(axis=0)[raw.std(axis=0) > 1e-3] - 1).max() < 1e-3
+    _, (cnn_table,) = build_agent(load_config(None, {"agent": "zhu-cnn", "standardize_inputs": True}), [scene])
+    assert cnn_table.shape == (len(raw), 110 * 110) and abs(cnn_table.mean(axis=0)).max() < 1e-4

@@ -35,12 +35,24 @@ def pick_device(name: str) -> torch.device:
     return torch.device(name)
 
 
+def standardized(table: np.ndarray) -> np.ndarray:
+    """A scene's (N, D) input table with each dimension shifted to mean 0 and scaled to sd 1 over the scene's
+    states. The tiny-image features of generated scenes share most of their length (cosine 0.92 between any
+    two states of the thesis preset's bathroom): raw, the first layer must learn from the small part that
+    differs; centred and scaled, that part is all it sees. docs/agents.md has the measured effect."""
+    table = np.asarray(table, dtype=np.float32)
+    spread = np.maximum(table.std(axis=0), 1e-3)  # a constant dimension stays at 0 instead of dividing by 0
+    return (table - table.mean(axis=0)) / spread
+
+
 def build_agent(
     config: TrainConfig, scenes: Sequence[Scene], device: torch.device | str = "cpu"
 ) -> tuple[torch.nn.Module, list | None]:
     """The configured agent for these scenes, and the per-scene input tables it reads (None: features)."""
     agent = config.agent_spec
     tables = agent.input_tables(scenes)
+    if config.standardize_inputs:
+        tables = [standardized(t) for t in (tables or [s.features[:, 0, :] for s in scenes])]
     feature_dim = tables[0].shape[1] if tables else scenes[0].feature_dim
     pretrained = load_checkpoint(config.pretrained) if agent.pretrained and config.pretrained else None
     return agent.build(feature_dim, config.history, len(scenes), pretrained).to(device), tables

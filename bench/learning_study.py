@@ -1,0 +1,109 @@
+"""A learning study: time to learn for several configs, each over several seeds, run a few at a time.
+
+    python bench/learning_study.py --scenes SCENES --agent zhu --minutes 10 --seeds 0,1 --jobs 2 \\
+        --point "" --point "lr=0.002" --point "lr=0.002,t_max=20" [--set KEY=VALUE ...] [--out DIR]
+
+Each --point is a comma-separated list of config overrides ("" is the defaults); --set applies to every
+point. Every (point, seed) is one `bench/time_to_learn.py` run in OUT/<point>/seed<S>, computing on one
+thread, `--jobs` of them side by side (so keep jobs at or below the number of cores, and say so beside
+the figures: runs that share cores each run slower). A finished run's time_to_learn.json is kept, so a
+study that was stopped picks up where it left off. At the end it prints a markdown table: per point, each
+seed's time to learn (or how far it got) and how many seeds reached the target.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+TIME_TO_LEARN = Path(__file__).resolve().parent / "time_to_learn.py"
+
+
+def point_label(point: str) -> str:
+    return point.replace(",", "_").replace("=", "-") or "defaults"
+
+
+def one_run(args: argparse.Namespace, point: str, seed: int) -> dict:
+    out = Path(args.out) / point_label(point) / f"seed{seed}"
+    result_file = out / "time_to_learn.json"
+    if result_file.exists():
+        return json.loads(result_file.read_text())
+    overrides = [*args.set, *filter(None, point.split(",")), f"seed={seed}", "dashboard=false", "status_seconds=30"]
+    command = [sys.executable, str(TIME_TO_LEARN), "--scenes", args.scenes, "--agent", args.agent]
+    command += ["--ratio", str(args.ratio), "--minutes", str(args.minutes), "--out", str(out)]
+    command += [arg for item in overrides for arg in ("--set", item)]
+    out.mkdir(parents=True, exist_ok=True)
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    with open(out / "study.log", "w") as log:
+        done = subprocess.run(command, stdout=log, stderr=subprocess.STDOUT, env=env)
+    if done.returncode != 0:
+        raise RuntimeError(f"{point_label(point)} seed {seed} failed (exit {done.returncode}); see {out / 'study.log'}")
+    result = json.loads(result_file.read_text())
+    print(f"[{time.strftime('%H:%M:%S')}] {point_label(point)} seed {seed}: {describe(result)}", flush=True)
+    return result
+
+
+def describe(result: dict) -> str:
+    minutes, seconds = divmod(result["wall_seconds"], 60)
+    wall = f"{int(minutes)} min {seconds:.0f} s"
+    if result["reached"]:
+        return f"{result['frames']:,} frames, {wall}"
+    worst = result["worst_ratio_at_end"]
+    within = result.get("goals_within_ratio")
+    if within is None:  # a run from before time_to_learn.py counted them
+        within = "?"
+    far = f", the worst {worst:.0f}x" if worst else ""
+    return f"not in {wall}: {within} of {result.get('goals', '?')} goals at {result['frames']:,} frames{far}"
+
+
+def table(args: argparse.Namespace, results: dict[tuple[str, int], dict]) -> str:
+    seeds = args.seed_list
+    lines = [
+        f"| config ({args.agent}; {', '.join(args.set) or 'no common overrides'}) | "
+        + " | ".join(f"seed {s}" for s in seeds)
+        + f" | reached {args.ratio}x |",
+        "|---|" + "---|" * len(seeds) + "---|",
+    ]
+    for point in args.point:
+        row = [results[(point, s)] for s in seeds]
+        cells = " | ".join(describe(r) for r in row)
+        lines.append(f"| {point or 'defaults'} | {cells} | {sum(r['reached'] for r in row)} of {len(row)} |")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--scenes", required=True, help="folder of scene dumps")
+    parser.add_argument("--agent", default="zhu")
+    parser.add_argument("--point", action="append", required=True, help="comma-separated overrides; '' = defaults")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="an override for every point")
+    parser.add_argument("--seeds", default="0,1", help="comma-separated seeds per point")
+    parser.add_argument("--minutes", type=float, default=10.0, help="each run gives up after this long")
+    parser.add_argument("--ratio", type=float, default=1.5, help="target: every goal within this of its shortest")
+    parser.add_argument("--jobs", type=int, default=2, help="runs side by side, one thread each")
+    parser.add_argument("--out", default="runs/learning-study", help="folder of the runs")
+    args = parser.parse_args()
+    try:
+        args.seed_list = [int(s) for s in args.seeds.split(",")]
+    except ValueError:
+        parser.error(f"--seeds: expected comma-separated integers, got {args.seeds!r}")
+    if args.jobs < 1:
+        parser.error("--jobs must be at least 1")
+    runs = [(point, seed) for point in args.point for seed in args.seed_list]
+    print(f"{len(runs)} runs of up to {args.minutes:g} min, {args.jobs} at a time; runs in {args.out}", flush=True)
+    with ThreadPoolExecutor(args.jobs) as pool:
+        futures = {run: pool.submit(one_run, args, *run) for run in runs}
+        results = {run: future.result() for run, future in futures.items()}
+    report = table(args, results)
+    Path(args.out, "study.md").write_text(report + "\n")
+    print(report)
+
+
+if __name__ == "__main__":
+    main()
