@@ -25,7 +25,7 @@ from common.scenes.format import NUM_ACTIONS
 from common.training.config import ACTOR_MODES, TrainConfig, load_config
 from common.training.rollout import Rollout
 
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 2  # 2: float tensors may be bfloat16 ("bf16")
 MAX_HELLO_BYTES = 64 * 1024
 MAX_WELCOME_BYTES = 16 * 1024 * 1024
 MAX_CONTROL_BYTES = 64 * 1024
