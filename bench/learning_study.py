@@ -55,11 +55,9 @@ def describe(result: dict) -> str:
     if result["reached"]:
         return f"{result['frames']:,} frames, {wall}"
     worst = result["worst_ratio_at_end"]
-    within = result.get("goals_within_ratio")
-    if within is None:  # a run from before time_to_learn.py counted them
-        within = "?"
     far = f", the worst {worst:.0f}x" if worst else ""
-    return f"not in {wall}: {within} of {result.get('goals', '?')} goals at {result['frames']:,} frames{far}"
+    within = f"{result['goals_within_ratio']} of {result['goals']} goals"
+    return f"not in {wall}: {within} at {result['frames']:,} frames{far}"
 
 
 def table(args: argparse.Namespace, results: dict[tuple[str, int], dict]) -> str:

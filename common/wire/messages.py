@@ -123,7 +123,8 @@ def float_tensor(message: Mapping, name: str, shape: tuple[int, ...]) -> torch.T
     if not data:
         return torch.zeros(found)
     if dtype == BF16:  # a bfloat16 is the upper half of the float32 it rounds
-        widened = np.frombuffer(data, dtype="<u2").astype("<u4") << 16
+        widened = np.frombuffer(data, dtype="<u2").astype("<u4")
+        widened <<= 16  # in place: a gradient is millions of values, on the learner's hot path
         tensor = torch.from_numpy(widened.view("<f4"))
     else:
         tensor = torch.from_numpy(np.frombuffer(data, dtype=np.float32).copy())
