@@ -10,6 +10,7 @@ takes its weights, and carries on from the episodes it was in.
 
 from __future__ import annotations
 
+import collections
 import itertools
 import logging
 import os
@@ -30,7 +31,7 @@ from common.dashboard.telemetry import actor_recorder
 from common.dashboard.trace import EnvTracer
 from common.env.episodes import Episode
 from common.env.vector import VectorNavigationEnv
-from common.logs import configure_logging
+from common.logs import configure_logging, one_line, reason
 from common.scenes.format import Scene, load_scene, scene_paths
 from common.training.config import GRADIENTS, ROLLOUTS, ActorSpec
 from common.training.precision import for_the_wire
@@ -46,6 +47,7 @@ from common.wire.messages import (
     RolloutMessage,
     SceneRef,
     Stats,
+    Weights,
     Welcome,
     decode_finished,
     decode_weights,
@@ -59,6 +61,10 @@ from common.wire.session import zenoh_config
 
 STATS_SECONDS = 1.0
 MAX_WAIT_FOR_WEIGHTS_SECONDS = 2.0
+# Weights further ahead of the welcome's version than a learner could apply updates since are refused:
+# adopted, a spoofed far-ahead version would make the actor ignore every real broadcast after it.
+MAX_UPDATES_PER_SECOND = 10_000
+IGNORED_LOGGED = 5  # of each kind; then every 1000th
 BACKOFF_SECONDS = (0.2, 0.5, 1.0, 2.0, 5.0)
 LOG = logging.getLogger("usfnav.actor")
 T = TypeVar("T")
@@ -91,6 +97,8 @@ class Actor:
         self.pushed = 0  # updates sent to the current learner incarnation
         self.consumed = 0  # of those, how many the learner has taken off its queue (from the weights)
         self.welcome: Welcome | None = None
+        self.welcomed_at = 0.0
+        self.ignored: collections.Counter = collections.Counter()  # by kind: failed their checks, never fatal
         self.recorder: Recorder | None = None
         self.dashboard_url: str | None = None
 
@@ -130,21 +138,39 @@ class Actor:
         return self.retry(attempt, "connected, but no learner has announced a run yet")
 
     def register(self, session: zenoh.Session, keys: Keys) -> Welcome:
-        hello = Hello(self.name, self.mode or GRADIENTS, self.envs or 1, socket.gethostname(), os.getpid())
+        """The learner's welcome. Mode and envs not given are the run's, which the learner fills in. A
+        welcome that fails its checks is ignored (another learner version, or a stranger's reply); an
+        error reply from the learner ends the actor with its reason."""
+        hello = Hello(self.name, self.mode or "", self.envs or 0, socket.gethostname(), os.getpid())
 
         def attempt() -> Welcome | None:
             for reply in session.get(keys.hello, payload=encode_hello(keys.run, hello), timeout=5.0):
                 if reply.ok is not None:
-                    try:
-                        return decode_welcome(reply.ok.payload.to_bytes(), keys.run)
-                    except ProtocolError as exc:
-                        raise ValueError(f"the learner's welcome is not one this actor understands: {exc}") from None
-                reason = reply.err.payload.to_string()
-                if reason != "Timeout":
-                    raise ValueError(f"the learner refused this actor: {reason}")
+                    welcome = self.received("welcome", decode_welcome, reply.ok.payload.to_bytes(), keys.run)
+                    if welcome is not None:
+                        return welcome
+                    continue
+                why = one_line(reply.err.payload.to_bytes().decode(errors="replace"))
+                if why != "Timeout":
+                    raise ValueError(f"the learner refused this actor: {why}")
             return None
 
-        return self.retry(attempt, f"learner of run {keys.run} is not answering")
+        welcome = self.retry(attempt, f"learner of run {keys.run} is not answering with a welcome it can use")
+        self.welcomed_at = time.monotonic()
+        self.pushed = 0  # the learner counts credit afresh from each registration
+        return welcome
+
+    def received(self, kind: str, decode: Callable[..., T], *args) -> T | None:
+        """`decode(*args)`, or None once the message is counted and (at first) logged: nothing an actor
+        receives can end it."""
+        try:
+            return decode(*args)
+        except Exception as exc:
+            self.ignored[kind] += 1
+            ignored = self.ignored[kind]
+            if ignored <= IGNORED_LOGGED or ignored % 1000 == 0:
+                LOG.warning(f"actor {self.name}: ignored a {kind} message ({ignored} so far): {reason(exc)}")
+            return None
 
     def fetch_weights(self, session: zenoh.Session, keys: Keys) -> None:
         def attempt() -> bool | None:
@@ -243,13 +269,9 @@ class Actor:
 
     # --- weights -------------------------------------------------------------------------------------
     def load_weights(self, payload: bytes, keys: Keys) -> bool:
-        try:
-            weights = decode_weights(payload, keys.run, self.model)
-        except ProtocolError as exc:
-            LOG.warning(f"actor {self.name}: ignored weights: {exc}")
-            return False
-        if weights.incarnation != self.welcome.incarnation:
-            return False  # from a learner that has since been replaced
+        weights = self.received("weights", self.checked_weights, payload, keys)
+        if weights is None or weights.incarnation != self.welcome.incarnation:
+            return False  # damaged, or from a learner that has since been replaced
         if weights.incarnation != self.incarnation:
             self.pushed = 0
         elif weights.version <= self.version:
@@ -260,6 +282,13 @@ class Actor:
         self.version, self.incarnation, self.beta = weights.version, weights.incarnation, weights.beta
         self.weights_published = weights.published
         return True
+
+    def checked_weights(self, payload: bytes, keys: Keys) -> Weights:
+        weights = decode_weights(payload, keys.run, self.model)
+        most = self.welcome.version + MAX_UPDATES_PER_SECOND * (time.monotonic() - self.welcomed_at + 1.0)
+        if weights.incarnation == self.welcome.incarnation and weights.version > most:
+            raise ProtocolError(f"version {weights.version:,} is further ahead than the learner can have got")
+        return weights
 
     # --- acting --------------------------------------------------------------------------------------
     def act(self, session: zenoh.Session, keys: Keys, weights_sub: zenoh.Subscriber) -> None:
@@ -343,13 +372,9 @@ class Actor:
                 (self.learner_present.set if sample.kind == zenoh.SampleKind.PUT else self.learner_present.clear)()
 
             def on_control(sample: zenoh.Sample) -> None:
-                try:
-                    decode_finished(sample.payload.to_bytes(), keys.run)
-                except ProtocolError as exc:
-                    LOG.warning(f"actor {self.name}: ignored a control message: {exc}")
-                    return
-                self.finished.set()
-                self.stop.set()
+                if self.received("control", decode_finished, sample.payload.to_bytes(), keys.run) is not None:
+                    self.finished.set()
+                    self.stop.set()
 
             declared = [  # noqa: F841  (kept: a dropped declaration is undeclared)
                 session.liveliness().declare_subscriber(keys.learner_alive, on_learner, history=True),

@@ -1,6 +1,7 @@
 """Where the project's log lines go: every role logs to `logging.getLogger("usfnav.<role>")`, and the
 process's entry point (the `usfnav` command, or a process that `launch` or `report` spawned) installs the
-one handler here, which writes each line to standard output as it comes.
+one handler here, which writes each line to standard output as it comes. And how a value or an error that
+came from outside (a message, a file) is put into a line: short, one line, never with plain repr().
 
 A leaf module: it imports nothing of the project.
 """
@@ -8,9 +9,35 @@ A leaf module: it imports nothing of the project.
 from __future__ import annotations
 
 import logging
+import reprlib
 import sys
+from typing import Any
 
 ROOT = "usfnav"
+REASON_CHARS = 200  # a reason is logged and kept in the status: it must not carry a sender's megabytes
+
+# A list nested a thousand deep made repr() raise RecursionError, and an 8 MB string made an 8 MB reason.
+_SHORT = reprlib.Repr()
+_SHORT.maxlevel, _SHORT.maxstring, _SHORT.maxother, _SHORT.maxlong, _SHORT.maxlist, _SHORT.maxdict = 2, 40, 40, 40, 4, 4
+
+
+def shown(value: Any) -> str:
+    """A short, safe rendering of a value that someone else chose."""
+    try:
+        return _SHORT.repr(value)
+    except Exception:  # reprlib falls back on the type's own __repr__; received values are plain types
+        return f"<a {type(value).__name__}>"
+
+
+def one_line(text: str, limit: int = REASON_CHARS) -> str:
+    text = " ".join(text.split())
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def reason(error: BaseException) -> str:
+    """Why something failed, in one bounded line. A ValueError's text is the project's own reason (a
+    ProtocolError, a bad file); any other error is named by its type, as it is not one we raised."""
+    return one_line(str(error) if isinstance(error, ValueError) else f"{type(error).__name__}: {error}")
 
 
 class _LineHandler(logging.StreamHandler):

@@ -22,6 +22,7 @@ LEARNER_READY = "learner.json"  # a distributed learner's endpoints, run name an
 METRICS = "metrics.jsonl"  # every scalar and finished episode, one JSON object a line
 DASHBOARD_SERVER = "dashboard.json"  # where a live run's rerun server is, for `usfnav dashboard`
 RECORDING = "dashboard.rrd"  # the rerun recording; each --resume adds dashboard-<k>.rrd
+VERSIONS = "versions.json"  # a distributed learner's reserved policy versions, so a resumed one never repeats one
 
 
 @dataclasses.dataclass(frozen=True)
@@ -50,6 +51,10 @@ class RunFolder:
     @property
     def metrics(self) -> Path:
         return self.path / METRICS
+
+    @property
+    def versions(self) -> Path:
+        return self.path / VERSIONS
 
     @property
     def dashboard_server(self) -> Path:

@@ -1,6 +1,12 @@
 """The learner's view of its actors: who registered, which of their updates are admitted, the policy lag,
 and what was dropped or rejected, and why.
 
+Nothing a client sends may grow these records without bound: actor names are checked at the hello, there
+are at most MAX_ACTORS records (an actor that left is forgotten after RECORD_EXPIRY_SECONDS, or sooner
+when the table is full), and counters exist only for registered actors. What an actor claims and the
+learner cannot check (frames in a gradient, episodes in stats) is bounded by what that actor could have
+done: its envs, t_max and the time since it last claimed anything.
+
 Every method may be called from any of the learner's threads (Zenoh callbacks, appliers, the bookkeeper,
 the main thread's status lines); one lock guards the records.
 """
@@ -14,11 +20,20 @@ from collections.abc import Iterable
 
 import numpy as np
 
+from common.logs import REASON_CHARS, shown
+from common.wire.keys import NAME
 from common.wire.messages import Gradient, Hello, ProtocolError, RolloutMessage, Stats
 
 LAG_WINDOW = 1000  # an actor's latest policy lags kept for min/mean/max
 REJECTIONS_KEPT = 50
 REJECTIONS_LOGGED_PER_SENDER = 5
+MAX_ACTORS = 1024
+RECORD_EXPIRY_SECONDS = 600.0  # an actor that comes back within this keeps its index, and so its tasks
+MAX_LIVE_TOKENS = 4 * MAX_ACTORS
+# Far above what an env steps with a network in the loop (the vector env alone: docs/benchmarks.md), so only
+# a false claim reaches it.
+MAX_ENV_STEPS_PER_SECOND = 10_000
+UNREGISTERED = "(unregistered)"  # the one log budget that senders without a record share
 
 
 def spread(values: Iterable[float]) -> dict[str, float | None]:
@@ -29,13 +44,32 @@ def spread(values: Iterable[float]) -> dict[str, float | None]:
 
 
 class ActorRecord:
-    def __init__(self, index: int, hello: Hello):
+    def __init__(self, index: int, hello: Hello, alive: bool, burst_frames: int):
         self.index, self.host, self.pid, self.mode, self.envs = index, hello.host, hello.pid, hello.mode, hello.envs
         self.joined = self.last_seen = time.time()
-        self.alive = True
+        self.alive = alive
         self.frames = 0
         self.frames_per_second = 0.0
         self.lags: collections.deque[int] = collections.deque(maxlen=LAG_WINDOW)
+        self.consumed = 0  # updates the learner took off its queue since this registration (credit)
+        self.logged = 0  # rejections logged
+        # a token bucket of frames: it refills at the actor's greatest possible rate, up to a few updates' worth
+        self.burst_frames = burst_frames
+        self.allowance, self.allowance_time = float(burst_frames), time.monotonic()
+        self.stats_time = time.monotonic()
+        self.stats_frames: int | None = None  # the frames its last stats reported; None until its first
+        self.acted = 0  # frames its stats reported since it registered, summed over its processes
+        self.episode_steps = 0  # steps of the episodes its stats reported
+
+    def claim(self, frames: int) -> bool:
+        now = time.monotonic()
+        rate = self.envs * MAX_ENV_STEPS_PER_SECOND
+        self.allowance = min(self.burst_frames, self.allowance + (now - self.allowance_time) * rate)
+        self.allowance_time = now
+        if frames > self.allowance:
+            return False
+        self.allowance -= frames
+        return True
 
     def describe(self) -> dict:
         return {
@@ -54,50 +88,133 @@ class ActorRecord:
 
 
 class Fleet:
-    def __init__(self, max_policy_lag: int):
-        self.max_policy_lag = max_policy_lag
+    def __init__(
+        self, max_policy_lag: int, t_max: int, max_updates_in_flight: int, max_episode_steps: int, mode: str, envs: int
+    ):
+        self.max_policy_lag, self.t_max, self.in_flight = max_policy_lag, t_max, max_updates_in_flight
+        self.max_episode_steps = max_episode_steps
+        self.default_mode, self.default_envs = mode, envs  # for a hello that leaves them to the run
         self.lock = threading.Lock()
         self.actors: dict[str, ActorRecord] = {}
+        self.live_tokens: set[str] = set()  # names whose liveliness token is up, registered or not yet
+        self.next_index = 0
         self.rejected: collections.Counter = collections.Counter()  # by message kind
         self.rejections: collections.deque[dict] = collections.deque(maxlen=REJECTIONS_KEPT)
+        self.unregistered_logged = 0
         self.dropped: collections.Counter = collections.Counter()  # by reason: stale, previous learner, queue full
         self.frames_dropped = 0
-        self.consumed: collections.Counter = collections.Counter()  # per actor: updates taken off the queue
+        # frames of applied updates: rollouts carry theirs (verified); a gradient only says how many it covers
+        self.frames_verified = 0
+        self.frames_claimed = 0
 
     # --- joining and leaving ---------------------------------------------------------------------
-    def register(self, hello: Hello) -> int:
-        """The actor's index (kept when it registers again, so it keeps its share of the tasks)."""
+    def register(self, hello: Hello) -> tuple[int, Hello]:
+        """The actor's index (kept when it registers again within RECORD_EXPIRY_SECONDS, so it keeps its
+        share of the tasks), and its hello with the run's mode and envs filled in. Credit counts afresh from
+        each registration. A ProtocolError when MAX_ACTORS actors are alive."""
+        hello = Hello(
+            hello.actor, hello.mode or self.default_mode, hello.envs or self.default_envs, hello.host, hello.pid
+        )
         with self.lock:
             record = self.actors.get(hello.actor)
             if record is None:
-                record = self.actors[hello.actor] = ActorRecord(len(self.actors), hello)
-            record.alive = True
-            return record.index
+                if len(self.actors) >= MAX_ACTORS and not self._evict_one():
+                    raise ProtocolError(f"the learner already serves {MAX_ACTORS} live actors")
+                burst = hello.envs * self.t_max * (self.in_flight + 1)
+                record = self.actors[hello.actor] = ActorRecord(
+                    self.next_index, hello, hello.actor in self.live_tokens, burst
+                )
+                self.next_index += 1
+            else:
+                record.host, record.pid, record.mode, record.envs = hello.host, hello.pid, hello.mode, hello.envs
+                record.burst_frames = hello.envs * self.t_max * (self.in_flight + 1)
+            record.consumed, record.last_seen, record.stats_frames = 0, time.time(), None
+            return record.index, hello
 
-    def seen(self, actor: str, alive: bool) -> None:
-        """Its liveliness token came or went."""
+    def _evict_one(self) -> bool:
+        """Forget the actor that left longest ago, if any has left."""
+        gone = [(r.last_seen, name) for name, r in self.actors.items() if not r.alive]
+        if not gone:
+            return False
+        del self.actors[min(gone)[1]]
+        return True
+
+    def expire(self) -> int:
+        """Forget actors that left more than RECORD_EXPIRY_SECONDS ago; returns how many."""
+        cutoff = time.time() - RECORD_EXPIRY_SECONDS
         with self.lock:
+            expired = [name for name, r in self.actors.items() if not r.alive and r.last_seen < cutoff]
+            for name in expired:
+                del self.actors[name]
+            return len(expired)
+
+    def seen(self, actor: str, alive: bool) -> bool:
+        """Its liveliness token came or went; False for a name that is not one the protocol allows."""
+        if not NAME.match(actor):
+            return False
+        with self.lock:
+            if alive and len(self.live_tokens) < MAX_LIVE_TOKENS:
+                self.live_tokens.add(actor)
+            elif not alive:
+                self.live_tokens.discard(actor)
             record = self.actors.get(actor)
             if record is not None:
                 record.alive = alive
                 record.last_seen = time.time()
+            return True
 
-    def record_stats(self, stats: Stats) -> None:
+    def record_stats(self, stats: Stats, tasks: set[tuple[int, int]]) -> None:
+        """Take an actor's stats, once its claims are plausible: frames at most its envs' greatest rate
+        since its last stats, episodes only of the run's tasks, no shorter than their shortest path, and in
+        all no more steps than it acted (plus the episodes it was in at its first stats)."""
         with self.lock:
-            record = self.actors.get(stats.actor)
-            if record is None:
-                raise ProtocolError(f"actor {stats.actor!r} never registered with this learner")
+            record = self._registered(stats.actor)
+            now = time.monotonic()
+            if record.stats_frames is None:  # an actor may have acted long before it registered with this learner
+                acted = 0
+            elif stats.frames >= record.stats_frames:
+                acted = stats.frames - record.stats_frames
+            else:  # its process restarted under the same name
+                acted = stats.frames
+            possible = record.envs * MAX_ENV_STEPS_PER_SECOND * max(now - record.stats_time, 1.0)
+            if acted > possible:
+                raise ProtocolError(f"stats claim {acted:,} frames, more than {record.envs} envs can step since")
+            for e in stats.episodes:
+                if (e.scene, e.goal) not in tasks:
+                    raise ProtocolError(f"stats: scene {e.scene} goal {e.goal} is not one of the run's tasks")
+                if not 1 <= e.shortest <= e.length <= self.max_episode_steps:
+                    raise ProtocolError(
+                        f"stats: an episode of {e.length} steps with a shortest path of {e.shortest} "
+                        f"(at most {self.max_episode_steps} steps, never shorter than the shortest path)"
+                    )
+            steps = sum(e.length for e in stats.episodes)
+            if record.episode_steps + steps > record.acted + acted + record.envs * self.max_episode_steps:
+                raise ProtocolError(f"stats: {len(stats.episodes)} episodes of more steps than the actor acted")
+            record.acted += acted
+            record.episode_steps += steps
+            record.stats_time, record.stats_frames = now, stats.frames
             record.frames, record.frames_per_second, record.last_seen = (
                 stats.frames,
-                stats.frames_per_second,
+                min(stats.frames_per_second, possible),
                 time.time(),
             )
+
+    def registered(self, actor: str) -> bool:
+        with self.lock:
+            return actor in self.actors
+
+    def _registered(self, actor: str) -> ActorRecord:
+        record = self.actors.get(actor)
+        if record is None:
+            raise ProtocolError(f"actor {shown(actor)} never registered with this learner")
+        return record
 
     # --- admission ------------------------------------------------------------------------------------
     def admit(self, update: Gradient | RolloutMessage, incarnation: str, learner_version: int) -> bool:
         """Whether an update's policy is recent enough to apply; records its lag. An update from another
-        incarnation of the learner, or a stale one, is dropped and counted; one claiming a version the
-        learner has not reached, or from an actor that never registered, is a ProtocolError."""
+        incarnation of the learner, or a stale one, is dropped and counted. A ProtocolError for one claiming
+        a version the learner has not reached, from an actor that never registered, or covering more frames
+        than that actor's envs could have stepped (t_max per env per update, at most its greatest rate)."""
         if update.incarnation != incarnation:
             self.drop("previous learner")
             return False
@@ -105,25 +222,60 @@ class Fleet:
         if lag < 0:
             raise ProtocolError(f"version {update.version} is ahead of the learner's {learner_version}")
         with self.lock:
-            record = self.actors.get(update.actor)
-            if record is None:
-                raise ProtocolError(f"actor {update.actor!r} never registered with this learner")
+            record = self._registered(update.actor)
+            most = record.envs * self.t_max
+            if update.frames > most:
+                raise ProtocolError(
+                    f"{update.frames:,} frames in one update from {record.envs} envs x t_max {self.t_max}"
+                )
+            if not record.claim(update.frames):
+                raise ProtocolError(f"{update.frames:,} frames, more than {record.envs} envs can have stepped since")
             record.lags.append(lag)
         if lag > self.max_policy_lag:
             self.drop("stale", update.frames)
             return False
         return True
 
+    def count_applied(self, frames: int, verified: bool) -> None:
+        with self.lock:
+            if verified:
+                self.frames_verified += frames
+            else:
+                self.frames_claimed += frames
+
+    def take(self, actor: str) -> None:
+        """One of the actor's updates left the queue: credit to return in the next weights."""
+        with self.lock:
+            record = self.actors.get(actor)
+            if record is not None:
+                record.consumed += 1
+
+    def consumed(self) -> dict[str, int]:
+        with self.lock:
+            return {name: r.consumed for name, r in self.actors.items()}
+
     def drop(self, reason: str, frames: int = 0) -> None:
-        self.dropped[reason] += 1
-        self.frames_dropped += frames
+        with self.lock:
+            self.dropped[reason] += 1
+            self.frames_dropped += frames
 
     def reject(self, kind: str, sender: str, error: Exception) -> bool:
-        """Count a message that failed its checks; True while its sender's rejections are few enough to log."""
+        """Count a message that failed its checks; True while its sender's rejections are few enough to log.
+        A sender is a registered actor's name, or UNREGISTERED: every unregistered sender shares one log
+        budget, so many made-up names cannot flood the log."""
         with self.lock:
+            record = self.actors.get(sender) if NAME.match(sender) else None
+            if record is None:
+                sender = UNREGISTERED
             self.rejected[kind] += 1
-            self.rejections.append({"sender": sender, "kind": kind, "reason": str(error), "time": time.time()})
-            return sum(1 for r in self.rejections if r["sender"] == sender) <= REJECTIONS_LOGGED_PER_SENDER
+            self.rejections.append(
+                {"sender": sender, "kind": kind, "reason": str(error)[:REASON_CHARS], "time": time.time()}
+            )
+            if record is not None:
+                record.logged += 1
+                return record.logged <= REJECTIONS_LOGGED_PER_SENDER
+            self.unregistered_logged += 1
+            return self.unregistered_logged <= REJECTIONS_LOGGED_PER_SENDER
 
     # --- reporting ---------------------------------------------------------------------------------
     def alive(self) -> int:

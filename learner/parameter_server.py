@@ -1,8 +1,9 @@
 """The parameter-server learner: a Zenoh router that applies actors' updates Hogwild-style.
 
 Threads, and what each may do:
-- Zenoh callbacks only hand payloads to bounded queues (`put_nowait`; a full queue drops and counts).
-  A slow callback would stall every subscriber on the connection and, past the lease, drop the link.
+- Zenoh callbacks only hand payloads to queues bounded in messages and in bytes (a full queue drops and
+  counts; the size is checked before the payload is copied). A slow callback would stall every subscriber
+  on the connection and, past the lease, drop the link.
 - `appliers` threads decode and check each update, drop it when its policy is too old, and apply it with
   the shared RMSProp without a lock. Rollouts are turned into gradients here, batched, by the same
   learning step the in-process trainer takes (`TrainingState.learn`).
@@ -12,13 +13,21 @@ Threads, and what each may do:
 - The main thread prints status lines, writes checkpoints and applies the stopping rules.
 
 The fleet's records, admission and lag are in `learner/fleet.py`.
+
+No message can end the learner or move the model by more than one bounded, finite step: everything done
+with a message runs under `guarded`, which turns any error into a counted rejection with a bounded reason,
+and every update is checked before it is applied (`checked_update`). docs/reliability.md has the faults
+and hostile inputs this was tried against.
 """
 
 from __future__ import annotations
 
 import collections
 import copy
+import dataclasses
+import json
 import logging
+import math
 import os
 import queue
 import secrets
@@ -34,9 +43,11 @@ import torch
 import zenoh
 
 from common.addresses import endpoint_interface
+from common.agents.optim import clip_per_tensor
 from common.dashboard.trace import view_entity
+from common.env.rules import REWARD_SCHEMES
 from common.env.vector import VectorNavigationEnv
-from common.logs import configure_logging
+from common.logs import configure_logging, reason, shown
 from common.run_folder import write_json_atomically
 from common.scenes.format import load_scene, scene_paths
 from common.training.config import GRADIENTS, ROLLOUTS, LearnerSpec, training_tasks
@@ -45,9 +56,11 @@ from common.training.rollout import Rollout, Update
 from common.training.state import TrainingState
 from common.wire.keys import Keys
 from common.wire.messages import (
+    MAX_HELLO_BYTES,
+    MAX_ROLLOUT_BYTES,
+    MAX_STATS_BYTES,
     DashboardRef,
     Finished,
-    Gradient,
     Hello,
     ModelSpec,
     ProtocolError,
@@ -67,6 +80,69 @@ from common.wire.messages import (
 from common.wire.session import zenoh_config
 from learner.fleet import Fleet
 
+STATS_QUEUE_BYTES = 64 * 1024 * 1024
+EXPIRY_CHECK_SECONDS = 10.0
+# Versions are reserved in blocks, persisted before they are used: a learner resumed after a kill -9 starts
+# above every version the killed one can have published, so no version ever names two different weights.
+VERSION_BLOCK = 10_000
+TRAINING_REWARD_BOUND = max(abs(v) for v in dataclasses.astuple(REWARD_SCHEMES["training"]))
+
+
+class HandOff:
+    """A queue bounded in messages and in bytes, between the Zenoh callbacks and the threads that decode.
+    `reserve` comes before the payload is copied, so an oversized burst is refused without a copy."""
+
+    def __init__(self, max_items: int, max_bytes: int):
+        self.queue: queue.Queue = queue.Queue(max_items)
+        self.max_bytes = max_bytes
+        self.bytes = 0
+        self.lock = threading.Lock()
+
+    def reserve(self, size: int) -> bool:
+        with self.lock:
+            if self.bytes + size > self.max_bytes or self.queue.full():
+                return False
+            self.bytes += size
+            return True
+
+    def put(self, item: tuple, size: int) -> bool:
+        """After a `reserve(size)` that returned True."""
+        try:
+            self.queue.put_nowait((item, size))
+            return True
+        except queue.Full:
+            self.release(size)
+            return False
+
+    def release(self, size: int) -> None:
+        with self.lock:
+            self.bytes -= size
+
+    def get(self, timeout: float | None = None) -> tuple:
+        """The next item; queue.Empty when none comes within `timeout` (0: none waiting now)."""
+        item, size = self.queue.get(timeout=timeout) if timeout else self.queue.get_nowait()
+        self.release(size)
+        return item
+
+    def qsize(self) -> int:
+        return self.queue.qsize()
+
+    def empty(self) -> bool:
+        return self.queue.empty()
+
+
+def checked_update(update: Update, max_norm: float) -> Update:
+    """The update as the learner applies it: finite loss and gradients, each tensor clipped to `max_norm`
+    here too, whatever the actor says it clipped. Then every gradient value is at most `max_norm`, so
+    RMSProp's statistics stay finite and no step moves a weight by more than lr * max_norm / sqrt(eps)."""
+    loss = update.losses.get("loss") if update.losses else None
+    if loss is not None and not math.isfinite(loss):
+        raise ProtocolError(f"the update's loss is {loss}")
+    for g in update.grads:
+        if g is not None and not torch.isfinite(torch.linalg.vector_norm(g)):  # NaN, infinity, or an overflowing norm
+            raise ProtocolError("a gradient holds NaN or infinity, or values whose norm overflows float32")
+    return dataclasses.replace(update, grads=clip_per_tensor(update.grads, max_norm))
+
 
 class ParameterServer(TrainingState):
     log = logging.getLogger("usfnav.learner")
@@ -84,67 +160,81 @@ class ParameterServer(TrainingState):
             self.scenes, self.tasks[:1], history=self.config.history, input_tables=self.input_tables
         )
         self.feature_table, self.num_states = table_env.feature_table, int(table_env.offsets[-1])
-        self.fleet = Fleet(self.config.max_policy_lag)
-        self.update_queue: queue.Queue = queue.Queue(self.config.queue_size)
-        self.book_queue: queue.Queue = queue.Queue(4096)
+        cfg = self.config
+        self.fleet = Fleet(
+            cfg.max_policy_lag, cfg.t_max, cfg.max_updates_in_flight, cfg.max_episode_steps, cfg.mode, cfg.actor_envs
+        )
+        self.task_set = set(self.tasks)
+        self.size_limits = {
+            GRADIENTS: self.model.max_gradient_bytes,
+            ROLLOUTS: MAX_ROLLOUT_BYTES,
+            "stats": MAX_STATS_BYTES,
+            "hello": MAX_HELLO_BYTES,
+        }
+        self.update_queue = HandOff(cfg.queue_size, cfg.queue_megabytes * 1024 * 1024)
+        self.book_queue = HandOff(4096, STATS_QUEUE_BYTES)
         self.bytes_received = collections.Counter()
         self.weight_latencies: collections.deque[float] = collections.deque(maxlen=10_000)
         self.bytes_at_last_metrics = 0
         self.weights_blob = b""
         self.weights_version = -1
+        self.versions_reserved = 0
+        if spec.resume:
+            self.version_base = max(self.version_base, self.folder_reserved_versions() - self.updates)
         self.errors: list[BaseException] = []
         self.closing = False
 
     # --- Zenoh callbacks: hand off, never block ------------------------------------------------
+    def _hand_off(self, handoff: HandOff, kind: str, sample: zenoh.Sample, full: str) -> None:
+        size = len(sample.payload)
+        self.bytes_received[kind] += size
+        if size > self.size_limits[kind]:  # refused before the copy
+            self.reject(kind, str(sample.key_expr), ProtocolError(f"oversized: {size:,} bytes"))
+        elif not handoff.reserve(size):
+            self.fleet.drop(full)
+        elif not handoff.put((kind, str(sample.key_expr), sample.payload.to_bytes()), size):
+            self.fleet.drop(full)
+
     def _on_update(self, kind: str) -> Callable[[zenoh.Sample], None]:
         def handler(sample: zenoh.Sample) -> None:
-            if self.closing:
-                return
-            payload = sample.payload.to_bytes()
-            self.bytes_received[kind] += len(payload)
-            try:
-                self.update_queue.put_nowait((kind, str(sample.key_expr), payload))
-            except queue.Full:
-                self.fleet.drop("queue full")
+            if not self.closing:
+                self._hand_off(self.update_queue, kind, sample, "queue full")
 
         return handler
 
     def _on_stats(self, sample: zenoh.Sample) -> None:
         if not self.closing:
-            payload = sample.payload.to_bytes()
-            self.bytes_received["stats"] += len(payload)
-            try:
-                self.book_queue.put_nowait(("stats", str(sample.key_expr), payload))
-            except queue.Full:
-                self.fleet.drop("stats queue full")
+            self._hand_off(self.book_queue, "stats", sample, "stats queue full")
 
     def _on_liveliness(self, sample: zenoh.Sample) -> None:
         if not self.closing:
             joined = sample.kind == zenoh.SampleKind.PUT
-            try:
-                self.book_queue.put_nowait(("join" if joined else "leave", str(sample.key_expr), b""))
-            except queue.Full:
-                pass
+            if self.book_queue.reserve(0):
+                self.book_queue.put(("join" if joined else "leave", str(sample.key_expr), b""), 0)
 
     def _on_query(self, query: zenoh.Query) -> None:
         key = str(query.key_expr)
-        if key == self.keys.weights_query:
-            query.reply(key, self.weights_blob)
-        elif key == self.keys.status:
-            query.reply(key, encode_status(self.keys.run, self.status()))
-        elif key == self.keys.hello:
-            payload = query.payload.to_bytes() if query.payload is not None else b""
-            try:
-                hello = decode_hello(payload, self.keys.run)
-            except ProtocolError as exc:
-                self.reject("hello", key, exc)
-                query.reply_err(str(exc).encode())
-                return
-            query.reply(key, encode_welcome(self.keys.run, self.welcome(hello)))
+        try:
+            if key == self.keys.weights_query:
+                query.reply(key, self.weights_blob)
+            elif key == self.keys.status:
+                query.reply(key, encode_status(self.keys.run, self.status()))
+            elif key == self.keys.hello:
+                self._on_hello(query, key)
+        except Exception as exc:  # a query must never take a Zenoh thread down, nor go unanswered
+            self.reject("hello" if key == self.keys.hello else "query", key, exc)
+            query.reply_err(reason(exc).encode())
+
+    def _on_hello(self, query: zenoh.Query, key: str) -> None:
+        size = len(query.payload) if query.payload is not None else 0
+        if size > self.size_limits["hello"]:
+            raise ProtocolError(f"oversized: {size:,} bytes, the limit for hello is {self.size_limits['hello']:,}")
+        hello = decode_hello(query.payload.to_bytes() if query.payload is not None else b"", self.keys.run)
+        query.reply(key, encode_welcome(self.keys.run, self.welcome(hello)))
 
     # --- registration ----------------------------------------------------------------------------
     def welcome(self, hello: Hello) -> Welcome:
-        index = self.fleet.register(hello)
+        index, hello = self.fleet.register(hello)
         telemetry = self.telemetry
         dashboard = None
         if telemetry is not None and telemetry.url:
@@ -158,16 +248,29 @@ class ParameterServer(TrainingState):
                 SceneRef(s.name, s.content_hash, s.num_states, path) for s, path in zip(self.scenes, self.scene_files)
             ),
             tasks=tuple(self.tasks),
-            version=self.updates,
+            version=self.version,
             dashboard=dashboard,
         )
 
-    def reject(self, kind: str, key: str, error: Exception) -> None:
+    def reject(self, kind: str, key: str, error: BaseException) -> None:
         sender = Keys.last_chunk(key)
-        if self.fleet.reject(kind, sender, error):
-            self.log.warning(f"learner: rejected a {kind} message from {sender}: {error}")
+        why = reason(error)
+        if self.fleet.reject(kind, sender, ProtocolError(why)):
+            shown_sender = sender if self.fleet.registered(sender) else "an unregistered sender"
+            self.log.warning(f"learner: rejected a {kind} message from {shown_sender}: {why}")
             if self.telemetry is not None:
-                self.telemetry.event(f"rejected a {kind} message from {sender}: {error}", self.times(), level="WARN")
+                self.telemetry.event(
+                    f"rejected a {kind} message from {shown_sender}: {why}", self.times(), level="WARN"
+                )
+
+    def guarded(self, kind: str, key: str, work: Callable, *args):
+        """`work(*args)`, or None with the message counted as rejected, whatever goes wrong: no message can
+        end a thread of the learner (a list nested a thousand deep once did, through repr())."""
+        try:
+            return work(*args)
+        except Exception as exc:
+            self.reject(kind, key, exc)
+            return None
 
     # --- appliers ----------------------------------------------------------------------------------
     def _applier(self, index: int) -> None:
@@ -180,39 +283,49 @@ class ParameterServer(TrainingState):
             if batch[0][0] == ROLLOUTS:
                 while len(batch) < self.config.learner_batch:
                     try:
-                        batch.append(self.update_queue.get_nowait())
+                        batch.append(self.update_queue.get(timeout=0))
                     except queue.Empty:
                         break
             rollouts = []
             for kind, key, payload in batch:
-                self.fleet.consumed[Keys.last_chunk(key)] += 1
-                try:
-                    if kind == GRADIENTS:
-                        self._apply_gradient(decode_gradient(payload, self.keys.run, self.model))
-                    else:
-                        message = decode_rollout(
-                            payload,
-                            self.keys.run,
-                            self.num_states,
-                            len(self.scenes),
-                            self.config.history,
-                            self.feature_table.shape[1],
-                        )
-                        if self.fleet.admit(message, self.incarnation, self.updates):
-                            rollouts.append(message.rollout)
-                except ProtocolError as exc:
-                    self.reject(kind, key, exc)
+                self.fleet.take(Keys.last_chunk(key))
+                if kind == GRADIENTS:
+                    self.guarded(kind, key, self._apply_gradient, key, payload)
+                else:
+                    admitted = self.guarded(kind, key, self._admit_rollout, key, payload)
+                    if admitted is not None:
+                        rollouts.append((key, admitted))
             if rollouts:
                 if local is None:
                     local = copy.deepcopy(self.net)
-                self._learn(local, rollouts)
+                self.guarded(ROLLOUTS, rollouts[0][0], self._learn, local, [r for _, r in rollouts])
 
-    def _apply_gradient(self, gradient: Gradient) -> None:
-        if not self.fleet.admit(gradient, self.incarnation, self.updates):
+    def _apply_gradient(self, key: str, payload: bytes) -> None:
+        gradient = decode_gradient(payload, self.keys.run, self.model)
+        self._check_sender(gradient.actor, key)
+        if not self.fleet.admit(gradient, self.incarnation, self.version):
             return
         grads = [gradient.grads.get(name) for name in self.parameter_names]
         grads = [g.to(self.device) if g is not None else None for g in grads]
         self.apply_update(Update(grads, gradient.frames, gradient.kl, gradient.losses))
+        self.fleet.count_applied(gradient.frames, verified=False)
+
+    def _admit_rollout(self, key: str, payload: bytes) -> Rollout | None:
+        message = decode_rollout(
+            payload, self.keys.run, self.num_states, len(self.scenes), self.config.history, self.feature_table.shape[1]
+        )
+        self._check_sender(message.actor, key)
+        if message.rollout.rewards.size and np.abs(message.rollout.rewards).max() > TRAINING_REWARD_BOUND:
+            raise ProtocolError(f"rewards outside [-{TRAINING_REWARD_BOUND:g}, {TRAINING_REWARD_BOUND:g}]")
+        return message.rollout if self.fleet.admit(message, self.incarnation, self.version) else None
+
+    @staticmethod
+    def _check_sender(actor: str, key: str) -> None:
+        if actor != Keys.last_chunk(key):
+            raise ProtocolError(f"an update of actor {shown(actor)} on another actor's key")
+
+    def apply_update(self, update: Update) -> int:
+        return super().apply_update(checked_update(update, self.config.grad_clip))
 
     def _learn(self, local: torch.nn.Module, rollouts: list[Rollout]) -> None:
         """Rollouts of equal length (and kind) are joined into one wider batch: one learning step each."""
@@ -221,56 +334,65 @@ class ParameterServer(TrainingState):
         for r in rollouts:
             by_length[(r.actions.shape[0], r.by_reference)].append(r)
         for group in by_length.values():
-            self.learn(local, Rollout.concatenate(group), self.feature_table, self.config.vtrace)
+            joined = Rollout.concatenate(group)
+            self.learn(local, joined, self.feature_table, self.config.vtrace)
+            self.fleet.count_applied(joined.frames, verified=True)
 
     # --- weights -------------------------------------------------------------------------------------
     def encode_weights(self) -> bytes:
-        version = self.updates
+        version = self.version
         state = {k: for_the_wire(v, self.config.wire_precision) for k, v in self.net.state_dict().items()}
         self.weights_version = version
-        weights = Weights(self.incarnation, version, float(self.beta), time.time(), dict(self.fleet.consumed), state)
+        weights = Weights(self.incarnation, version, float(self.beta), time.time(), self.fleet.consumed(), state)
         return encode_weights(self.keys.run, weights)
 
     def _publisher(self, publisher: zenoh.Publisher) -> None:
         consumed = 0
         while not self.stop.wait(self.config.weights_seconds):
-            credit = sum(self.fleet.consumed.values())
-            if self.updates != self.weights_version or credit != consumed:  # new weights, or credit to return
+            credit = sum(self.fleet.consumed().values())
+            if self.version != self.weights_version or credit != consumed:  # new weights, or credit to return
                 consumed = credit
                 self.weights_blob = self.encode_weights()
                 publisher.put(self.weights_blob)
 
     # --- bookkeeping --------------------------------------------------------------------------------
     def _bookkeeper(self) -> None:
+        next_expiry = time.monotonic() + EXPIRY_CHECK_SECONDS
         while not self.stop.is_set() or not self.book_queue.empty():
+            if time.monotonic() > next_expiry:
+                self.fleet.expire()
+                next_expiry = time.monotonic() + EXPIRY_CHECK_SECONDS
             try:
                 kind, key, payload = self.book_queue.get(timeout=0.2)
             except queue.Empty:
                 continue
             if kind == "stats":
-                try:
-                    stats = decode_stats(payload, self.keys.run, len(self.scenes))
-                    self.fleet.record_stats(stats)
-                except ProtocolError as exc:
-                    self.reject("stats", key, exc)
-                    continue
-                for episode in stats.episodes:
-                    self.record_episode(episode)
-                self.weight_latencies.extend(stats.weight_latencies)
+                self.guarded("stats", key, self._take_stats, key, payload)
             else:
-                name = Keys.last_chunk(key)
-                self.fleet.seen(name, alive=kind == "join")
-                line = f"actor {name} {'joined' if kind == 'join' else 'left'} ({self.fleet.alive()} alive)"
-                self.log.info(f"learner: {line}")
-                if self.telemetry is not None:
-                    self.telemetry.event(line, self.times(), level="INFO" if kind == "join" else "WARN")
+                self.guarded("liveliness", key, self._actor_came_or_went, Keys.last_chunk(key), kind == "join")
+
+    def _take_stats(self, key: str, payload: bytes) -> None:
+        stats = decode_stats(payload, self.keys.run, len(self.scenes))
+        self._check_sender(stats.actor, key)
+        self.fleet.record_stats(stats, self.task_set)
+        for episode in stats.episodes:
+            self.record_episode(episode)
+        self.weight_latencies.extend(stats.weight_latencies)
+
+    def _actor_came_or_went(self, name: str, joined: bool) -> None:
+        if not self.fleet.seen(name, alive=joined):
+            return
+        line = f"actor {name} {'joined' if joined else 'left'} ({self.fleet.alive()} alive)"
+        self.log.info(f"learner: {line}")
+        if self.telemetry is not None:
+            self.telemetry.event(line, self.times(), level="INFO" if joined else "WARN")
 
     # --- reporting ----------------------------------------------------------------------------------
     def status(self) -> Status:
         fleet = self.fleet
         return Status(
             incarnation=self.incarnation,
-            version=self.updates,
+            version=self.version,
             frames=self.frames,
             updates=self.updates,
             beta=float(self.beta),
@@ -280,6 +402,8 @@ class ParameterServer(TrainingState):
             rejections=list(fleet.rejections),
             dropped=dict(fleet.dropped),
             frames_dropped=fleet.frames_dropped,
+            frames_verified=fleet.frames_verified,
+            frames_claimed=fleet.frames_claimed,
             bytes_received=dict(self.bytes_received),
             queue_depth=self.update_queue.qsize(),
             losses=dict(self.latest_losses),
@@ -328,11 +452,13 @@ class ParameterServer(TrainingState):
             {
                 "mode": self.config.mode,
                 "run": self.keys.run,
-                "version": self.updates,
+                "version": self.version,
                 "updates_per_second": summary["updates"] / wall if wall else 0.0,
                 "policy_lag": fleet.policy_lag(),
                 "dropped": dict(fleet.dropped),
                 "frames_dropped": fleet.frames_dropped,
+                "frames_verified": fleet.frames_verified,
+                "frames_claimed": fleet.frames_claimed,
                 "rejected": dict(fleet.rejected),
                 "bytes_received": dict(self.bytes_received),
                 "bytes_per_frame": received / max(self.frames + fleet.frames_dropped, 1),
@@ -348,11 +474,40 @@ class ParameterServer(TrainingState):
         )
         return summary
 
+    # --- versions -------------------------------------------------------------------------------------
+    def folder_reserved_versions(self) -> int:
+        """The end of the block of versions the run folder's last learner reserved (0: none)."""
+        try:
+            reserved = json.loads(self.folder.versions.read_text())["reserved"]
+        except FileNotFoundError:
+            return 0
+        except (ValueError, KeyError, TypeError) as exc:
+            raise ValueError(f"{self.folder.versions} is damaged ({reason(exc)}); remove it to resume") from None
+        if type(reserved) is not int or reserved < 0:
+            raise ValueError(f"{self.folder.versions} is damaged (reserved {shown(reserved)}); remove it to resume")
+        return reserved
+
+    def reserve_versions(self) -> None:
+        """Keep half a block of versions reserved ahead of the current one, written before it is used."""
+        if self.version + VERSION_BLOCK // 2 < self.versions_reserved:
+            return
+        reserved = self.version + VERSION_BLOCK
+        write_json_atomically(self.folder.versions, {"reserved": reserved, "incarnation": self.incarnation})
+        self.versions_reserved = reserved
+
+    def tick(self) -> None:
+        try:
+            self.reserve_versions()
+        except OSError as exc:
+            self.report_write_failure("version reservation", exc)
+
     # --- the run --------------------------------------------------------------------------------------
     def serve(self) -> dict:
         """Serve until the frame budget, the time limit, the target, SIGTERM or Ctrl-C; returns the summary."""
         cfg = self.config
         torch.set_num_threads(max(1, (torch.get_num_threads() or 1) // cfg.appliers))
+        self.folder.path.mkdir(parents=True, exist_ok=True)
+        self.reserve_versions()  # before any version is published
         self.weights_blob = self.encode_weights()
         session = zenoh.open(zenoh_config("router", listen=self.listen, base=self.zenoh_base))
         threads: list[threading.Thread] = []
@@ -382,7 +537,7 @@ class ParameterServer(TrainingState):
             self._write_ready_file()
             self.log.info(
                 f"learner: run {self.keys.run} ({cfg.agent}, {len(self.tasks)} tasks) listening on "
-                f"{', '.join(self.listen)}, version {self.updates}, incarnation {self.incarnation}"
+                f"{', '.join(self.listen)}, version {self.version}, incarnation {self.incarnation}"
             )
             start_frames, start = self.frames, time.perf_counter()
             try:
@@ -392,7 +547,7 @@ class ParameterServer(TrainingState):
             self.stop.set()
             for t in threads:
                 t.join(timeout=30)
-            session.put(self.keys.control, encode_finished(self.keys.run, Finished(self.updates)))
+            session.put(self.keys.control, encode_finished(self.keys.run, Finished(self.version)))
             if self.errors:
                 raise self.errors[0]
             return self.finish(start_frames, start)
@@ -417,7 +572,7 @@ class ParameterServer(TrainingState):
             "pid": os.getpid(),
             "host": socket.gethostname(),
             "incarnation": self.incarnation,
-            "version": self.updates,
+            "version": self.version,
         }
         write_json_atomically(self.folder.learner_ready, ready)
 

@@ -271,7 +271,7 @@ def test_bad_messages_are_rejected_counted_and_never_applied(tiny_dir, tmp_path,
             spec,
         )
         assert all(torch.equal(after.state[k], v) for k, v in weights.state.items())  # bit for bit
-        assert learner.poll() is None and "rejected a gradients message from evil" in output(learner)
+        assert learner.poll() is None and "rejected a gradients message from an unregistered sender" in output(learner)
 
         send(observer.keys.gradients("evil"), good)
         wait_for(
@@ -279,7 +279,7 @@ def test_bad_messages_are_rejected_counted_and_never_applied(tiny_dir, tmp_path,
             20,
             "an unregistered sender to be refused",
         )
-        hello = encode_hello("faults", Hello("evil", "gradients", 1, "test", os.getpid()))
+        hello = encode_hello("faults", Hello("evil", "gradients", 2, "test", os.getpid()))
         assert any(r.ok is not None for r in observer.session.get(observer.keys.hello, payload=hello, timeout=5))
         send(observer.keys.gradients("evil"), good)  # registered, the learner applies good updates
         wait_for(lambda: observer.status().updates == 1, 20, "the good gradient to be applied")

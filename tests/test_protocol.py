@@ -266,6 +266,8 @@ def test_every_message_decodes_to_what_was_encoded():
         rejections=[{"sender": "x", "kind": "stats", "reason": "malformed", "time": 1.0}],
         dropped={"stale": 2},
         frames_dropped=20,
+        frames_verified=700,
+        frames_claimed=200,
         bytes_received={"gradients": 4096},
         queue_depth=0,
         losses={"loss": 0.5},

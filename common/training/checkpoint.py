@@ -10,6 +10,7 @@ from typing import Any
 
 import torch
 
+from common.logs import reason
 from common.run_folder import atomic_write
 
 FORMAT = 1
@@ -36,8 +37,8 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
         raise ValueError(f"no checkpoint at {path}")
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:
-        raise ValueError(f"{path} is not a usfnav checkpoint ({exc.__class__.__name__}: {exc})") from None
+    except Exception as exc:  # torch's refusal of a pickle that is not plain tensors is many lines
+        raise ValueError(f"{path} is not a usfnav checkpoint ({reason(exc)})") from None
     if not isinstance(state, dict) or state.get("format") != FORMAT:
         raise ValueError(f"{path} is not a usfnav checkpoint of format {FORMAT}")
     return state

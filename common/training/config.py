@@ -66,6 +66,7 @@ class TrainConfig:
     appliers: int = 2  # learner threads that apply updates Hogwild-style
     learner_batch: int = 4  # rollouts: rollouts the learner joins into one gradient
     queue_size: int = 64  # bounded hand-off between Zenoh callbacks and the appliers; a full queue drops and counts
+    queue_megabytes: int = 1024  # the same hand-off's bound in bytes, so large updates cannot exhaust memory
     # --- the dashboard (docs/dashboard.md): a rerun recording and metrics.jsonl in the run folder ---------
     dashboard: bool = (
         True  # log to rerun: the learner hosts a gRPC server and saves dashboard.rrd (metrics.jsonl is always written)
@@ -99,6 +100,7 @@ class TrainConfig:
             "appliers",
             "learner_batch",
             "queue_size",
+            "queue_megabytes",
         ):
             if getattr(self, name) < 1:
                 raise ValueError(f"config: {name} must be at least 1, got {getattr(self, name)}")

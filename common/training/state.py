@@ -21,6 +21,7 @@ from common.agents.losses import dual_ascent_beta
 from common.agents.optim import SharedRMSProp, annealed_lr
 from common.dashboard.telemetry import RunTelemetry
 from common.env.episodes import Episode
+from common.logs import reason, shown
 from common.run_folder import RunFolder, write_json_atomically, write_text_atomically
 from common.scenes.format import Scene
 from common.training.checkpoint import load_checkpoint, save_checkpoint
@@ -59,8 +60,10 @@ def build_agent(
 
 
 class TrainingState:
-    """Shared parameters and everything a checkpoint restores. `updates` doubles as the policy version:
-    it counts applied updates, is saved, and so keeps increasing across `--resume`."""
+    """Shared parameters and everything a checkpoint restores. `updates` counts applied updates; the policy
+    `version` is `updates` plus `version_base`, saved with the checkpoint, so it keeps increasing across
+    `--resume` (a distributed learner also raises the base past the versions a killed learner may have
+    published after its last checkpoint)."""
 
     log = logging.getLogger("usfnav.train")  # status lines and the end of the run
 
@@ -82,6 +85,8 @@ class TrainingState:
         self.beta = 0.0  # the bottleneck's Lagrange multiplier: shared and saved, but never differentiated
         self.frames = 0
         self.updates = 0
+        self.version_base = 0
+        self.write_failures: dict[str, float] = {}  # what could not be written, and when that was last said
         self.episodes = EpisodeLog()
         self.counter_lock = threading.Lock()
         self.stop = threading.Event()
@@ -112,7 +117,11 @@ class TrainingState:
         with self.counter_lock:
             self.frames += update.frames
             self.updates += 1
-            return self.updates
+            return self.updates + self.version_base
+
+    @property
+    def version(self) -> int:
+        return self.updates + self.version_base
 
     def sync(self, local: torch.nn.Module) -> None:
         """A worker's copy of the network takes the shared parameters."""
@@ -152,7 +161,7 @@ class TrainingState:
         return self.telemetry
 
     def times(self) -> dict:
-        return {"frames": self.frames, "version": self.updates, "wall": time.time()}
+        return {"frames": self.frames, "version": self.version, "wall": time.time()}
 
     def metrics(self, fps: float, ups: float, seconds: float) -> dict[str, float | None]:
         """The learner curves' latest values (`seconds` since the last call), by their path under /learner."""
@@ -183,6 +192,7 @@ class TrainingState:
             "beta": float(self.beta),
             "frames": int(self.frames),
             "updates": int(self.updates),
+            "version": int(self.version),
             "episodes": int(self.episodes.count),
             "config": self.config.to_dict(),
             "scenes": [{"name": s.name, "content_hash": s.content_hash, "states": s.num_states} for s in self.scenes],
@@ -190,15 +200,44 @@ class TrainingState:
         }
 
     def restore(self, path: Path) -> None:
+        """Parameters, optimiser statistics, beta and counters from a checkpoint, once they check out: the
+        same agent and shapes, finite values, counters that are counts. Anything else is one ValueError line."""
         state = load_checkpoint(path)
-        if state["agent"] != self.config.agent:
-            raise ValueError(f"{path} holds a {state['agent']} agent, not {self.config.agent}")
-        self.net.load_state_dict(state["model"])
-        self.optimizer.load_state_dict(state["optimizer"])
-        self.beta, self.frames, self.updates = state["beta"], state["frames"], state["updates"]
+        if state.get("agent") != self.config.agent:
+            raise ValueError(f"{path} holds a {shown(state.get('agent'))} agent, not {self.config.agent}")
+        counts = {name: state.get(name) for name in ("frames", "updates")}
+        if not all(type(v) is int and v >= 0 for v in counts.values()) or not isinstance(state.get("beta"), float):
+            raise ValueError(f"{path}: frames, updates and beta are not counts and a number")
+        version = state.get("version", counts["updates"])  # checkpoints before versions were saved
+        if type(version) is not int or version < counts["updates"]:
+            raise ValueError(f"{path}: version {shown(version)} is below its {counts['updates']} updates")
+        try:
+            self.net.load_state_dict(state["model"])
+            self.optimizer.load_state_dict(state["optimizer"])
+        except (KeyError, TypeError, ValueError, RuntimeError, IndexError) as exc:
+            raise ValueError(f"{path} does not fit this {self.config.agent} network ({reason(exc)})") from None
+        tensors = {
+            **dict(self.net.state_dict()),
+            **{f"RMSProp {i}": s for i, s in enumerate(self.optimizer.square_avg)},
+        }
+        broken = next((name for name, t in tensors.items() if not torch.isfinite(t).all()), None)
+        if broken is not None or not math.isfinite(state["beta"]):
+            raise ValueError(f"{path} holds NaN or infinity (in {broken or 'beta'}): resume from an earlier checkpoint")
+        self.beta, self.frames, self.updates = state["beta"], counts["frames"], counts["updates"]
+        self.version_base = version - self.updates
 
     def checkpoint(self) -> Path:
         return save_checkpoint(self.folder.checkpoint, self.state())
+
+    def report_write_failure(self, what: str, error: OSError) -> None:
+        """Once per checkpoint interval, whatever keeps failing (a full disk): training goes on."""
+        now = time.monotonic()
+        if now - self.write_failures.get(what, -math.inf) >= self.config.checkpoint_seconds:
+            self.write_failures[what] = now
+            self.log.error(f"{what} not written: {reason(error)}; training goes on, the previous one stays valid")
+
+    def tick(self) -> None:
+        """Periodic work a subclass adds to the monitor's loop (the learner reserves versions)."""
 
     # --- progress, stopping rules and the summary ----------------------------------------------
     def reached_target(self, per_task: dict | None = None) -> bool:
@@ -222,10 +261,12 @@ class TrainingState:
         for scene, (length, shortest) in sorted(self.episodes.per_scene().items()):
             parts.append(f"{scene} len {length:.1f} (shortest {shortest:.1f})")
         losses = self.latest_losses
-        if losses:
+        if losses:  # an actor's gradient may name fewer losses than this side computes
+            nan = math.nan
             parts.append(
-                f"entropy {losses['entropy']:.3f} loss pi {losses['policy_loss']:.3f} v {losses['value_loss']:.3f}"
-                + (f" sf {losses['sf_loss']:.4f}" if losses["sf_loss"] else "")
+                f"entropy {losses.get('entropy', nan):.3f} loss pi {losses.get('policy_loss', nan):.3f} "
+                f"v {losses.get('value_loss', nan):.3f}"
+                + (f" sf {losses['sf_loss']:.4f}" if losses.get("sf_loss") else "")
             )
         if self.config.agent_spec.bottleneck:
             parts.append(f"beta {self.beta:.2e} kl {losses.get('kl', float('nan')):.3f}")
@@ -251,8 +292,12 @@ class TrainingState:
                 self.log.info(self.status_line((self.frames - last_frames) / (now - last_status)))
                 last_status, last_frames = now, self.frames
             if now - last_checkpoint >= cfg.checkpoint_seconds:
-                self.checkpoint()
+                try:
+                    self.checkpoint()
+                except OSError as exc:
+                    self.report_write_failure("checkpoint", exc)
                 last_checkpoint = now
+            self.tick()
         self.episodes.freeze()
 
     def finish(self, start_frames: int, start: float) -> dict:

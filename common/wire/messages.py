@@ -21,11 +21,15 @@ import numpy as np
 import torch
 
 from common.env.episodes import Episode
+from common.logs import one_line, shown
 from common.scenes.format import NUM_ACTIONS
 from common.training.config import ACTOR_MODES, TrainConfig, load_config
 from common.training.rollout import Rollout
+from common.wire.keys import NAME
 
-PROTOCOL_VERSION = 2  # 2: float tensors may be bfloat16 ("bf16")
+# 2: float tensors may be bfloat16 ("bf16"). 3: a hello may leave mode and envs to the run; a gradient's
+# losses and kl are bounded; the status tells verified frames from claimed ones.
+PROTOCOL_VERSION = 3
 MAX_HELLO_BYTES = 64 * 1024
 MAX_WELCOME_BYTES = 16 * 1024 * 1024
 MAX_CONTROL_BYTES = 64 * 1024
@@ -34,10 +38,16 @@ MAX_STATS_BYTES = 1024 * 1024
 MAX_ROLLOUT_BYTES = 64 * 1024 * 1024
 MAX_ROLLOUT_STEPS = 10_000
 MAX_EPISODES_PER_STATS = 100_000
+MAX_HOST_CHARS = 255
+MAX_LOSSES = 16  # named losses in a gradient, for the status line
+MAX_KL = 1e4  # nats; vusfa's KL feeds the dual ascent on beta, so a huge claimed one would poison beta
 
 
 class ProtocolError(ValueError):
-    """A message that must not be applied; ``str(error)`` is the reason."""
+    """A message that must not be applied; ``str(error)`` is the reason, at most REASON_CHARS long."""
+
+    def __init__(self, reason: str):
+        super().__init__(one_line(reason))
 
 
 # --- encoding --------------------------------------------------------------------------------------
@@ -72,15 +82,16 @@ def unpack(payload: bytes, kind: str, run: str, max_bytes: int) -> dict:
     try:
         message = msgpack.unpackb(payload, strict_map_key=True)
     except Exception as exc:  # msgpack raises several unrelated types for bad input
-        raise ProtocolError(f"malformed: not msgpack ({exc.__class__.__name__}: {exc})") from None
+        raise ProtocolError(f"malformed: not msgpack ({exc.__class__.__name__}: {shown(str(exc))})") from None
     if not isinstance(message, dict):
         raise ProtocolError(f"malformed: a {type(message).__name__}, not a map")
-    if message.get("v") != PROTOCOL_VERSION:
-        raise ProtocolError(f"protocol version {message.get('v')!r}, this learner speaks {PROTOCOL_VERSION}")
+    version = message.get("v")
+    if type(version) is not int or version != PROTOCOL_VERSION:  # True == 1 and 2.0 == 2 in Python
+        raise ProtocolError(f"protocol version {shown(version)}, this side speaks {PROTOCOL_VERSION}")
     if message.get("type") != kind:
-        raise ProtocolError(f"a {message.get('type')!r} message on the {kind} key")
+        raise ProtocolError(f"a {shown(message.get('type'))} message on the {kind} key")
     if message.get("run") != run:
-        raise ProtocolError(f"run {message.get('run')!r}, this is run {run!r}")
+        raise ProtocolError(f"run {shown(message.get('run'))}, this is run {run!r}")
     return message
 
 
@@ -98,7 +109,7 @@ def field(message: Mapping, name: str, kind: type | tuple[type, ...]) -> Any:
 def count(message: Mapping, name: str, low: int = 0, high: int = 2**62) -> int:
     value = field(message, name, int)
     if not low <= value <= high:
-        raise ProtocolError(f"field {name!r}: {value} outside [{low}, {high}]")
+        raise ProtocolError(f"field {name!r}: {shown(value)} outside [{low}, {high}]")
     return value
 
 
@@ -142,11 +153,11 @@ def checked_array(
         raise ProtocolError(f"field {name!r}: expected an array map with dtype, shape and data")
     dtype, found, data = spec["dtype"], spec["shape"], spec["data"]
     if dtype not in dtypes:
-        raise ProtocolError(f"field {name!r}: dtype {dtype!r}, expected one of {', '.join(dtypes)}")
+        raise ProtocolError(f"field {name!r}: dtype {shown(dtype)}, expected one of {', '.join(dtypes)}")
     if not isinstance(found, list) or not all(
         isinstance(n, int) and not isinstance(n, bool) and 0 <= n < 2**31 for n in found
     ):
-        raise ProtocolError(f"field {name!r}: bad shape {found!r}")
+        raise ProtocolError(f"field {name!r}: bad shape {shown(found)}")
     if shape is not None and (
         len(found) != len(shape) or any(want is not None and want != got for want, got in zip(shape, found))
     ):
@@ -171,6 +182,8 @@ class ModelSpec:
         self.state = {name: tuple(t.shape) for name, t in net.state_dict().items()}
         self.parameter_bytes = sum(4 * math.prod(s) for s in self.parameters.values())
         self.state_bytes = sum(4 * math.prod(s) for s in self.state.values())
+        self.max_gradient_bytes = self.parameter_bytes + 1024 * 1024  # float32 values and the other fields
+        self.max_weights_bytes = self.state_bytes + 1024 * 1024
 
     def tensors(self, message: Mapping, name: str, shapes: dict[str, tuple]) -> dict[str, torch.Tensor]:
         table = message.get(name)
@@ -178,7 +191,7 @@ class ModelSpec:
             raise ProtocolError(f"field {name!r}: expected a non-empty map of tensors")
         unknown = set(table) - set(shapes)
         if unknown:
-            raise ProtocolError(f"field {name!r}: unknown tensors {sorted(map(str, unknown))[:3]}")
+            raise ProtocolError(f"field {name!r}: {len(unknown)} unknown tensors, such as {shown(next(iter(unknown)))}")
         return {key: float_tensor(table, key, shapes[key]) for key in table}
 
 
@@ -186,8 +199,8 @@ class ModelSpec:
 @dataclasses.dataclass(frozen=True)
 class Hello:
     actor: str
-    mode: str  # one of ACTOR_MODES
-    envs: int
+    mode: str  # one of ACTOR_MODES, or "" for the run's
+    envs: int  # 0 for the run's actor_envs
     host: str
     pid: int
 
@@ -199,15 +212,15 @@ def encode_hello(run: str, hello: Hello) -> bytes:
 def decode_hello(payload: bytes, run: str) -> Hello:
     message = unpack(payload, "hello", run, MAX_HELLO_BYTES)
     mode = field(message, "mode", str)
-    if mode not in ACTOR_MODES:
-        raise ProtocolError(f"field 'mode': {mode!r}, expected one of {', '.join(ACTOR_MODES)}")
-    return Hello(
-        actor=field(message, "actor", str),
-        mode=mode,
-        envs=count(message, "envs", 1, 100_000),
-        host=field(message, "host", str),
-        pid=count(message, "pid"),
-    )
+    if mode not in (*ACTOR_MODES, ""):
+        raise ProtocolError(f"field 'mode': {shown(mode)}, expected one of {', '.join(ACTOR_MODES)} or ''")
+    actor = field(message, "actor", str)
+    if not NAME.match(actor):
+        raise ProtocolError(f"field 'actor': {shown(actor)} is not 1 to 64 of A-Z a-z 0-9 . _ -")
+    host = field(message, "host", str)
+    if len(host) > MAX_HOST_CHARS:
+        raise ProtocolError(f"field 'host': {len(host):,} characters, at most {MAX_HOST_CHARS}")
+    return Hello(actor=actor, mode=mode, envs=count(message, "envs", 0, 100_000), host=host, pid=count(message, "pid"))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -299,7 +312,7 @@ def encode_weights(run: str, weights: Weights) -> bytes:
 
 
 def decode_weights(payload: bytes, run: str, spec: ModelSpec) -> Weights:
-    message = unpack(payload, "weights", run, spec.state_bytes + 1024 * 1024)
+    message = unpack(payload, "weights", run, spec.max_weights_bytes)
     state = spec.tensors(message, "state", spec.state)
     if set(state) != set(spec.state):
         raise ProtocolError(f"field 'state': {len(state)} of the model's {len(spec.state)} tensors")
@@ -334,17 +347,33 @@ def encode_gradient(run: str, gradient: Gradient) -> bytes:
 
 
 def decode_gradient(payload: bytes, run: str, spec: ModelSpec) -> Gradient:
-    message = unpack(payload, "gradient", run, spec.parameter_bytes + 1024 * 1024)
+    message = unpack(payload, "gradient", run, spec.max_gradient_bytes)
     kl = message.get("kl")
+    if kl is not None:
+        kl = field(message, "kl", float)
+        if not 0 <= kl <= MAX_KL:
+            raise ProtocolError(f"field 'kl': {kl:g} outside [0, {MAX_KL:g}]")
     return Gradient(
         actor=field(message, "actor", str),
         incarnation=field(message, "incarnation", str),
         version=count(message, "version"),
         frames=count(message, "frames", 1, 10_000_000),
-        kl=None if kl is None else field(message, "kl", float),
-        losses={k: float(v) for k, v in field(message, "losses", dict).items() if isinstance(v, (int, float))},
+        kl=kl,
+        losses=losses(field(message, "losses", dict)),
         grads=spec.tensors(message, "grads", spec.parameters),
     )
+
+
+def losses(table: dict) -> dict[str, float]:
+    """A gradient's named losses: a few short names with finite values (they only feed the status line)."""
+    if len(table) > MAX_LOSSES:
+        raise ProtocolError(f"field 'losses': {len(table)} entries, at most {MAX_LOSSES}")
+    for name, value in table.items():
+        if not (isinstance(name, str) and len(name) <= 32):
+            raise ProtocolError(f"field 'losses': bad name {shown(name)}")
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            raise ProtocolError(f"field 'losses': {name} is {shown(value)}, not a finite number")
+    return {name: float(value) for name, value in table.items()}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -465,7 +494,7 @@ def decode_stats(payload: bytes, run: str, num_scenes: int) -> Stats:
             and isinstance(length, int)
             and isinstance(shortest, int)
         ):
-            raise ProtocolError(f"field 'episodes': bad entry {entry!r}")
+            raise ProtocolError(f"field 'episodes': bad entry {shown(entry)}")
         if not (math.isfinite(reward) and (math.isfinite(max_value) or max_value == -math.inf)):
             raise ProtocolError("field 'episodes': reward or max value not finite")
         checked.append(Episode(scene, goal, length, shortest, float(reward), float(max_value)))
@@ -499,6 +528,8 @@ class Status:
     rejections: list[dict]  # the latest: sender, kind, reason, time
     dropped: dict[str, int]  # by reason: stale, previous learner, queue full
     frames_dropped: int
+    frames_verified: int  # of applied rollouts, counted from their arrays
+    frames_claimed: int  # of applied gradients, as their senders said (bounded by what they could have stepped)
     bytes_received: dict[str, int]  # by message kind
     queue_depth: int
     losses: dict[str, float]
@@ -520,6 +551,8 @@ def decode_status(payload: bytes, run: str) -> Status:
         **{name: field(message, name, dict) for name in maps},
         rejections=field(message, "rejections", list),
         frames_dropped=count(message, "frames_dropped"),
+        frames_verified=count(message, "frames_verified"),
+        frames_claimed=count(message, "frames_claimed"),
         queue_depth=count(message, "queue_depth"),
     )
 
