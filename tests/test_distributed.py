@@ -148,7 +148,8 @@ def test_learner_killed_with_sigkill_then_resumed_while_actors_keep_running(tiny
         second = start_learner(processes, tiny_dir, run, endpoint, "--minutes", "5", "--resume")
         wait_for(lambda: (s := observer.status()) and s.incarnation != before.incarnation, 90, "the resumed learner")
         resumed = observer.status()
-        assert resumed.version >= at_kill  # it starts from the checkpoint's version, not from 0
+        # above every version the killed learner can have published, not back at its checkpoint's
+        assert resumed.version > max(before.version, at_kill)
         wait_for(
             lambda: (
                 (s := observer.status())

@@ -158,3 +158,17 @@ def test_missing_file_and_good_files_in_one_call(tmp_path, public_dump):
     assert result.returncode == 1
     assert f"states            {h5py.File(public_dump)['graph'].shape[0]}" in result.stdout
     assert "absent.h5" in result.stderr and "no such file" in result.stderr
+
+
+def test_noise_in_a_generated_scenes_compressed_frames_is_caught_when_they_are_read(tiny_path, tmp_path):
+    damaged = tmp_path / tiny_path.name
+    damaged.write_bytes(tiny_path.read_bytes())
+    with h5py.File(damaged, "r") as f:
+        chunk = f["observation"].id.get_chunk_info(3)  # state 3's frame, as stored: compressed, checksummed
+    with open(damaged, "r+b") as f:
+        f.seek(chunk.byte_offset + chunk.size // 2)
+        f.write(bytes(16))
+    scene = load_scene(damaged)
+    assert scene.observations([2]).shape[0] == 1  # the other frames still read
+    with pytest.raises(SceneFormatError, match="observation.*damaged data"):
+        scene.observations([3])

@@ -133,6 +133,7 @@ def _fill(
             chunks=(1, *size, 3),
             compression="gzip",
             compression_opts=1,
+            fletcher32=True,  # a checksum per frame: noise in the compressed data fails the read, not silently
             track_times=False,
         )
         features = None

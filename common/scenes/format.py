@@ -16,6 +16,8 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from common.logs import one_line
+
 ROTATIONS = (0, 90, 180, 270)
 NUM_ACTIONS = 4  # 0 forward, 1 rotate right, 2 rotate left, 3 backward
 ACTION_NAMES = ("MoveForward", "RotateRight", "RotateLeft", "MoveBackward")
@@ -84,10 +86,14 @@ class Scene:
             if "observation" not in f:
                 raise SceneFormatError(self.path, "observation", "(N, H, W, 3) uint8", "no such key")
             obs = f["observation"]
-            if ids is None:
-                return obs[()]
-            unique, inverse = np.unique(np.asarray(list(ids), dtype=np.int64), return_inverse=True)
-            return obs[unique][inverse]  # h5py reads increasing indices only
+            try:
+                if ids is None:
+                    return obs[()]
+                unique, inverse = np.unique(np.asarray(list(ids), dtype=np.int64), return_inverse=True)
+                return obs[unique][inverse]  # h5py reads increasing indices only
+            except OSError as exc:  # the frame's checksum (fletcher32) or its decompression failed
+                found = f"damaged data ({one_line(str(exc), 80)}); build or copy the scene again"
+                raise SceneFormatError(self.path, "observation", "readable frames", found) from None
 
 
 def _shape(ds) -> str:

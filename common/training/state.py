@@ -303,7 +303,11 @@ class TrainingState:
     def finish(self, start_frames: int, start: float) -> dict:
         """The final checkpoint and summary.json."""
         wall = time.perf_counter() - start
-        path = self.checkpoint()
+        try:
+            path = self.checkpoint()
+        except OSError as exc:  # a full disk: the last checkpoint that was written stays the run's
+            self.log.error(f"the final checkpoint was not written ({reason(exc)}); {self.folder.checkpoint} is older")
+            path = self.folder.checkpoint
         summary = self.summary(wall, (self.frames - start_frames) / wall, path)
         write_json_atomically(self.folder.summary, summary)
         self.log.info(self.status_line(summary["frames_per_second"]))
