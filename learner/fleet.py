@@ -30,6 +30,7 @@ REJECTIONS_LOGGED_PER_SENDER = 5
 MAX_ACTORS = 1024
 RECORD_EXPIRY_SECONDS = 600.0  # an actor that comes back within this keeps its index, and so its tasks
 MAX_LIVE_TOKENS = 4 * MAX_ACTORS
+LIVENESS_SHOWN_SECONDS = 60.0
 # Far above what an env steps with a network in the loop (the vector env alone: docs/benchmarks.md), so only
 # a false claim reaches it.
 MAX_ENV_STEPS_PER_SECOND = 10_000
@@ -291,7 +292,8 @@ class Fleet:
             return {name: r.describe() for name, r in self.actors.items()}
 
     def liveness(self) -> dict[str, dict]:
-        """Per actor, what the dashboard's fleet panel draws."""
+        """Per actor that is alive or left in the last LIVENESS_SHOWN_SECONDS, what the dashboard's fleet panel
+        draws (and metrics.jsonl keeps once a second): long-gone records would only grow every row."""
         now = time.time()
         with self.lock:
             return {
@@ -302,4 +304,5 @@ class Fleet:
                     "frames": r.frames,
                 }
                 for name, r in self.actors.items()
+                if r.alive or now - r.last_seen < LIVENESS_SHOWN_SECONDS
             }

@@ -471,8 +471,10 @@ def test_fuzz_thousands_of_mutated_messages_change_nothing_and_are_all_counted(t
             )
         )
         finished = msgpack.unpackb(pack("finished", RUN, version=1))
-        wsent = 0
-        for i in range(600):
+        client.put(client.keys.weights, msgpack.packb({"v": nested(), "type": "weights", "run": RUN}))
+        client.put(client.keys.control, msgpack.packb({"v": nested(), "type": "finished", "run": RUN}))
+        wsent = 2
+        for i in range(598):
             if i % 3 == 0:
                 client.put(client.keys.weights, msgpack.packb(spoofed))  # valid but implausibly far ahead
             elif i % 3 == 1:
