@@ -20,6 +20,7 @@ from common.agents.registry import build_network
 from common.scenes.format import load_scene
 from common.wire.keys import Keys
 from common.wire.messages import (
+    PROTOCOL_VERSION,
     Gradient,
     Hello,
     ModelSpec,
@@ -28,6 +29,7 @@ from common.wire.messages import (
     encode_hello,
     pack,
 )
+from learner.parameter_server import HandOff
 from tests.service import Processes, alive, connect_observer, output, usfnav, wait_for
 
 RUN = "hostile"
@@ -282,10 +284,19 @@ def test_a_version_that_is_a_bool_or_a_float_is_refused(service):
     _, client, _ = service
     before = sum(client.status().rejected.values())
     good = msgpack.unpackb(client.gradient("mallory"))
-    for version in (True, 3.0):
+    # 3.0 == 3 and True == 1 in Python: a check by value alone let both through (true passed under version 1)
+    for version in (float(PROTOCOL_VERSION), True):
         client.put(client.keys.gradients("mallory"), msgpack.packb({**good, "v": version}))
     status = rejected_after(client, before, 2)
     assert all("protocol version" in r["reason"] for r in status.rejections[-2:])
+
+
+def test_the_hand_off_queue_is_bounded_in_bytes_as_well_as_in_messages():
+    handoff = HandOff(max_items=64, max_bytes=100 * 1024 * 1024)
+    assert handoff.reserve(60 * 1024 * 1024) and handoff.put(("rollouts", "key", b""), 60 * 1024 * 1024)
+    assert not handoff.reserve(60 * 1024 * 1024)  # two 60 MB updates: refused before any copy, at 1 of 64 messages
+    assert handoff.get(timeout=1) == ("rollouts", "key", b"")
+    assert handoff.reserve(60 * 1024 * 1024)  # taken off the queue, its bytes are free again
 
 
 def test_broken_checkpoints_are_refused_in_one_line(service, tiny_dir, tmp_path):
