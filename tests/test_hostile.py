@@ -32,6 +32,7 @@ from common.wire.messages import (
 from learner.parameter_server import HandOff
 from tests.service import Processes, alive, connect_observer, output, usfnav, wait_for
 
+pytestmark = pytest.mark.xdist_group("hostile")  # the regression tests share one learner (the module's fixture)
 RUN = "hostile"
 FAST = ["--set", "history=1", "--set", "status_seconds=1", "--set", "actor_envs=8", "--set", "checkpoint_seconds=1"]
 ENVS, T_MAX = 8, 5

@@ -97,10 +97,16 @@ class Recorder:
             try:
                 self._handle(event)
             except Exception as exc:  # bad data in one event must not end the logging of a run
-                if len(self.errors) < 10:
-                    self.errors.append(f"{type(exc).__name__}: {exc}")
+                self._note(exc)
             if self.jsonl is not None and self.events.empty():
-                self.jsonl.flush()
+                try:
+                    self.jsonl.flush()
+                except OSError as exc:  # a full disk: the lines stay buffered, and training goes on
+                    self._note(exc)
+
+    def _note(self, error: Exception) -> None:
+        if len(self.errors) < 10:
+            self.errors.append(f"{type(error).__name__}: {error}")
 
     def _handle(self, event: tuple) -> None:
         kind = event[0]
@@ -150,7 +156,10 @@ class Recorder:
                 continue
         self.thread.join(max(0.0, deadline - time.monotonic()))
         if self.jsonl is not None and not self.thread.is_alive():
-            self.jsonl.close()
+            try:
+                self.jsonl.close()
+            except OSError as exc:  # what a full disk kept buffered is lost; the run's end is not
+                self._note(exc)
         if self.stream is not None:
             try:
                 self.stream.flush(timeout_sec=max(0.5, deadline - time.monotonic()))

@@ -17,8 +17,16 @@ FORMAT = 1
 
 
 def save_checkpoint(path: str | Path, state: dict[str, Any]) -> Path:
-    """A crash mid-write leaves the previous checkpoint intact."""
-    return atomic_write(path, lambda partial: torch.save({"format": FORMAT, **state}, partial))
+    """A crash mid-write leaves the previous checkpoint intact. A failed write (a full disk) is an OSError,
+    whichever layer noticed it: torch.save's zip writer reports one as a RuntimeError."""
+
+    def write(partial: Path) -> None:
+        try:
+            torch.save({"format": FORMAT, **state}, partial)
+        except RuntimeError as exc:
+            raise OSError(f"{partial.name}: {reason(exc)}") from None
+
+    return atomic_write(path, write)
 
 
 def check_scenes(state: dict[str, Any], scenes, path: str | Path) -> None:

@@ -309,7 +309,10 @@ class TrainingState:
             self.log.error(f"the final checkpoint was not written ({reason(exc)}); {self.folder.checkpoint} is older")
             path = self.folder.checkpoint
         summary = self.summary(wall, (self.frames - start_frames) / wall, path)
-        write_json_atomically(self.folder.summary, summary)
+        try:
+            write_json_atomically(self.folder.summary, summary)
+        except OSError as exc:
+            self.log.error(f"{self.folder.summary} not written: {reason(exc)}")
         self.log.info(self.status_line(summary["frames_per_second"]))
         if self.telemetry is not None:
             self.telemetry.event(f"run finished: {self.frames:,} frames, {self.updates:,} updates", self.times())
