@@ -5,12 +5,17 @@ Every process is started in its own session and killed by PID when the test ends
 
 from __future__ import annotations
 
+import contextlib
+import dataclasses
 import json
 import os
+import secrets
+import shutil
 import signal
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import zenoh
@@ -117,3 +122,61 @@ def read_json(path: Path) -> dict | None:
         return json.loads(path.read_text())
     except (FileNotFoundError, json.JSONDecodeError):
         return None
+
+
+# --- two "hosts" on one machine: network namespaces joined by a veth pair ---------------------------------
+LEARNER_ADDRESS, ACTOR_ADDRESS = "10.231.7.1", "10.231.7.2"
+
+
+class NamespacesUnavailable(RuntimeError):
+    """`ip netns` is missing or not permitted here; the message says why."""
+
+
+@dataclasses.dataclass(frozen=True)
+class TwoHosts:
+    learner_ns: str
+    actor_ns: str
+    learner_link: str  # the veth end in learner_ns (`ip -n LEARNER_NS link set LEARNER_LINK down` cuts the link)
+    actor_link: str
+    learner_address: str = LEARNER_ADDRESS
+    actor_address: str = ACTOR_ADDRESS
+
+
+def ip(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(["ip", *args], capture_output=True, text=True, timeout=20)
+
+
+@contextlib.contextmanager
+def two_namespaces() -> Iterator[TwoHosts]:
+    """Two network namespaces, learner side and actor side, with one veth link between them (LEARNER_ADDRESS
+    and ACTOR_ADDRESS, a /30), removed when the block ends, on an error or Ctrl-C too. Raises
+    NamespacesUnavailable where they cannot be made. Processes run in one with `ip netns exec NS ...`."""
+    if shutil.which("ip") is None:
+        raise NamespacesUnavailable("the ip command (iproute2) is not installed")
+    tag = secrets.token_hex(3)
+    hosts = TwoHosts(f"usfnav-l-{tag}", f"usfnav-a-{tag}", f"veth-l-{tag}", f"veth-a-{tag}")
+    made = ip("netns", "add", hosts.learner_ns)
+    if made.returncode != 0:
+        raise NamespacesUnavailable(f"ip netns is not permitted here: {made.stderr.strip()}")
+    try:
+        steps = [
+            ("netns", "add", hosts.actor_ns),
+            ("link", "add", hosts.learner_link, "type", "veth", "peer", "name", hosts.actor_link),
+            ("link", "set", hosts.learner_link, "netns", hosts.learner_ns),
+            ("link", "set", hosts.actor_link, "netns", hosts.actor_ns),
+            ("-n", hosts.learner_ns, "addr", "add", f"{hosts.learner_address}/30", "dev", hosts.learner_link),
+            ("-n", hosts.actor_ns, "addr", "add", f"{hosts.actor_address}/30", "dev", hosts.actor_link),
+            ("-n", hosts.learner_ns, "link", "set", hosts.learner_link, "up"),
+            ("-n", hosts.actor_ns, "link", "set", hosts.actor_link, "up"),
+            ("-n", hosts.learner_ns, "link", "set", "lo", "up"),
+            ("-n", hosts.actor_ns, "link", "set", "lo", "up"),
+        ]
+        for step in steps:
+            done = ip(*step)
+            if done.returncode != 0:
+                command = " ".join(step)
+                raise NamespacesUnavailable(f"could not build the namespaces (ip {command}): {done.stderr.strip()}")
+        yield hosts
+    finally:
+        for ns in (hosts.learner_ns, hosts.actor_ns):
+            ip("netns", "del", ns)  # deleting a namespace removes its end of the veth pair, and so the pair

@@ -3,56 +3,28 @@ runs between them, with the multi-host Zenoh config of deploy/. Skipped where `i
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
-import secrets
-import shutil
 import subprocess
 from pathlib import Path
 
 import pytest
 
-from tests.service import Processes, output, wait_for
+from tests.service import LEARNER_ADDRESS, NamespacesUnavailable, Processes, output, two_namespaces, wait_for
 
 REPO = Path(__file__).resolve().parent.parent
-LEARNER_ADDRESS, ACTOR_ADDRESS = "10.231.7.1", "10.231.7.2"
-
-
-def ip(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run(["ip", *args], capture_output=True, text=True, timeout=20)
 
 
 @pytest.fixture
 def two_hosts():
     """Two namespaces, learner side and actor side, with one veth link between them; removed afterwards."""
-    if shutil.which("ip") is None:
-        pytest.skip("the ip command (iproute2) is not installed")
-    tag = secrets.token_hex(3)
-    learner_ns, actor_ns = f"usfnav-l-{tag}", f"usfnav-a-{tag}"
-    made = ip("netns", "add", learner_ns)
-    if made.returncode != 0:
-        pytest.skip(f"ip netns is not permitted here: {made.stderr.strip()}")
-    try:
-        steps = [
-            ("netns", "add", actor_ns),
-            ("link", "add", f"veth-l-{tag}", "type", "veth", "peer", "name", f"veth-a-{tag}"),
-            ("link", "set", f"veth-l-{tag}", "netns", learner_ns),
-            ("link", "set", f"veth-a-{tag}", "netns", actor_ns),
-            ("-n", learner_ns, "addr", "add", f"{LEARNER_ADDRESS}/30", "dev", f"veth-l-{tag}"),
-            ("-n", actor_ns, "addr", "add", f"{ACTOR_ADDRESS}/30", "dev", f"veth-a-{tag}"),
-            ("-n", learner_ns, "link", "set", f"veth-l-{tag}", "up"),
-            ("-n", actor_ns, "link", "set", f"veth-a-{tag}", "up"),
-            ("-n", learner_ns, "link", "set", "lo", "up"),
-            ("-n", actor_ns, "link", "set", "lo", "up"),
-        ]
-        for step in steps:
-            done = ip(*step)
-            if done.returncode != 0:
-                pytest.skip(f"could not build the namespaces (ip {' '.join(step)}): {done.stderr.strip()}")
-        yield learner_ns, actor_ns, f"veth-l-{tag}"
-    finally:
-        for ns in (learner_ns, actor_ns):
-            ip("netns", "del", ns)  # deleting a namespace removes its end of the veth pair, and so the pair
+    with contextlib.ExitStack() as stack:
+        try:
+            hosts = stack.enter_context(two_namespaces())
+        except NamespacesUnavailable as exc:
+            pytest.skip(str(exc))
+        yield hosts.learner_ns, hosts.actor_ns, hosts.learner_link
 
 
 def test_learner_and_actors_in_separate_network_namespaces(two_hosts, tiny_dir, tmp_path):
