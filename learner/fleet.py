@@ -53,6 +53,7 @@ class ActorRecord:
         self.frames_per_second = 0.0
         self.lags: collections.deque[int] = collections.deque(maxlen=LAG_WINDOW)
         self.consumed = 0  # updates the learner took off its queue since this registration (credit)
+        self.owed = 0  # updates dropped at a full queue, whose credit comes back when the queue has room
         self.logged = 0  # rejections logged
         # a token bucket of frames: it refills at the actor's greatest possible rate, up to a few updates' worth
         self.burst_frames = burst_frames
@@ -129,7 +130,7 @@ class Fleet:
             else:
                 record.host, record.pid, record.mode, record.envs = hello.host, hello.pid, hello.mode, hello.envs
                 record.burst_frames = hello.envs * self.t_max * (self.in_flight + 1)
-            record.consumed, record.last_seen, record.stats_frames = 0, time.time(), None
+            record.consumed, record.owed, record.last_seen, record.stats_frames = 0, 0, time.time(), None
             return record.index, hello
 
     def _evict_one(self) -> bool:
@@ -250,6 +251,18 @@ class Fleet:
             record = self.actors.get(actor)
             if record is not None:
                 record.consumed += 1
+
+    def owe(self, actor: str) -> None:
+        """One of the actor's updates was dropped at a full queue: its credit is owed until `repay`."""
+        with self.lock:
+            record = self.actors.get(actor)
+            if record is not None:
+                record.owed += 1
+
+    def repay(self) -> None:
+        with self.lock:
+            for record in self.actors.values():
+                record.consumed, record.owed = record.consumed + record.owed, 0
 
     def consumed(self) -> dict[str, int]:
         with self.lock:

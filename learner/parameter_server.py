@@ -127,6 +127,10 @@ class HandOff:
     def qsize(self) -> int:
         return self.queue.qsize()
 
+    def half_empty(self) -> bool:
+        with self.lock:
+            return self.bytes <= self.max_bytes // 2 and self.queue.qsize() <= self.queue.maxsize // 2
+
     def empty(self) -> bool:
         return self.queue.empty()
 
@@ -186,14 +190,20 @@ class ParameterServer(TrainingState):
 
     # --- Zenoh callbacks: hand off, never block ------------------------------------------------
     def _hand_off(self, handoff: HandOff, kind: str, sample: zenoh.Sample, full: str) -> None:
-        size = len(sample.payload)
+        size, key = len(sample.payload), str(sample.key_expr)
         self.bytes_received[kind] += size
         if size > self.size_limits[kind]:  # refused before the copy
-            self.reject(kind, str(sample.key_expr), ProtocolError(f"oversized: {size:,} bytes"))
-        elif not handoff.reserve(size):
+            self.reject(kind, key, ProtocolError(f"oversized: {size:,} bytes"))
+        elif handoff.reserve(size):
+            if handoff.put((kind, key, sample.payload.to_bytes()), size):
+                return
             self.fleet.drop(full)
-        elif not handoff.put((kind, str(sample.key_expr), sample.payload.to_bytes()), size):
+        else:
             self.fleet.drop(full)
+        if handoff is self.update_queue:
+            # its credit comes back once the queue has room again (`_publisher`): returned at once, the actor
+            # would resend into a full queue; never returned, two drops would hold it to one update per 2 s
+            self.fleet.owe(Keys.last_chunk(key))
 
     def _on_update(self, kind: str) -> Callable[[zenoh.Sample], None]:
         def handler(sample: zenoh.Sample) -> None:
@@ -349,6 +359,8 @@ class ParameterServer(TrainingState):
     def _publisher(self, publisher: zenoh.Publisher) -> None:
         consumed = 0
         while not self.stop.wait(self.config.weights_seconds):
+            if self.update_queue.half_empty():
+                self.fleet.repay()
             credit = sum(self.fleet.consumed().values())
             if self.version != self.weights_version or credit != consumed:  # new weights, or credit to return
                 consumed = credit

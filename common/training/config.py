@@ -65,7 +65,9 @@ class TrainConfig:
     max_updates_in_flight: int = 2  # an actor waits while this many of its updates are not yet consumed by the learner
     appliers: int = 2  # learner threads that apply updates Hogwild-style
     learner_batch: int = 4  # rollouts: rollouts the learner joins into one gradient
-    queue_size: int = 64  # bounded hand-off between Zenoh callbacks and the appliers; a full queue drops and counts
+    # bounded hand-off between Zenoh callbacks and the appliers; a full queue drops and counts. 128 actors can
+    # each have max_updates_in_flight (2) updates in it; queue_megabytes bounds its memory
+    queue_size: int = 256
     queue_megabytes: int = 1024  # the same hand-off's bound in bytes, so large updates cannot exhaust memory
     # --- the dashboard (docs/dashboard.md): a rerun recording and metrics.jsonl in the run folder ---------
     dashboard: bool = (
