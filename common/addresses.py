@@ -5,6 +5,7 @@ A leaf module, so the wire protocol, the dashboard and the launcher all take the
 
 from __future__ import annotations
 
+import ipaddress
 import socket
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
@@ -26,6 +27,16 @@ def endpoint_interface(endpoint: str) -> str:
     """The IP address a Zenoh endpoint such as tcp/127.0.0.1:7447 listens on: the dashboard's too."""
     host = endpoint_host(endpoint)
     return socket.gethostbyname(host) if host and ":" not in host and not host.replace(".", "").isdigit() else host
+
+
+def plaintext_beyond_loopback(endpoints: list[str] | tuple[str, ...]) -> list[str]:
+    """The endpoints that would carry unencrypted traffic off this machine: not tls/ or quic/, and not on a
+    loopback address (0.0.0.0 listens on every interface, so it counts)."""
+    return [
+        e
+        for e in endpoints
+        if not e.startswith(("tls/", "quic/")) and not ipaddress.ip_address(endpoint_interface(e)).is_loopback
+    ]
 
 
 def free_endpoint(host: str = "127.0.0.1") -> str:

@@ -129,6 +129,12 @@ def _run_config(args) -> TrainConfig:
 
 
 def _learner_spec(args, listen: tuple[str, ...]) -> LearnerSpec:
+    zenoh_config = args.zenoh_config
+    if getattr(args, "secure", None):
+        folder = Path(args.secure)
+        zenoh_config = _secure_config(args, folder / "learner" if (folder / "learner").is_dir() else folder)
+        listen = listen or (SECURE_ENDPOINT,)
+        _tls_only("--listen", listen)
     return LearnerSpec(
         config=_run_config(args),
         scenes=args.scenes,
@@ -137,8 +143,27 @@ def _learner_spec(args, listen: tuple[str, ...]) -> LearnerSpec:
         run=args.run,
         listen=listen,
         resume=args.resume,
-        zenoh_config=args.zenoh_config,
+        zenoh_config=zenoh_config,
     )
+
+
+SECURE_ENDPOINT = "tls/127.0.0.1:7447"
+
+
+def _secure_config(args, folder: Path) -> str:
+    """The Zenoh config of an identity folder that `usfnav secure init` wrote."""
+    if args.zenoh_config:
+        raise ValueError("--secure brings its own Zenoh config: leave out --zenoh-config")
+    config = folder / "zenoh.json5"
+    if not config.is_file():
+        raise ValueError(f"--secure: {folder} is not a folder that usfnav secure init wrote (no zenoh.json5)")
+    return str(config)
+
+
+def _tls_only(option: str, endpoints: tuple[str, ...]) -> None:
+    plain = [e for e in endpoints if not e.startswith("tls/")]
+    if plain:
+        raise ValueError(f"{option} {plain[0]}: the secure profile speaks TLS only, e.g. {SECURE_ENDPOINT}")
 
 
 def cmd_train(args) -> int:
@@ -171,20 +196,51 @@ def cmd_actor(args) -> int:
     """One actor: N tasks in the vector env, pushing gradients or rollouts to the learner."""
     from actor.worker import run_actor
 
+    zenoh_config, name = args.zenoh_config, args.name
+    if args.secure:
+        zenoh_config = _secure_config(args, Path(args.secure))
+        name = name or Path(args.secure).resolve().name  # its certificate's name
+        _tls_only("--connect", tuple(args.connect))
     run_actor(
         ActorSpec(
             connect=tuple(args.connect),
             envs=args.envs,
             mode=args.mode,
             run=args.run,
-            name=args.name,
+            name=name,
             scene_dirs=tuple(args.scenes),
             by_value=args.by_value,
-            zenoh_config=args.zenoh_config,
+            zenoh_config=zenoh_config,
             threads=args.threads,
         )
     )
     return 0
+
+
+def cmd_secure_init(args) -> int:
+    """A CA, the learner's certificate and one per actor, for mutual TLS (deploy/pki.py)."""
+    from deploy.pki import init_pki
+
+    folders = init_pki(args.dir, _names(args.learner_host), _names(args.actors or ""), args.days)
+    learner, *actors = folders
+    print(f"wrote the CA to {args.dir} (ca-key.pem stays there: only add-actor needs it)")
+    print(f"  {learner}: the learner's; usfnav learner --secure {args.dir} (or this folder, copied to its machine)")
+    for folder in actors:
+        print(f"  {folder}: copy it to the actor's machine; usfnav actor --secure {folder} --connect tls/HOST:PORT")
+    return 0
+
+
+def cmd_secure_add_actor(args) -> int:
+    """One more actor's certificate, signed by the CA in DIR: it can join a running secure learner."""
+    from deploy.pki import add_actor
+
+    folder = add_actor(args.dir, args.name, args.days)
+    print(f"wrote {folder}: copy it to the actor's machine; run usfnav actor --secure {folder} --connect tls/...")
+    return 0
+
+
+def _names(text: str) -> list[str]:
+    return [part.strip() for part in text.split(",") if part.strip()]
 
 
 def cmd_launch(args) -> int:
@@ -329,6 +385,12 @@ def _add_service_options(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--run", help="run name, the key namespace (default: the run folder's name)")
     parser.add_argument("--zenoh-config", help="a Zenoh json5 config to start from (see deploy/zenoh/)")
+    parser.add_argument(
+        "--secure",
+        metavar="DIR",
+        help=f"mutual TLS with the certificates of usfnav secure init DIR (or its learner/ folder): listens on tls/ "
+        f"only (default {SECURE_ENDPOINT}) and admits only actors whose certificate DIR's CA signed",
+    )
 
 
 def _add_zero_shot_options(parser: argparse.ArgumentParser) -> None:
@@ -442,6 +504,47 @@ def build_parser() -> argparse.ArgumentParser:
     actor.add_argument("--by-value", action="store_true", help="rollouts carry feature vectors instead of state ids")
     actor.add_argument("--threads", type=int, default=1, help="torch threads")
     actor.add_argument("--zenoh-config", help="a Zenoh json5 config to start from (see deploy/zenoh/)")
+    actor.add_argument(
+        "--secure",
+        metavar="FOLDER",
+        help="mutual TLS with the identity in FOLDER (DIR/actors/NAME of usfnav secure init); the name defaults "
+        "to NAME, and --connect must be a tls/ endpoint",
+    )
+
+    secure = _command(
+        sub,
+        "secure",
+        help="certificates for mutual TLS between a learner and its actors",
+        description="A private CA and certificates for the secure profile (learner --secure DIR, actor --secure "
+        "DIR/actors/NAME). Keys are written 0600 and never printed.",
+    )
+    secure_sub = secure.add_subparsers(dest="secure_command", required=True, metavar="COMMAND")
+    init = _command(
+        secure_sub,
+        "init",
+        help="a new CA, the learner's certificate and one per actor",
+        description=cmd_secure_init.__doc__,
+        func=cmd_secure_init,
+    )
+    init.add_argument("dir", metavar="DIR", help="folder for the CA and the identities (must not hold a CA yet)")
+    init.add_argument(
+        "--learner-host",
+        required=True,
+        metavar="HOST[,HOST...]",
+        help="every IP or DNS name actors connect to (the certificate names them, so name checks stay on)",
+    )
+    init.add_argument("--actors", metavar="NAME[,NAME...]", help="actor names, one certificate each")
+    init.add_argument("--days", type=int, default=365, help="how long the certificates are valid")
+    add = _command(
+        secure_sub,
+        "add-actor",
+        help="one more actor's certificate, signed by DIR's CA",
+        description=cmd_secure_add_actor.__doc__,
+        func=cmd_secure_add_actor,
+    )
+    add.add_argument("dir", metavar="DIR", help="the folder of usfnav secure init")
+    add.add_argument("name", metavar="NAME", help="the actor's name (1 to 64 of A-Z a-z 0-9 . _ -)")
+    add.add_argument("--days", type=int, default=365, help="how long the certificate is valid")
 
     launch = _command(
         sub,

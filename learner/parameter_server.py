@@ -42,7 +42,7 @@ import numpy as np
 import torch
 import zenoh
 
-from common.addresses import endpoint_interface
+from common.addresses import endpoint_interface, plaintext_beyond_loopback
 from common.agents.optim import clip_per_tensor
 from common.dashboard.trace import view_entity
 from common.env.rules import REWARD_SCHEMES
@@ -596,6 +596,11 @@ def run_learner(spec: LearnerSpec) -> dict:
     configure_logging()
     if not spec.listen:
         raise ValueError("the learner needs at least one endpoint to listen on (--listen)")
+    for endpoint in plaintext_beyond_loopback(spec.listen):
+        ParameterServer.log.warning(
+            f"learner: {endpoint} is plaintext beyond this machine: anyone who can reach the port can stop or "
+            "poison the run (use --secure; deploy/README.md)"
+        )
     paths = scene_paths(spec.scenes)
     scenes = [load_scene(p) for p in paths]
     tasks = training_tasks(spec.goals, scenes)

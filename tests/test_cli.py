@@ -33,6 +33,9 @@ COMMANDS = [
     ["scenes", "build"],
     ["scenes", "features"],
     ["scenes", "preview"],
+    ["secure"],
+    ["secure", "init"],
+    ["secure", "add-actor"],
 ]
 
 

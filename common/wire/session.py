@@ -17,16 +17,43 @@ import zenoh
 SHM_POOL_BYTES = 256 * 1024 * 1024
 
 
+# file paths a TLS config names: resolved against the config file's folder, so that a folder of a key, its
+# certificate and their config (`usfnav secure init`) works wherever it is copied
+TLS_FILES = (
+    "root_ca_certificate",
+    "listen_private_key",
+    "listen_certificate",
+    "connect_private_key",
+    "connect_certificate",
+)
+
+
+def read_zenoh_config(path: str | Path) -> zenoh.Config:
+    """A user's Zenoh json5 file. Zenoh's own error text for an invalid file can quote the whole config,
+    passwords included (`Config.from_file`), so it is never shown: the error says where to look instead."""
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"zenoh config {path} does not exist")
+    try:
+        config = zenoh.Config.from_json5(path.read_text())
+    except (zenoh.ZError, UnicodeDecodeError):
+        raise ValueError(
+            f"zenoh config {path} is not a valid Zenoh config (Zenoh's message is not shown, as it can quote "
+            "secrets from the file; check the file against deploy/zenoh/ and the Zenoh manual)"
+        ) from None
+    for key in TLS_FILES:
+        named = config.get_json(f"transport/link/tls/{key}")
+        if named not in ("null", '""'):
+            file = Path(json.loads(named))
+            config.insert_json5(f"transport/link/tls/{key}", json.dumps(str(path.parent / file)))
+    return config
+
+
 def zenoh_config(
     mode: str, listen: list[str] = (), connect: list[str] = (), base: str | Path | None = None
 ) -> zenoh.Config:
     if base:
-        if not Path(base).is_file():
-            raise ValueError(f"zenoh config {base} does not exist")
-        try:
-            config = zenoh.Config.from_file(str(base))
-        except zenoh.ZError as exc:
-            raise ValueError(f"zenoh config {base}: {exc}") from None
+        config = read_zenoh_config(base)
     else:
         config = zenoh.Config()
     config.insert_json5("mode", json.dumps(mode))

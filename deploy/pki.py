@@ -1,0 +1,179 @@
+"""A private certificate authority for a secure multi-machine run: mutual TLS between the learner and its
+actors (`usfnav secure init` and `usfnav secure add-actor`).
+
+The layout, so that each machine gets only its own folder:
+
+    DIR/ca.pem, DIR/ca-key.pem            the CA (its key never leaves DIR; only add-actor needs it)
+    DIR/learner/{ca.pem,cert.pem,key.pem,zenoh.json5}
+    DIR/actors/NAME/{ca.pem,cert.pem,key.pem,zenoh.json5}
+
+Keys are ECDSA P-256 in PKCS#8, written 0600 and never printed. A certificate's common name is the
+learner's or the actor's name: Zenoh's access control knows a TLS client by it. The learner's certificate
+names every learner host (IP or DNS), so actors keep Zenoh's name verification on. The json5 files hold
+file names relative to their folder; `common/wire/session.py` resolves them there, so a folder can be copied
+to its machine on its own. The keys are made with `cryptography`, not by hand.
+"""
+
+from __future__ import annotations
+
+import datetime
+import ipaddress
+import json
+import os
+from pathlib import Path
+
+from cryptography import x509
+from cryptography.hazmat.primitives import hashes, serialization
+from cryptography.hazmat.primitives.asymmetric import ec
+from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+
+from common.wire.keys import check_name
+
+CA_NAME = "usfnav-ca"
+LEARNER_NAME = "learner"
+DEFAULT_DAYS = 365
+KEY_FILE, CERT_FILE, CA_FILE = "key.pem", "cert.pem", "ca.pem"
+
+
+def _private(path: Path, data: bytes) -> None:
+    """Written 0600 from the first byte: a key must never be readable by others, even for a moment."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "wb") as f:
+        f.write(data)
+    os.chmod(path, 0o600)
+
+
+def _public(path: Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(data)
+
+
+def _key_bytes(key: ec.EllipticCurvePrivateKey) -> bytes:
+    return key.private_bytes(
+        serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()
+    )
+
+
+def _pem(certificate: x509.Certificate) -> bytes:
+    return certificate.public_bytes(serialization.Encoding.PEM)
+
+
+def _name(common_name: str) -> x509.Name:
+    return x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, common_name)])
+
+
+def _alternative_name(host: str) -> x509.GeneralName:
+    try:
+        return x509.IPAddress(ipaddress.ip_address(host))
+    except ValueError:
+        return x509.DNSName(host)
+
+
+def _issue(
+    common_name: str,
+    ca_key: ec.EllipticCurvePrivateKey,
+    ca_certificate: x509.Certificate,
+    days: int,
+    hosts: list[str] = (),
+) -> tuple[ec.EllipticCurvePrivateKey, x509.Certificate]:
+    key = ec.generate_private_key(ec.SECP256R1())
+    now = datetime.datetime.now(datetime.UTC)
+    usages = [ExtendedKeyUsageOID.CLIENT_AUTH] + ([ExtendedKeyUsageOID.SERVER_AUTH] if hosts else [])
+    builder = (
+        x509.CertificateBuilder()
+        .subject_name(_name(common_name))
+        .issuer_name(ca_certificate.subject)
+        .public_key(key.public_key())
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(now - datetime.timedelta(minutes=5))  # clocks of different machines differ a little
+        .not_valid_after(now + datetime.timedelta(days=days))
+        .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+        .add_extension(
+            x509.KeyUsage(True, False, True, False, False, False, False, False, False), critical=True
+        )  # digital signature, key encipherment
+        .add_extension(x509.ExtendedKeyUsage(usages), critical=False)
+    )
+    if hosts:
+        builder = builder.add_extension(x509.SubjectAlternativeName([_alternative_name(h) for h in hosts]), False)
+    return key, builder.sign(ca_key, hashes.SHA256())
+
+
+def learner_zenoh_config() -> dict:
+    """The learner's Zenoh settings: TLS only, and only clients whose certificate the CA signed."""
+    tls = {"root_ca_certificate": CA_FILE, "listen_certificate": CERT_FILE, "listen_private_key": KEY_FILE}
+    return {"transport": {"link": {"protocols": ["tls"], "tls": {**tls, "enable_mtls": True}}}}
+
+
+def actor_zenoh_config() -> dict:
+    tls = {"root_ca_certificate": CA_FILE, "connect_certificate": CERT_FILE, "connect_private_key": KEY_FILE}
+    return {"transport": {"link": {"protocols": ["tls"], "tls": {**tls, "enable_mtls": True}}}}
+
+
+def _write_identity(folder: Path, key, certificate, ca_pem: bytes, zenoh: dict) -> None:
+    _private(folder / KEY_FILE, _key_bytes(key))
+    _public(folder / CERT_FILE, _pem(certificate))
+    _public(folder / CA_FILE, ca_pem)
+    _public(folder / "zenoh.json5", (json.dumps(zenoh, indent=2) + "\n").encode())
+
+
+def _load_ca(directory: Path) -> tuple[ec.EllipticCurvePrivateKey, x509.Certificate]:
+    try:
+        key = serialization.load_pem_private_key((directory / "ca-key.pem").read_bytes(), password=None)
+        certificate = x509.load_pem_x509_certificate((directory / CA_FILE).read_bytes())
+    except FileNotFoundError:
+        raise ValueError(
+            f"{directory} holds no usfnav CA (ca.pem and ca-key.pem): create one with usfnav secure init"
+        ) from None
+    except ValueError:
+        raise ValueError(f"{directory}: ca.pem or ca-key.pem is damaged") from None
+    return key, certificate
+
+
+def init_pki(
+    directory: str | Path, learner_hosts: list[str], actors: list[str], days: int = DEFAULT_DAYS
+) -> list[Path]:
+    """A new CA in `directory`, the learner's identity for `learner_hosts`, and one identity per actor.
+    Returns the folders written. Refuses a directory that already holds a CA."""
+    directory = Path(directory)
+    if not learner_hosts or not all(learner_hosts):
+        raise ValueError("--learner-host: name at least one host (IP or DNS) that actors will connect to")
+    if days < 1:
+        raise ValueError(f"--days: at least 1, got {days}")
+    names = [check_name("actor", a) for a in actors]
+    if len(set(names)) != len(names):
+        raise ValueError("--actors: each name once")
+    if (directory / "ca-key.pem").exists():
+        raise ValueError(f"{directory} already holds a CA; add actors with usfnav secure add-actor")
+    ca_key = ec.generate_private_key(ec.SECP256R1())
+    now = datetime.datetime.now(datetime.UTC)
+    ca_certificate = (
+        x509.CertificateBuilder()
+        .subject_name(_name(CA_NAME))
+        .issuer_name(_name(CA_NAME))
+        .public_key(ca_key.public_key())
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(now - datetime.timedelta(minutes=5))
+        .not_valid_after(now + datetime.timedelta(days=days))
+        .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+        .add_extension(x509.KeyUsage(False, False, False, False, False, True, True, False, False), critical=True)
+        .sign(ca_key, hashes.SHA256())
+    )
+    _private(directory / "ca-key.pem", _key_bytes(ca_key))
+    _public(directory / CA_FILE, _pem(ca_certificate))
+    key, certificate = _issue(LEARNER_NAME, ca_key, ca_certificate, days, list(learner_hosts))
+    _write_identity(directory / "learner", key, certificate, _pem(ca_certificate), learner_zenoh_config())
+    return [directory / "learner", *(add_actor(directory, name, days) for name in names)]
+
+
+def add_actor(directory: str | Path, name: str, days: int = DEFAULT_DAYS) -> Path:
+    """A CA-signed identity for one more actor, in DIR/actors/NAME: it can join a running secure learner."""
+    directory = Path(directory)
+    check_name("actor", name)
+    folder = directory / "actors" / name
+    if folder.exists():
+        raise ValueError(f"{folder} exists already: an actor name is one identity")
+    ca_key, ca_certificate = _load_ca(directory)
+    key, certificate = _issue(name, ca_key, ca_certificate, days)
+    _write_identity(folder, key, certificate, _pem(ca_certificate), actor_zenoh_config())
+    return folder
