@@ -130,7 +130,7 @@ def _run_config(args) -> TrainConfig:
 
 def _learner_spec(args, listen: tuple[str, ...]) -> LearnerSpec:
     zenoh_config = args.zenoh_config
-    if getattr(args, "secure", None):
+    if isinstance(getattr(args, "secure", None), str):  # learner --secure DIR (launch's is a flag)
         folder = Path(args.secure)
         zenoh_config = _secure_config(args, folder / "learner" if (folder / "learner").is_dir() else folder)
         listen = listen or (SECURE_ENDPOINT,)
@@ -247,7 +247,8 @@ def cmd_launch(args) -> int:
     """A learner and N actors on this machine."""
     from deploy.launch import launch
 
-    summary = launch(_learner_spec(args, tuple(args.listen or ())), args.actors, dashboard=args.dashboard)
+    spec = _learner_spec(args, tuple(args.listen or ()))
+    summary = launch(spec, args.actors, dashboard=args.dashboard, secure=args.secure)
     print("\n".join(summary_lines(summary)))
     return 0
 
@@ -385,12 +386,6 @@ def _add_service_options(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--run", help="run name, the key namespace (default: the run folder's name)")
     parser.add_argument("--zenoh-config", help="a Zenoh json5 config to start from (see deploy/zenoh/)")
-    parser.add_argument(
-        "--secure",
-        metavar="DIR",
-        help=f"mutual TLS with the certificates of usfnav secure init DIR (or its learner/ folder): listens on tls/ "
-        f"only (default {SECURE_ENDPOINT}) and admits only actors whose certificate DIR's CA signed",
-    )
 
 
 def _add_zero_shot_options(parser: argparse.ArgumentParser) -> None:
@@ -472,6 +467,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_run_options(learner, "runs/learner", agent_required=False)
     _add_service_options(learner)
+    learner.add_argument(
+        "--secure",
+        metavar="DIR",
+        help=f"mutual TLS with the certificates of usfnav secure init DIR (or its learner/ folder): listens on tls/ "
+        f"only (default {SECURE_ENDPOINT}) and admits only actors whose certificate DIR's CA signed",
+    )
 
     actor = _command(
         sub,
@@ -558,6 +559,11 @@ def build_parser() -> argparse.ArgumentParser:
     _add_run_options(launch, "runs/launch", agent_required=False)
     _add_service_options(launch)
     launch.add_argument("--actors", type=int, default=2, help="actor processes")
+    launch.add_argument(
+        "--secure",
+        action="store_true",
+        help="everything over mutual TLS on loopback, with a throwaway CA and certificates in RUN/pki",
+    )
     launch.add_argument("--envs", type=int, help="tasks per actor (config key actor_envs)")
     launch.add_argument("--mode", choices=ACTOR_MODES, help="what actors push (config key mode)")
     launch.add_argument(

@@ -20,6 +20,7 @@ from common.addresses import free_endpoint
 from common.dashboard.viewer import has_display, start_viewer, stop_process
 from common.run_folder import RunFolder
 from common.training.config import ActorSpec, LearnerSpec
+from deploy.pki import add_actor, init_pki
 from learner.parameter_server import run_learner
 
 REAP_SECONDS = 30.0
@@ -48,14 +49,37 @@ def open_dashboard(out: Path, learner: multiprocessing.Process):
     return start_viewer(out, None, None)
 
 
-def launch(spec: LearnerSpec, actors: int, dashboard: bool = False) -> dict:
+def secure_on_loopback(spec: LearnerSpec, actors: int) -> tuple[LearnerSpec, list[str]]:
+    """The run over mutual TLS on loopback, with a throwaway PKI in RUN/pki (kept across --resume): the
+    learner's spec and each actor's Zenoh config."""
+    if spec.zenoh_config or spec.listen:
+        raise ValueError("launch --secure picks its own Zenoh config and a tls/ loopback endpoint: leave out "
+                         "--zenoh-config and --listen")  # fmt: skip
+    pki = Path(spec.out) / "pki"
+    names = [f"actor-{i}" for i in range(actors)]
+    if not (pki / "ca-key.pem").is_file():
+        init_pki(pki, ["127.0.0.1"], names)
+    for name in names:
+        if not (pki / "actors" / name).is_dir():
+            add_actor(pki, name)
+    endpoint = "tls/" + free_endpoint().split("/", 1)[1]
+    secure = dataclasses.replace(spec, listen=(endpoint,), zenoh_config=str(pki / "learner" / "zenoh.json5"))
+    return secure, [str(pki / "actors" / name / "zenoh.json5") for name in names]
+
+
+def launch(spec: LearnerSpec, actors: int, dashboard: bool = False, secure: bool = False) -> dict:
     """Run the learner of `spec` (on a free loopback port when it names no endpoint) and `actors` actors
-    until the learner ends the run; returns its summary. With `dashboard`, the rerun viewer opens too."""
+    until the learner ends the run; returns its summary. With `dashboard`, the rerun viewer opens too; with
+    `secure`, everything goes over mutual TLS (`secure_on_loopback`)."""
     if actors < 1:
         raise ValueError(f"--actors must be at least 1, got {actors}")
     config = spec.config
     if dashboard and not config.dashboard:
         raise ValueError("--dashboard needs the config's dashboard = true")
+    if secure:
+        spec, actor_configs = secure_on_loopback(spec, actors)
+    else:
+        actor_configs = [spec.zenoh_config] * actors
     spec = dataclasses.replace(spec, run=spec.run_name, listen=spec.listen or (free_endpoint(),))
     folder = RunFolder(spec.out)
     folder.summary.unlink(missing_ok=True)
@@ -72,7 +96,7 @@ def launch(spec: LearnerSpec, actors: int, dashboard: bool = False) -> dict:
                     mode=config.mode,
                     run=spec.run,
                     name=f"actor-{i}",
-                    zenoh_config=spec.zenoh_config,
+                    zenoh_config=actor_configs[i],
                 ),
             ),
             name=f"actor-{i}",

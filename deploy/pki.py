@@ -99,10 +99,45 @@ def _issue(
     return key, builder.sign(ca_key, hashes.SHA256())
 
 
+UPDATES = ["usfnav/*/gradients/*", "usfnav/*/rollouts/*", "usfnav/*/stats/*"]
+QUERIES = ["usfnav/*/learner/hello", "usfnav/*/learner/weights", "usfnav/*/learner/status"]
+BROADCASTS = ["usfnav/*/weights", "usfnav/*/control"]
+# What an actor may do, seen from the learner (the router): everything else is denied. The two egress
+# declarations are easy to miss: without the learner's subscriber declarations going out, an actor's declared
+# publisher never sends, and without the liveliness subscriber coming in, it never sees the learner leave.
+ACTOR_RULES = [
+    ("actor-updates-in", "ingress", "put", UPDATES),
+    ("actor-queries-in", "ingress", "query", QUERIES),
+    ("learner-replies-out", "egress", "reply", QUERIES),
+    ("actor-subscribes-in", "ingress", "declare_subscriber", BROADCASTS),
+    ("learner-broadcasts-out", "egress", "put", BROADCASTS),
+    ("actor-token-in", "ingress", "liveliness_token", ["usfnav/*/alive/actors/*"]),
+    ("actor-finds-learner-in", "ingress", "liveliness_query", ["usfnav/*/alive/learner"]),
+    ("actor-watches-learner-in", "ingress", "declare_liveliness_subscriber", ["usfnav/*/alive/learner"]),
+    ("learner-token-out", "egress", "liveliness_token", ["usfnav/*/alive/learner"]),
+    ("learner-subscribers-out", "egress", "declare_subscriber", UPDATES),
+]
+
+
 def learner_zenoh_config() -> dict:
-    """The learner's Zenoh settings: TLS only, and only clients whose certificate the CA signed."""
+    """The learner's Zenoh settings: TLS only, only clients whose certificate the CA signed, and for them
+    only what an actor does (default deny): an actor cannot publish weights or control."""
     tls = {"root_ca_certificate": CA_FILE, "listen_certificate": CERT_FILE, "listen_private_key": KEY_FILE}
-    return {"transport": {"link": {"protocols": ["tls"], "tls": {**tls, "enable_mtls": True}}}}
+    rules = [
+        {"id": rule, "permission": "allow", "flows": [flow], "messages": [message], "key_exprs": keys}
+        for rule, flow, message, keys in ACTOR_RULES
+    ]
+    access_control = {
+        "enabled": True,
+        "default_permission": "deny",
+        "rules": rules,
+        # every TLS link has passed mutual TLS, so it holds a certificate this CA signed: an actor added
+        # later needs no new rule, and so no learner restart (Zenoh cannot reload its ACL)
+        "subjects": [{"id": "ca-signed", "link_protocols": ["tls"]}],
+        "policies": [{"id": "actors", "rules": [r["id"] for r in rules], "subjects": ["ca-signed"]}],
+    }
+    link = {"protocols": ["tls"], "tls": {**tls, "enable_mtls": True}}
+    return {"transport": {"link": link}, "access_control": access_control}
 
 
 def actor_zenoh_config() -> dict:

@@ -43,7 +43,6 @@ import torch
 import zenoh
 
 from common.addresses import endpoint_interface, plaintext_beyond_loopback
-from common.agents.optim import clip_per_tensor
 from common.dashboard.trace import view_entity
 from common.env.rules import REWARD_SCHEMES
 from common.env.vector import VectorNavigationEnv
@@ -142,10 +141,13 @@ def checked_update(update: Update, max_norm: float) -> Update:
     loss = update.losses.get("loss") if update.losses else None
     if loss is not None and not math.isfinite(loss):
         raise ProtocolError(f"the update's loss is {loss}")
-    for g in update.grads:
-        if g is not None and not torch.isfinite(torch.linalg.vector_norm(g)):  # NaN, infinity, or an overflowing norm
-            raise ProtocolError("a gradient holds NaN or infinity, or values whose norm overflows float32")
-    return dataclasses.replace(update, grads=clip_per_tensor(update.grads, max_norm))
+    grads = [g for g in update.grads if g is not None]
+    norms = torch.stack([torch.linalg.vector_norm(g) for g in grads]) if grads else torch.zeros(0)
+    if not torch.isfinite(norms).all():  # NaN, infinity, or values whose norm overflows
+        raise ProtocolError("a gradient holds NaN or infinity, or values whose norm overflows float32")
+    scales = iter((max_norm / norms).clamp(max=1.0).tolist())  # one norm per tensor serves both checks
+    clipped = [None if g is None else (g if (scale := next(scales)) >= 1.0 else g * scale) for g in update.grads]
+    return dataclasses.replace(update, grads=clipped)
 
 
 class ParameterServer(TrainingState):
@@ -524,7 +526,11 @@ class ParameterServer(TrainingState):
         session = zenoh.open(zenoh_config("router", listen=self.listen, base=self.zenoh_base))
         threads: list[threading.Thread] = []
         try:
-            self.begin(self.keys.run, endpoint_interface(self.listen[0]), save_remote=True)
+            # the rerun server is plain TCP: over TLS it stays on loopback (watch through an SSH tunnel)
+            encrypted = self.listen[0].startswith(("tls/", "quic/"))
+            self.begin(
+                self.keys.run, "127.0.0.1" if encrypted else endpoint_interface(self.listen[0]), save_remote=True
+            )
             # kept: a dropped declaration is undeclared
             declared = [session.liveliness().declare_token(self.keys.learner_alive)]
             for key, kind in ((self.keys.gradients_all, GRADIENTS), (self.keys.rollouts_all, ROLLOUTS)):

@@ -9,9 +9,11 @@ import stat
 import time
 
 import pytest
+import zenoh
 from cryptography import x509
 
 from common.addresses import free_endpoint, plaintext_beyond_loopback
+from common.wire.messages import pack
 from common.wire.session import read_zenoh_config, zenoh_config
 from tests.service import Processes, output, usfnav, wait_for
 
@@ -84,6 +86,17 @@ def test_a_secure_learner_admits_only_actors_its_ca_signed_and_new_ones_while_it
         ),
     ]
     wait_for(lambda: "actor a0 joined" in output(learner), 90, "the CA-signed actor to join")
+    # a client with a valid certificate may still only do what an actor does: its control and weights
+    # messages never reach the actors (the ACL), so a0 neither stops nor sees them
+    insider = zenoh.open(zenoh_config("client", connect=[tls], base=pki / "actors" / "a0" / "zenoh.json5"))
+    try:
+        for _ in range(5):
+            insider.put("usfnav/run/control", pack("finished", "run", version=1))
+            insider.put("usfnav/run/weights", b"\xc1garbage")
+        time.sleep(3)
+    finally:
+        insider.close()
+    assert signed.poll() is None and "ignored a" not in output(signed)
     assert usfnav("secure", "add-actor", str(pki), "late").returncode == 0  # while the learner runs
     processes.start("late", "actor", "--secure", str(pki / "actors" / "late"), "--connect", tls, "--envs", "4")
     wait_for(lambda: "actor late joined" in output(learner), 90, "the actor added later to join")
@@ -122,3 +135,19 @@ def test_plaintext_endpoints_beyond_loopback_are_the_ones_warned_about():
         "tcp/0.0.0.0:7447",
         "tcp/10.0.0.5:7447",
     ]
+
+
+def test_launch_secure_trains_over_mutual_tls_with_a_throwaway_pki(tiny_dir, tmp_path):
+    run = tmp_path / "run"
+    done = usfnav(
+        "launch", "--scenes", str(tiny_dir), "--out", str(run), "--secure", "--actors", "2", "--envs", "8",
+        "--minutes", "0.4", "--set", "history=1", "--set", "dashboard=false", timeout=300,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
+    assert "launch: learner on tls/127.0.0.1:" in done.stdout
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["updates"] > 0 and all(a["frames"] > 0 for a in summary["actors"].values())
+    pki = run / "pki"
+    assert sorted(p.name for p in (pki / "actors").iterdir()) == ["actor-0", "actor-1"]
+    assert {p.name for p in (pki / "learner").iterdir()} == {"ca.pem", "cert.pem", "key.pem", "zenoh.json5"}
+    assert "PRIVATE KEY" not in done.stdout + done.stderr
