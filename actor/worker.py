@@ -37,6 +37,7 @@ from common.training.config import GRADIENTS, ROLLOUTS, ActorSpec
 from common.training.precision import for_the_wire
 from common.training.rollout import RolloutCollector, compute_update
 from common.training.state import build_agent, pick_device
+from common.wire.identity import prove
 from common.wire.keys import Keys, check_name
 from common.wire.messages import (
     DashboardRef,
@@ -141,7 +142,8 @@ class Actor:
         """The learner's welcome. Mode and envs not given are the run's, which the learner fills in. A
         welcome that fails its checks is ignored (another learner version, or a stranger's reply); an
         error reply from the learner ends the actor with its reason."""
-        hello = Hello(self.name, self.mode or "", self.envs or 0, socket.gethostname(), os.getpid())
+        proof = prove(self.spec.identity, keys.run, self.name) if self.spec.identity else None
+        hello = Hello(self.name, self.mode or "", self.envs or 0, socket.gethostname(), os.getpid(), proof)
 
         def attempt() -> Welcome | None:
             for reply in session.get(keys.hello, payload=encode_hello(keys.run, hello), timeout=5.0):
@@ -333,13 +335,14 @@ class Actor:
                 for (name, _), g in zip(self.net.named_parameters(), update.grads)
                 if g is not None
             }
+            token = self.welcome.token
             gradient = Gradient(
-                self.name, self.incarnation, self.version, update.frames, update.kl, update.losses, named
+                self.name, self.incarnation, self.version, update.frames, update.kl, update.losses, named, token
             )
             return encode_gradient(keys.run, gradient)
         if self.spec.by_value:
             rollout = rollout.by_value(self.env.feature_table)
-        return encode_rollout(keys.run, RolloutMessage(self.name, self.incarnation, rollout))
+        return encode_rollout(keys.run, RolloutMessage(self.name, self.incarnation, rollout, self.welcome.token))
 
     def take_new_weights(self, weights_sub: zenoh.Subscriber, keys: Keys, wait: bool) -> None:
         """Apply the newest broadcast weights, if any; with `wait`, block up to 0.1 s for them."""
@@ -356,7 +359,14 @@ class Actor:
         episodes, self.pending_episodes = self.pending_episodes, []
         latencies, self.pending_latencies = self.pending_latencies, []
         stats = Stats(
-            self.name, self.frames, float(fps), self.bytes_sent, max(self.version, 0), tuple(episodes), tuple(latencies)
+            self.name,
+            self.frames,
+            float(fps),
+            self.bytes_sent,
+            max(self.version, 0),
+            tuple(episodes),
+            tuple(latencies),
+            self.welcome.token,
         )
         publisher.put(encode_stats(keys.run, stats))
 

@@ -113,6 +113,7 @@ STATUS_SAMPLE_SECONDS = 0.5
 @dataclasses.dataclass
 class SimulatedActor:
     name: str
+    token: str  # its welcome's: every update and stats carries it
     publisher: zenoh.Publisher
     stats_publisher: zenoh.Publisher
     pushed: int = 0  # updates sent to this learner
@@ -179,15 +180,15 @@ def build_update(
             if g is not None
         }
 
-        def encode(actor: str, incarnation: str, version: int) -> bytes:
-            gradient = Gradient(actor, incarnation, version, update.frames, update.kl, update.losses, grads)
+        def encode(actor: str, token: str, incarnation: str, version: int) -> bytes:
+            gradient = Gradient(actor, incarnation, version, update.frames, update.kl, update.losses, grads, token)
             return encode_gradient(keys.run, gradient)
 
         return encode, update.frames
 
-    def encode(actor: str, incarnation: str, version: int) -> bytes:
+    def encode(actor: str, token: str, incarnation: str, version: int) -> bytes:
         return encode_rollout(
-            keys.run, RolloutMessage(actor, incarnation, dataclasses.replace(rollout, version=version))
+            keys.run, RolloutMessage(actor, incarnation, dataclasses.replace(rollout, version=version), token)
         )
 
     return encode, rollout.frames
@@ -236,13 +237,14 @@ def helper_main(job: dict) -> None:
         actors = [
             SimulatedActor(
                 name,
+                welcomes[name].token,
                 session.declare_publisher(update_key(name), congestion_control=zenoh.CongestionControl.BLOCK),
                 session.declare_publisher(keys.stats(name)),
             )
             for name in job["names"]
         ]
         tokens = [session.liveliness().declare_token(keys.actor_alive(a.name)) for a in actors]  # noqa: F841
-        sample_payload = encode(actors[0].name, incarnation, version)
+        sample_payload = encode(actors[0].name, actors[0].token, incarnation, version)
         reply(ready=True, frames_per_update=frames_per_update, bytes_per_update=len(sample_payload))
 
         go, stop = threading.Event(), threading.Event()
@@ -288,7 +290,7 @@ def helper_main(job: dict) -> None:
                     a.credit_waits += 1
                 a.waiting_since = 0.0
                 if a.payload_version != version:  # a real actor computes each update from its newest weights
-                    a.payload, a.payload_version = encode(a.name, incarnation, version), version
+                    a.payload, a.payload_version = encode(a.name, a.token, incarnation, version), version
                 a.publisher.put(a.payload)
                 a.pushed += 1
                 totals["sent"] += 1
@@ -298,7 +300,8 @@ def helper_main(job: dict) -> None:
                     frames = a.pushed * frames_per_update
                     fps = (frames - a.frames_at_last_stats) / STATS_SECONDS
                     mine = tuple(pending_latencies) if i == 0 else ()  # each broadcast's latency once per helper
-                    stats = Stats(a.name, frames, fps, a.pushed * len(a.payload), max(version, 0), (), mine)
+                    sent = a.pushed * len(a.payload)
+                    stats = Stats(a.name, frames, fps, sent, max(version, 0), (), mine, a.token)
                     a.stats_publisher.put(encode_stats(keys.run, stats))
                     a.frames_at_last_stats = frames
                 pending_latencies = []

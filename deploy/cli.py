@@ -129,10 +129,12 @@ def _run_config(args) -> TrainConfig:
 
 
 def _learner_spec(args, listen: tuple[str, ...]) -> LearnerSpec:
-    zenoh_config = args.zenoh_config
+    zenoh_config, identity_ca = args.zenoh_config, None
     if isinstance(getattr(args, "secure", None), str):  # learner --secure DIR (launch's is a flag)
         folder = Path(args.secure)
-        zenoh_config = _secure_config(args, folder / "learner" if (folder / "learner").is_dir() else folder)
+        folder = folder / "learner" if (folder / "learner").is_dir() else folder
+        zenoh_config = _secure_config(args, folder)
+        identity_ca = str(folder / "ca.pem")
         listen = listen or (SECURE_ENDPOINT,)
         _tls_only("--listen", listen)
     return LearnerSpec(
@@ -144,6 +146,7 @@ def _learner_spec(args, listen: tuple[str, ...]) -> LearnerSpec:
         listen=listen,
         resume=args.resume,
         zenoh_config=zenoh_config,
+        identity_ca=identity_ca,
     )
 
 
@@ -212,6 +215,7 @@ def cmd_actor(args) -> int:
             by_value=args.by_value,
             zenoh_config=zenoh_config,
             threads=args.threads,
+            identity=args.secure,
         )
     )
     return 0

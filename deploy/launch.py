@@ -51,7 +51,7 @@ def open_dashboard(out: Path, learner: multiprocessing.Process):
 
 def secure_on_loopback(spec: LearnerSpec, actors: int) -> tuple[LearnerSpec, list[str]]:
     """The run over mutual TLS on loopback, with a throwaway PKI in RUN/pki (kept across --resume): the
-    learner's spec and each actor's Zenoh config."""
+    learner's spec and each actor's identity folder."""
     if spec.zenoh_config or spec.listen:
         raise ValueError("launch --secure picks its own Zenoh config and a tls/ loopback endpoint: leave out "
                          "--zenoh-config and --listen")  # fmt: skip
@@ -63,8 +63,11 @@ def secure_on_loopback(spec: LearnerSpec, actors: int) -> tuple[LearnerSpec, lis
         if not (pki / "actors" / name).is_dir():
             add_actor(pki, name)
     endpoint = "tls/" + free_endpoint().split("/", 1)[1]
-    secure = dataclasses.replace(spec, listen=(endpoint,), zenoh_config=str(pki / "learner" / "zenoh.json5"))
-    return secure, [str(pki / "actors" / name / "zenoh.json5") for name in names]
+    learner = pki / "learner"
+    secure = dataclasses.replace(
+        spec, listen=(endpoint,), zenoh_config=str(learner / "zenoh.json5"), identity_ca=str(learner / "ca.pem")
+    )
+    return secure, [str(pki / "actors" / name) for name in names]
 
 
 def launch(spec: LearnerSpec, actors: int, dashboard: bool = False, secure: bool = False) -> dict:
@@ -77,9 +80,10 @@ def launch(spec: LearnerSpec, actors: int, dashboard: bool = False, secure: bool
     if dashboard and not config.dashboard:
         raise ValueError("--dashboard needs the config's dashboard = true")
     if secure:
-        spec, actor_configs = secure_on_loopback(spec, actors)
+        spec, identities = secure_on_loopback(spec, actors)
+        actor_configs = [str(Path(i) / "zenoh.json5") for i in identities]
     else:
-        actor_configs = [spec.zenoh_config] * actors
+        identities, actor_configs = [None] * actors, [spec.zenoh_config] * actors
     spec = dataclasses.replace(spec, run=spec.run_name, listen=spec.listen or (free_endpoint(),))
     folder = RunFolder(spec.out)
     folder.summary.unlink(missing_ok=True)
@@ -97,6 +101,7 @@ def launch(spec: LearnerSpec, actors: int, dashboard: bool = False, secure: bool
                     run=spec.run,
                     name=f"actor-{i}",
                     zenoh_config=actor_configs[i],
+                    identity=identities[i],
                 ),
             ),
             name=f"actor-{i}",

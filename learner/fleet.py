@@ -14,6 +14,8 @@ the main thread's status lines); one lock guards the records.
 from __future__ import annotations
 
 import collections
+import hmac
+import secrets
 import threading
 import time
 from collections.abc import Iterable
@@ -52,6 +54,7 @@ class ActorRecord:
         self.frames = 0
         self.frames_per_second = 0.0
         self.lags: collections.deque[int] = collections.deque(maxlen=LAG_WINDOW)
+        self.token = ""  # the secret of its latest registration, which its updates and stats must carry
         self.consumed = 0  # updates the learner took off its queue since this registration (credit)
         self.owed = 0  # updates dropped at a full queue, whose credit comes back when the queue has room
         self.logged = 0  # rejections logged
@@ -110,10 +113,11 @@ class Fleet:
         self.frames_claimed = 0
 
     # --- joining and leaving ---------------------------------------------------------------------
-    def register(self, hello: Hello) -> tuple[int, Hello]:
+    def register(self, hello: Hello) -> tuple[int, Hello, str]:
         """The actor's index (kept when it registers again within RECORD_EXPIRY_SECONDS, so it keeps its
-        share of the tasks), and its hello with the run's mode and envs filled in. Credit counts afresh from
-        each registration. A ProtocolError when MAX_ACTORS actors are alive."""
+        share of the tasks), its hello with the run's mode and envs filled in, and this registration's
+        token: only the querier receives the welcome, so only it can send updates under the name from now
+        on. Credit counts afresh from each registration. A ProtocolError when MAX_ACTORS actors are alive."""
         hello = Hello(
             hello.actor, hello.mode or self.default_mode, hello.envs or self.default_envs, hello.host, hello.pid
         )
@@ -131,7 +135,8 @@ class Fleet:
                 record.host, record.pid, record.mode, record.envs = hello.host, hello.pid, hello.mode, hello.envs
                 record.burst_frames = hello.envs * self.t_max * (self.in_flight + 1)
             record.consumed, record.owed, record.last_seen, record.stats_frames = 0, 0, time.time(), None
-            return record.index, hello
+            record.token = secrets.token_hex(16)
+            return record.index, hello, record.token
 
     def _evict_one(self) -> bool:
         """Forget the actor that left longest ago, if any has left."""
@@ -170,7 +175,7 @@ class Fleet:
         since its last stats, episodes only of the run's tasks, no shorter than their shortest path, and in
         all no more steps than it acted (plus the episodes it was in at its first stats)."""
         with self.lock:
-            record = self._registered(stats.actor)
+            record = self._registered(stats.actor, stats.token)
             now = time.monotonic()
             if record.stats_frames is None:  # an actor may have acted long before it registered with this learner
                 acted = 0
@@ -205,10 +210,12 @@ class Fleet:
         with self.lock:
             return actor in self.actors
 
-    def _registered(self, actor: str) -> ActorRecord:
+    def _registered(self, actor: str, token: str) -> ActorRecord:
         record = self.actors.get(actor)
         if record is None:
             raise ProtocolError(f"actor {shown(actor)} never registered with this learner")
+        if not hmac.compare_digest(token.encode(), record.token.encode()):
+            raise ProtocolError(f"not the token of actor {actor}'s registration (another sender, or an older one)")
         return record
 
     # --- admission ------------------------------------------------------------------------------------
@@ -224,7 +231,7 @@ class Fleet:
         if lag < 0:
             raise ProtocolError(f"version {update.version} is ahead of the learner's {learner_version}")
         with self.lock:
-            record = self._registered(update.actor)
+            record = self._registered(update.actor, update.token)
             most = record.envs * self.t_max
             if update.frames > most:
                 raise ProtocolError(

@@ -53,6 +53,7 @@ from common.training.config import GRADIENTS, ROLLOUTS, LearnerSpec, training_ta
 from common.training.precision import for_the_wire
 from common.training.rollout import Rollout, Update
 from common.training.state import TrainingState
+from common.wire.identity import load_ca, verify
 from common.wire.keys import Keys
 from common.wire.messages import (
     MAX_HELLO_BYTES,
@@ -159,6 +160,8 @@ class ParameterServer(TrainingState):
         self.listen = list(spec.listen)
         self.zenoh_base = spec.zenoh_config
         self.scene_files = scene_files
+        # the secure profile: a hello must prove its name with a certificate this CA signed
+        self.identity_ca = load_ca(spec.identity_ca) if spec.identity_ca else None
         self.incarnation = secrets.token_hex(6)  # a restarted learner is a new incarnation: older updates are stale
         self.model = ModelSpec(self.net)
         self.parameter_names = [name for name, _ in self.net.named_parameters()]
@@ -246,7 +249,9 @@ class ParameterServer(TrainingState):
 
     # --- registration ----------------------------------------------------------------------------
     def welcome(self, hello: Hello) -> Welcome:
-        index, hello = self.fleet.register(hello)
+        if self.identity_ca is not None:
+            verify(hello.proof, self.identity_ca, self.keys.run, hello.actor)
+        index, hello, token = self.fleet.register(hello)
         telemetry = self.telemetry
         dashboard = None
         if telemetry is not None and telemetry.url:
@@ -262,6 +267,7 @@ class ParameterServer(TrainingState):
             tasks=tuple(self.tasks),
             version=self.version,
             dashboard=dashboard,
+            token=token,
         )
 
     def reject(self, kind: str, key: str, error: BaseException) -> None:

@@ -14,7 +14,16 @@ import zenoh
 from common.addresses import free_endpoint
 from common.agents.registry import build_network
 from common.scenes.format import load_scene
-from common.wire.messages import Gradient, Hello, ModelSpec, decode_weights, encode_gradient, encode_hello, pack
+from common.wire.messages import (
+    Gradient,
+    Hello,
+    ModelSpec,
+    decode_weights,
+    decode_welcome,
+    encode_gradient,
+    encode_hello,
+    pack,
+)
 from tests.service import Processes, alive, connect_observer, output, read_json, usfnav, wait_for
 
 FAST = ["--set", "history=1", "--set", "status_seconds=1", "--set", "actor_envs=8"]
@@ -198,9 +207,10 @@ def test_bad_messages_are_rejected_counted_and_never_applied(tiny_dir, tmp_path,
         spec = ModelSpec(net)
         weights = decode_weights(weights_payload, "faults", spec)
         name, param = next(iter(net.named_parameters()))
+        token = [""]  # the welcome's, once "evil" registers
 
         def gradient(grads, version=weights.version, incarnation=weights.incarnation):
-            return encode_gradient("faults", Gradient("evil", incarnation, version, 10, None, {}, grads))
+            return encode_gradient("faults", Gradient("evil", incarnation, version, 10, None, {}, grads, token[0]))
 
         def send(key: str, payload: bytes) -> None:
             observer.session.put(
@@ -281,8 +291,10 @@ def test_bad_messages_are_rejected_counted_and_never_applied(tiny_dir, tmp_path,
             "an unregistered sender to be refused",
         )
         hello = encode_hello("faults", Hello("evil", "gradients", 2, "test", os.getpid()))
-        assert any(r.ok is not None for r in observer.session.get(observer.keys.hello, payload=hello, timeout=5))
-        send(observer.keys.gradients("evil"), good)  # registered, the learner applies good updates
+        welcomes = [r.ok for r in observer.session.get(observer.keys.hello, payload=hello, timeout=5) if r.ok]
+        token[0] = decode_welcome(welcomes[0].payload.to_bytes(), "faults").token
+        good = gradient({n: torch.full_like(p, 0.01) for n, p in net.named_parameters()})
+        send(observer.keys.gradients("evil"), good)  # registered, with its welcome's token: applied
         wait_for(lambda: observer.status().updates == 1, 20, "the good gradient to be applied")
         # the same gradient is now one version behind, beyond max_policy_lag=0; one from a previous learner too
         send(observer.keys.gradients("evil"), good)

@@ -25,6 +25,7 @@ from common.wire.messages import (
     Hello,
     ModelSpec,
     decode_weights,
+    decode_welcome,
     encode_gradient,
     encode_hello,
     pack,
@@ -48,6 +49,7 @@ class Client:
         self.net = build_network("zhu", self.scenes[0].feature_dim, 1, len(self.scenes))
         self.spec = ModelSpec(self.net)
         self.status()  # the learner's queryables are declared
+        self.tokens: dict[str, str] = {}
 
     def weights(self):
         def fetch():
@@ -65,8 +67,13 @@ class Client:
         self.session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
 
     def hello(self, name: str, envs: int = ENVS) -> list:
+        """Register `name`; its welcome's token then goes into every update and stats this client builds."""
         payload = encode_hello(RUN, Hello(name, "gradients", envs, "test", os.getpid()))
-        return list(self.session.get(self.keys.hello, payload=payload, timeout=5))
+        replies = list(self.session.get(self.keys.hello, payload=payload, timeout=5))
+        for reply in replies:
+            if reply.ok is not None:
+                self.tokens[name] = decode_welcome(reply.ok.payload.to_bytes(), RUN).token
+        return replies
 
     def hello_raw(self, payload: bytes) -> list:
         return list(self.session.get(self.keys.hello, payload=payload, timeout=5))
@@ -75,6 +82,7 @@ class Client:
         w = self.weights()
         grads = {n: torch.full_like(p, value) for n, p in self.net.named_parameters() if n.endswith("bias")}
         base = dict(actor=actor, incarnation=w.incarnation, version=w.version, frames=frames, kl=None)
+        base.update(token=self.tokens.get(actor, ""))
         base.update(losses={"loss": 0.1, "entropy": 1.0, "policy_loss": 0.0, "value_loss": 0.0, "sf_loss": 0.0})
         base.update(fields)
         return encode_gradient(RUN, Gradient(grads=grads, **base))
@@ -87,6 +95,7 @@ class Client:
         return dict(
             actor=actor,
             incarnation=w.incarnation,
+            token=self.tokens.get(actor, ""),
             version=w.version,
             states=ids(steps, envs, 1),
             next_states=ids(steps, envs, 1),
@@ -103,6 +112,7 @@ class Client:
     def stats_fields(self, actor: str, episodes: list) -> dict:
         return dict(
             actor=actor,
+            token=self.tokens.get(actor, ""),
             frames=40,
             frames_per_second=40.0,
             bytes_sent=1,
@@ -244,6 +254,17 @@ def test_claims_beyond_what_an_actor_can_have_done_are_refused(service):
     assert "frames in one update" in reasons and "shortest path" in reasons and "not one of the run's tasks" in reasons
     assert status.frames == frames
     assert status.frames_claimed >= ENVS * T_MAX and status.frames_verified == 0
+
+
+def test_an_update_under_a_registered_name_needs_that_registrations_token(service):
+    _, client, _ = service
+    status = client.status()
+    before, updates = sum(status.rejected.values()), status.updates
+    for token in ("", "0" * 32):  # another Zenoh session claiming mallory's name: it never saw the welcome
+        client.put(client.keys.gradients("mallory"), client.gradient("mallory", token=token))
+    status = rejected_after(client, before, 2)
+    assert status.updates == updates
+    assert all("not the token" in r["reason"] for r in status.rejections[-2:])
 
 
 # --- defect 5: bookkeeping grew without bound -------------------------------------------------------------
@@ -420,7 +441,7 @@ def test_fuzz_thousands_of_mutated_messages_change_nothing_and_are_all_counted(t
             "rollouts": client.keys.rollouts("fuzz"),
             "stats": client.keys.stats("fuzz"),
         }
-        rss_half = 0.0
+        rss_half, sent_bytes = 0.0, 0
         for i in range(4000):
             if i == 2000:
                 wait_for(lambda: sum(client.status().rejected.values()) >= 1900, 60, "the first half to be counted")
@@ -440,6 +461,7 @@ def test_fuzz_thousands_of_mutated_messages_change_nothing_and_are_all_counted(t
                     name = mutate.choice(sorted(inner))
                     inner[name] = {**inner[name], "data": inner[name]["data"][:-2]}
                     payload = msgpack.packb({**message, "grads": inner})
+            sent_bytes += len(payload)
             if kind == "hello":
                 replies = client.hello_raw(payload)
                 assert replies and all(r.err is not None for r in replies)
@@ -455,12 +477,17 @@ def test_fuzz_thousands_of_mutated_messages_change_nothing_and_are_all_counted(t
         after = saved(run, time.time())
         rss_after = rss_mib(learner.pid)
         print(f"fuzz: sent {sent}; rejected {status.rejected}; dropped {status.dropped}")
-        print(f"fuzz: learner RSS {rss_before:.0f} MiB before, {rss_half:.0f} after 2000, {rss_after:.0f} after 4000")
+        print(
+            f"fuzz: {sent_bytes / 2**20:.0f} MiB sent; learner RSS {rss_before:.0f} MiB before, {rss_half:.0f} after "
+            f"2000, {rss_after:.0f} after 4000"
+        )
         assert sum(status.rejected.values()) + sum(status.dropped.values()) == total
         assert status.updates == 0 and status.frames == 0
         assert same_model(before, after)  # parameters and RMSProp statistics bit for bit
         assert learner.poll() is None and "Traceback" not in output(learner)
-        assert rss_after - rss_half < 100  # allocator pools fill once; the second half must not add more
+        # Zenoh's receive buffers and the allocator's pools grow once, to the largest messages seen (alone: +310 MiB
+        # over the first 2,000 messages, +6 over the next 2,000); keeping the ~290 MiB sent on top would cross this
+        assert rss_after - rss_before < 512, f"{sent_bytes / 2**20:.0f} MiB sent"
 
         # a real actor, then hostile weights and control messages on the run's broadcast keys
         actor = processes.start("actor", "actor", "--connect", endpoint, "--name", "real")

@@ -62,6 +62,7 @@ def gradient_message(net, **changes) -> dict:
         "kl": None,
         "losses": {"loss": 1.0},
         "grads": {n: torch.full_like(p, 0.5) for n, p in net.named_parameters()},
+        "token": "t0",
     }
     fields.update(changes)
     return fields
@@ -207,6 +208,7 @@ def test_weights_stats_and_hello_are_checked():
         version=1,
         episodes=[[0, 3, 7, 4, 9.3, 1.5]],
         weight_latencies=[0.01],
+        token="t0",
     )
     assert decode_stats(stats, RUN, num_scenes=1).episodes == (Episode(0, 3, 7, 4, 9.3, 1.5),)
     with pytest.raises(ProtocolError, match="episodes"):

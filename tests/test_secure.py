@@ -86,6 +86,13 @@ def test_a_secure_learner_admits_only_actors_its_ca_signed_and_new_ones_while_it
         ),
     ]
     wait_for(lambda: "actor a0 joined" in output(learner), 90, "the CA-signed actor to join")
+    # a valid certificate, but for another name: the hello's proof does not match, and the actor says why
+    thief = processes.start(
+        "thief", "actor", "--secure", str(pki / "actors" / "a0"), "--name", "a1", "--connect", tls, "--envs", "4"
+    )
+    assert thief.wait(timeout=90) != 0 and "refused this actor: proof: the certificate names ['a0'], not a1" in (
+        output(thief)
+    )
     # a client with a valid certificate may still only do what an actor does: its control and weights
     # messages never reach the actors (the ACL), so a0 neither stops nor sees them
     insider = zenoh.open(zenoh_config("client", connect=[tls], base=pki / "actors" / "a0" / "zenoh.json5"))
@@ -105,8 +112,8 @@ def test_a_secure_learner_admits_only_actors_its_ca_signed_and_new_ones_while_it
     assert learner.wait(timeout=120) == 0 and signed.wait(timeout=30) == 0
     summary = json.loads((run / "summary.json").read_text())
     assert summary["actors"]["a0"]["frames"] > 0 and summary["actors"]["late"]["frames"] > 0
-    assert set(summary["actors"]) == {"a0", "late"}
-    logs = " ".join(output(p) for p in (learner, signed, *strangers))
+    assert set(summary["actors"]) == {"a0", "late"}  # neither stranger nor thief ever registered
+    logs = " ".join(output(p) for p in (learner, signed, thief, *strangers))
     assert "PRIVATE KEY" not in logs
 
 

@@ -239,6 +239,7 @@ class LearnerSpec:
     listen: tuple[str, ...] = (DEFAULT_ENDPOINT,)  # Zenoh endpoints the learner's router listens on
     resume: bool = False  # continue from the run folder's checkpoint
     zenoh_config: str | None = None  # a Zenoh json5 file to start from (deploy/zenoh/)
+    identity_ca: str | None = None  # the secure profile's CA: actors prove their names with certificates it signed
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "out", Path(self.out))
@@ -265,6 +266,7 @@ class ActorSpec:
     by_value: bool = False  # rollouts carry feature vectors instead of state ids
     zenoh_config: str | None = None  # a Zenoh json5 file to start from (deploy/zenoh/)
     threads: int = 1  # torch threads
+    identity: str | None = None  # the secure profile: the folder with its certificate and key (deploy/pki.py)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "connect", tuple(check_endpoint(e) for e in self.connect))

@@ -27,8 +27,9 @@ from common.training.config import ACTOR_MODES, TrainConfig, load_config
 from common.training.rollout import Rollout
 from common.wire.keys import NAME
 
-# 2: float tensors may be bfloat16 ("bf16"). 3: a hello may leave mode and envs to the run; a gradient's
-# losses and kl are bounded; the status tells verified frames from claimed ones.
+# 2: float tensors may be bfloat16 ("bf16"). 3: a hello may leave mode and envs to the run and may carry a
+# proof of identity; the welcome's token rides in every update and stats; a gradient's losses and kl are
+# bounded; the status tells verified frames from claimed ones.
 PROTOCOL_VERSION = 3
 MAX_HELLO_BYTES = 64 * 1024
 MAX_WELCOME_BYTES = 16 * 1024 * 1024
@@ -39,6 +40,7 @@ MAX_ROLLOUT_BYTES = 64 * 1024 * 1024
 MAX_ROLLOUT_STEPS = 10_000
 MAX_EPISODES_PER_STATS = 100_000
 MAX_HOST_CHARS = 255
+MAX_TOKEN_CHARS = 64
 MAX_LOSSES = 16  # named losses in a gradient, for the status line
 MAX_KL = 1e4  # nats; vusfa's KL feeds the dual ascent on beta, so a huge claimed one would poison beta
 
@@ -203,6 +205,7 @@ class Hello:
     envs: int  # 0 for the run's actor_envs
     host: str
     pid: int
+    proof: dict | None = None  # the secure profile: {certificate, signature} (common/wire/identity.py)
 
 
 def encode_hello(run: str, hello: Hello) -> bytes:
@@ -220,7 +223,11 @@ def decode_hello(payload: bytes, run: str) -> Hello:
     host = field(message, "host", str)
     if len(host) > MAX_HOST_CHARS:
         raise ProtocolError(f"field 'host': {len(host):,} characters, at most {MAX_HOST_CHARS}")
-    return Hello(actor=actor, mode=mode, envs=count(message, "envs", 0, 100_000), host=host, pid=count(message, "pid"))
+    proof = message.get("proof")
+    if proof is not None and not isinstance(proof, dict):
+        raise ProtocolError("field 'proof': expected a map or nil")
+    envs, pid = count(message, "envs", 0, 100_000), count(message, "pid")
+    return Hello(actor=actor, mode=mode, envs=envs, host=host, pid=pid, proof=proof)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -248,6 +255,7 @@ class Welcome:
     tasks: tuple[tuple[int, int], ...]
     version: int
     dashboard: DashboardRef | None
+    token: str = ""  # this registration's secret: every update and stats message carries it
 
 
 def encode_welcome(run: str, welcome: Welcome) -> bytes:
@@ -293,7 +301,15 @@ def decode_welcome(payload: bytes, run: str) -> Welcome:
         tasks=tuple((s, g) for s, g in tasks),
         version=count(message, "version"),
         dashboard=dashboard,
+        token=token(message),
     )
+
+
+def token(message: Mapping) -> str:
+    value = field(message, "token", str)
+    if len(value) > MAX_TOKEN_CHARS:
+        raise ProtocolError(f"field 'token': {len(value):,} characters, at most {MAX_TOKEN_CHARS}")
+    return value
 
 
 # --- weights: the learner to every actor -----------------------------------------------------------
@@ -340,6 +356,7 @@ class Gradient:
     kl: float | None  # the bottleneck's KL, for the learner's dual ascent on beta
     losses: dict[str, float]
     grads: dict[str, torch.Tensor]  # by parameter name; parameters that took no part are left out
+    token: str = ""  # the sender's registration (the welcome's)
 
 
 def encode_gradient(run: str, gradient: Gradient) -> bytes:
@@ -361,6 +378,7 @@ def decode_gradient(payload: bytes, run: str, spec: ModelSpec) -> Gradient:
         kl=kl,
         losses=losses(field(message, "losses", dict)),
         grads=spec.tensors(message, "grads", spec.parameters),
+        token=token(message),
     )
 
 
@@ -381,6 +399,7 @@ class RolloutMessage:
     actor: str
     incarnation: str
     rollout: Rollout
+    token: str = ""
 
     @property
     def version(self) -> int:
@@ -402,6 +421,7 @@ def encode_rollout(run: str, message: RolloutMessage) -> bytes:
         run,
         actor=message.actor,
         incarnation=message.incarnation,
+        token=message.token,
         version=rollout.version,
         **{name: getattr(rollout, name).astype(dtype) for name in observations},
         scene_index=rollout.scene_index.astype(np.int32),
@@ -451,7 +471,7 @@ def decode_rollout(
         behaviour_logits=array(message, "behaviour_logits", ("<f4",), (steps, envs, NUM_ACTIONS), finite=True).copy(),
         version=count(message, "version"),
     )
-    return RolloutMessage(field(message, "actor", str), field(message, "incarnation", str), rollout)
+    return RolloutMessage(field(message, "actor", str), field(message, "incarnation", str), rollout, token(message))
 
 
 # --- stats: an actor's finished episodes and rates --------------------------------------------------
@@ -464,6 +484,7 @@ class Stats:
     version: int  # the policy version it acts with
     episodes: tuple[Episode, ...]  # finished since its last stats
     weight_latencies: tuple[float, ...]  # seconds from the learner's publishing to the actor's loading
+    token: str = ""
 
 
 def encode_stats(run: str, stats: Stats) -> bytes:
@@ -509,6 +530,7 @@ def decode_stats(payload: bytes, run: str, num_scenes: int) -> Stats:
         version=count(message, "version"),
         episodes=tuple(checked),
         weight_latencies=tuple(float(v) for v in latencies),
+        token=token(message),
     )
 
 
