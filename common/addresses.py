@@ -29,14 +29,15 @@ def endpoint_interface(endpoint: str) -> str:
     return socket.gethostbyname(host) if host and ":" not in host and not host.replace(".", "").isdigit() else host
 
 
+def encrypted(endpoint: str) -> bool:
+    """Whether Zenoh encrypts what goes over this endpoint (TLS, and QUIC, which is TLS inside)."""
+    return endpoint.startswith(("tls/", "quic/"))
+
+
 def plaintext_beyond_loopback(endpoints: list[str] | tuple[str, ...]) -> list[str]:
     """The endpoints that would carry unencrypted traffic off this machine: not tls/ or quic/, and not on a
     loopback address (0.0.0.0 listens on every interface, so it counts)."""
-    return [
-        e
-        for e in endpoints
-        if not e.startswith(("tls/", "quic/")) and not ipaddress.ip_address(endpoint_interface(e)).is_loopback
-    ]
+    return [e for e in endpoints if not encrypted(e) and not ipaddress.ip_address(endpoint_interface(e)).is_loopback]
 
 
 def free_endpoint(host: str = "127.0.0.1") -> str:

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import collections
 import hmac
+import math
 import secrets
 import threading
 import time
@@ -22,7 +23,7 @@ from collections.abc import Iterable
 
 import numpy as np
 
-from common.logs import REASON_CHARS, shown
+from common.logs import shown
 from common.wire.keys import NAME
 from common.wire.messages import Gradient, Hello, ProtocolError, RolloutMessage, Stats
 
@@ -47,7 +48,7 @@ def spread(values: Iterable[float]) -> dict[str, float | None]:
 
 
 class ActorRecord:
-    def __init__(self, index: int, hello: Hello, alive: bool, burst_frames: int):
+    def __init__(self, index: int, hello: Hello, alive: bool):
         self.index, self.host, self.pid, self.mode, self.envs = index, hello.host, hello.pid, hello.mode, hello.envs
         self.joined = self.last_seen = time.time()
         self.alive = alive
@@ -58,9 +59,9 @@ class ActorRecord:
         self.consumed = 0  # updates the learner took off its queue since this registration (credit)
         self.owed = 0  # updates dropped at a full queue, whose credit comes back when the queue has room
         self.logged = 0  # rejections logged
-        # a token bucket of frames: it refills at the actor's greatest possible rate, up to a few updates' worth
-        self.burst_frames = burst_frames
-        self.allowance, self.allowance_time = float(burst_frames), time.monotonic()
+        # a token bucket of frames: it refills at the actor's greatest possible rate, up to burst_frames
+        self.burst_frames = 0  # set at each registration, from its envs
+        self.allowance, self.allowance_time = math.inf, time.monotonic()  # full: capped at the first claim
         self.stats_time = time.monotonic()
         self.stats_frames: int | None = None  # the frames its last stats reported; None until its first
         self.acted = 0  # frames its stats reported since it registered, summed over its processes
@@ -126,14 +127,10 @@ class Fleet:
             if record is None:
                 if len(self.actors) >= MAX_ACTORS and not self._evict_one():
                     raise ProtocolError(f"the learner already serves {MAX_ACTORS} live actors")
-                burst = hello.envs * self.t_max * (self.in_flight + 1)
-                record = self.actors[hello.actor] = ActorRecord(
-                    self.next_index, hello, hello.actor in self.live_tokens, burst
-                )
+                record = self.actors[hello.actor] = ActorRecord(self.next_index, hello, hello.actor in self.live_tokens)
                 self.next_index += 1
-            else:
-                record.host, record.pid, record.mode, record.envs = hello.host, hello.pid, hello.mode, hello.envs
-                record.burst_frames = hello.envs * self.t_max * (self.in_flight + 1)
+            record.host, record.pid, record.mode, record.envs = hello.host, hello.pid, hello.mode, hello.envs
+            record.burst_frames = hello.envs * self.t_max * (self.in_flight + 1)  # a few updates' worth
             record.consumed, record.owed, record.last_seen, record.stats_frames = 0, 0, time.time(), None
             record.token = secrets.token_hex(16)
             return record.index, hello, record.token
@@ -206,10 +203,6 @@ class Fleet:
                 time.time(),
             )
 
-    def registered(self, actor: str) -> bool:
-        with self.lock:
-            return actor in self.actors
-
     def _registered(self, actor: str, token: str) -> ActorRecord:
         record = self.actors.get(actor)
         if record is None:
@@ -280,23 +273,21 @@ class Fleet:
             self.dropped[reason] += 1
             self.frames_dropped += frames
 
-    def reject(self, kind: str, sender: str, error: Exception) -> bool:
-        """Count a message that failed its checks; True while its sender's rejections are few enough to log.
-        A sender is a registered actor's name, or UNREGISTERED: every unregistered sender shares one log
-        budget, so many made-up names cannot flood the log."""
+    def reject(self, kind: str, sender: str, why: str) -> str | None:
+        """Count a message that failed its checks (`why`, one bounded line). Returns the sender to log it
+        under while its rejections are few enough to log, else None. A sender is a registered actor's name,
+        or UNREGISTERED: every unregistered sender shares one log budget, so made-up names cannot flood the log."""
         with self.lock:
             record = self.actors.get(sender) if NAME.match(sender) else None
             if record is None:
                 sender = UNREGISTERED
             self.rejected[kind] += 1
-            self.rejections.append(
-                {"sender": sender, "kind": kind, "reason": str(error)[:REASON_CHARS], "time": time.time()}
-            )
+            self.rejections.append({"sender": sender, "kind": kind, "reason": why, "time": time.time()})
             if record is not None:
                 record.logged += 1
-                return record.logged <= REJECTIONS_LOGGED_PER_SENDER
+                return sender if record.logged <= REJECTIONS_LOGGED_PER_SENDER else None
             self.unregistered_logged += 1
-            return self.unregistered_logged <= REJECTIONS_LOGGED_PER_SENDER
+            return sender if self.unregistered_logged <= REJECTIONS_LOGGED_PER_SENDER else None
 
     # --- reporting ---------------------------------------------------------------------------------
     def alive(self) -> int:

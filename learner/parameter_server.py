@@ -42,7 +42,7 @@ import numpy as np
 import torch
 import zenoh
 
-from common.addresses import endpoint_interface, plaintext_beyond_loopback
+from common.addresses import encrypted, endpoint_interface, plaintext_beyond_loopback
 from common.dashboard.trace import view_entity
 from common.env.rules import REWARD_SCHEMES
 from common.env.vector import VectorNavigationEnv
@@ -78,7 +78,7 @@ from common.wire.messages import (
     encode_welcome,
 )
 from common.wire.session import zenoh_config
-from learner.fleet import Fleet
+from learner.fleet import UNREGISTERED, Fleet
 
 STATS_QUEUE_BYTES = 64 * 1024 * 1024
 EXPIRY_CHECK_SECONDS = 10.0
@@ -106,7 +106,7 @@ class HandOff:
             return True
 
     def put(self, item: tuple, size: int) -> bool:
-        """After a `reserve(size)` that returned True."""
+        """After a `reserve(size)` that returned True (a zero-size item needs none)."""
         try:
             self.queue.put_nowait((item, size))
             return True
@@ -224,8 +224,7 @@ class ParameterServer(TrainingState):
     def _on_liveliness(self, sample: zenoh.Sample) -> None:
         if not self.closing:
             joined = sample.kind == zenoh.SampleKind.PUT
-            if self.book_queue.reserve(0):
-                self.book_queue.put(("join" if joined else "leave", str(sample.key_expr), b""), 0)
+            self.book_queue.put(("join" if joined else "leave", str(sample.key_expr), b""), 0)  # no bytes to reserve
 
     def _on_query(self, query: zenoh.Query) -> None:
         key = str(query.key_expr)
@@ -273,8 +272,9 @@ class ParameterServer(TrainingState):
     def reject(self, kind: str, key: str, error: BaseException) -> None:
         sender = Keys.last_chunk(key)
         why = reason(error)
-        if self.fleet.reject(kind, sender, ProtocolError(why)):
-            shown_sender = sender if self.fleet.registered(sender) else "an unregistered sender"
+        logged_as = self.fleet.reject(kind, sender, why)
+        if logged_as is not None:
+            shown_sender = "an unregistered sender" if logged_as == UNREGISTERED else logged_as
             self.log.warning(f"learner: rejected a {kind} message from {shown_sender}: {why}")
             if self.telemetry is not None:
                 self.telemetry.event(
@@ -533,10 +533,8 @@ class ParameterServer(TrainingState):
         threads: list[threading.Thread] = []
         try:
             # the rerun server is plain TCP: over TLS it stays on loopback (watch through an SSH tunnel)
-            encrypted = self.listen[0].startswith(("tls/", "quic/"))
-            self.begin(
-                self.keys.run, "127.0.0.1" if encrypted else endpoint_interface(self.listen[0]), save_remote=True
-            )
+            serve_on = "127.0.0.1" if encrypted(self.listen[0]) else endpoint_interface(self.listen[0])
+            self.begin(self.keys.run, serve_on, save_remote=True)
             # kept: a dropped declaration is undeclared
             declared = [session.liveliness().declare_token(self.keys.learner_alive)]
             for key, kind in ((self.keys.gradients_all, GRADIENTS), (self.keys.rollouts_all, ROLLOUTS)):

@@ -13,6 +13,8 @@ import h5py
 import numpy as np
 import pytest
 
+from tests.service import Processes
+
 os.environ.setdefault("MUJOCO_GL", "egl")
 # pytest runs one test process per core (xdist), so each of them and every process a test starts computes on
 # one thread: two OpenMP teams spinning on two cores slowed one fine-tuning test from 20 s to 5 minutes
@@ -105,3 +107,13 @@ def tiny_dir(tmp_path_factory) -> Path:
 def tiny_path(tiny_dir) -> Path:
     (path,) = sorted(tiny_dir.glob("*.h5"))
     return path
+
+
+@pytest.fixture
+def processes(tmp_path):
+    """`usfnav` processes a test starts, each killed by PID and reaped when the test ends, pass or fail."""
+    started = Processes(tmp_path)
+    try:
+        yield started
+    finally:
+        started.close()

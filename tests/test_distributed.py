@@ -24,7 +24,7 @@ from common.wire.messages import (
     encode_hello,
     pack,
 )
-from tests.service import Processes, alive, connect_observer, output, read_json, usfnav, wait_for
+from tests.service import alive, connect_observer, output, read_json, usfnav, wait_for
 
 FAST = ["--set", "history=1", "--set", "status_seconds=1", "--set", "actor_envs=8"]
 # The agents issue's CI learning threshold (every training goal within 3x of its shortest path over its
@@ -36,15 +36,6 @@ LEARNING = {
     "gradients": ["--set", "lr=0.001"],
     "rollouts": ["--set", "lr=0.002", "--set", "appliers=1", "--set", "learner_batch=2"],
 }
-
-
-@pytest.fixture
-def processes(tmp_path):
-    started = Processes(tmp_path)
-    try:
-        yield started
-    finally:
-        started.close()
 
 
 @pytest.mark.learning

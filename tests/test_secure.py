@@ -15,18 +15,9 @@ from cryptography import x509
 from common.addresses import free_endpoint, plaintext_beyond_loopback
 from common.wire.messages import pack
 from common.wire.session import read_zenoh_config, zenoh_config
-from tests.service import Processes, output, usfnav, wait_for
+from tests.service import output, usfnav, wait_for
 
 pytestmark = pytest.mark.xdist_group("secure")
-
-
-@pytest.fixture
-def processes(tmp_path):
-    started = Processes(tmp_path)
-    try:
-        yield started
-    finally:
-        started.close()
 
 
 def certificate(path) -> x509.Certificate:

@@ -117,7 +117,7 @@ class TrainingState:
         with self.counter_lock:
             self.frames += update.frames
             self.updates += 1
-            return self.updates + self.version_base
+            return self.version
 
     @property
     def version(self) -> int:
