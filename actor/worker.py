@@ -26,6 +26,7 @@ import torch
 import zenoh
 from zenoh.handlers import RingChannel
 
+from common.addresses import endpoint_host, endpoint_port, reachable
 from common.dashboard.recorder import Recorder
 from common.dashboard.telemetry import actor_recorder
 from common.dashboard.trace import EnvTracer
@@ -104,9 +105,9 @@ class Actor:
         self.dashboard_url: str | None = None
 
     # --- connection ----------------------------------------------------------------------------
-    def retry(self, attempt: Callable[[], T | None], waiting_for: str) -> T:
+    def retry(self, attempt: Callable[[], T | None], waiting_for: str | Callable[[], str]) -> T:
         """`attempt()` until it returns something, backing off between tries and saying what it waits for
-        now and then; Stopped on SIGTERM or Ctrl-C."""
+        (after the latest try, when a callable) now and then; Stopped on SIGTERM or Ctrl-C."""
         for tries in itertools.count():
             if self.stop.is_set():
                 raise Stopped
@@ -115,18 +116,38 @@ class Actor:
                 return result
             delay = BACKOFF_SECONDS[min(tries, len(BACKOFF_SECONDS) - 1)]
             if tries in (0, 3) or tries % 20 == 19:
-                LOG.info(f"actor {self.name}: {waiting_for}; retrying every {delay:g} s")
+                waiting = waiting_for() if callable(waiting_for) else waiting_for
+                LOG.info(f"actor {self.name}: {waiting}; retrying every {delay:g} s")
             self.stop.wait(delay)
         raise AssertionError("unreachable")
 
     def open_session(self) -> zenoh.Session:
+        listening: list[str] = []  # endpoints whose port accepts TCP, though Zenoh's handshake failed there
+
         def attempt() -> zenoh.Session | None:
             try:
                 return zenoh.open(zenoh_config("client", connect=self.spec.connect, base=self.spec.zenoh_config))
             except zenoh.ZError:
+                listening[:] = [
+                    e for e in self.spec.connect if endpoint_port(e) and reachable(endpoint_host(e), endpoint_port(e))
+                ]
                 return None
 
-        return self.retry(attempt, f"no learner at {', '.join(self.spec.connect)}")
+        def waiting_for() -> str:
+            # Zenoh says "Timeout" alike for a refused certificate and for nobody there: a port that accepts
+            # TCP tells the two apart
+            if not listening:
+                return f"no learner at {', '.join(self.spec.connect)}"
+            why = (
+                "the learner refused this actor's certificate (one its CA did not sign?), or the learner's own "
+                "does not name the host dialled (usfnav secure init --learner-host), or it does not speak TLS"
+                if self.spec.identity
+                else "a secure learner speaks tls/ only and admits only actors with a certificate its CA signed "
+                "(usfnav actor --secure)"
+            )
+            return f"{', '.join(listening)} accepts connections, but the Zenoh handshake failed: {why}"
+
+        return self.retry(attempt, waiting_for)
 
     def find_run(self, session: zenoh.Session) -> str:
         def attempt() -> str | None:

@@ -1,14 +1,15 @@
 """The distributed service against the in-process reference design, side by side in one run.
 
     python bench/distributed_throughput.py --scenes scenes/thesis [--agent zhu] [--seconds 60] [--actors 2]
-        [--wire bf16,fp32]
+        [--wire bf16,fp32] [--links tcp,tls]
 
 These configurations, one after the other on this machine:
 - the in-process reference design (one task per Hogwild worker thread, batch-1 acting, 5-step gradients),
   as in bench/train_throughput.py;
 - `usfnav launch` in gradient mode: a learner and N actor processes, actors push A3C gradients;
 - `usfnav launch` in rollout mode: actors push rollouts by reference, the learner computes the gradients;
-each launch once per `--wire` precision (weights and gradients in bfloat16 or float32 on the wire).
+each launch once per `--wire` precision (weights and gradients in bfloat16 or float32 on the wire) and per
+`--links`: plain TCP, or mutual TLS with a throwaway PKI (`usfnav launch --secure`), for the cost of TLS.
 For each it prints frames/s (frames the learner applied, per second of the learner's run), the ratio to
 the reference design, bytes on the wire per frame, learner updates/s, weight-broadcast latency p50/p99
 (from publishing to an actor acting with the new version) and policy lag.
@@ -32,7 +33,14 @@ from deploy.launch import launch  # noqa: E402
 
 
 def distributed(
-    agent: str, scene_dir: str, seconds: float, actors: int, mode: str, envs: int, wire_precision: str = "bf16"
+    agent: str,
+    scene_dir: str,
+    seconds: float,
+    actors: int,
+    mode: str,
+    envs: int,
+    wire_precision: str = "bf16",
+    secure: bool = False,
 ) -> dict:
     config = load_config(
         None,
@@ -47,7 +55,7 @@ def distributed(
         },
     )
     with tempfile.TemporaryDirectory() as out:
-        return launch(LearnerSpec(config, scene_dir, Path(out) / "run", listen=()), actors)
+        return launch(LearnerSpec(config, scene_dir, Path(out) / "run", listen=()), actors, secure=secure)
 
 
 def launch_arguments(description: str) -> argparse.ArgumentParser:
@@ -66,10 +74,15 @@ def launch_arguments(description: str) -> argparse.ArgumentParser:
 def main() -> None:
     parser = launch_arguments(__doc__)
     parser.add_argument("--wire", default="bf16,fp32", help="comma-separated wire precisions to run launch with")
+    parser.add_argument(
+        "--links", default="tcp", help="comma-separated: tcp (plain), tls (mutual TLS, usfnav launch --secure)"
+    )
     args = parser.parse_args()
-    wires = args.wire.split(",")
+    wires, links = args.wire.split(","), args.links.split(",")
     if not set(wires) <= set(WIRE_PRECISIONS):
         parser.error(f"--wire: expected some of {', '.join(WIRE_PRECISIONS)}, got {args.wire!r}")
+    if not set(links) <= {"tcp", "tls"}:
+        parser.error(f"--links: expected some of tcp, tls, got {args.links!r}")
     scenes = [load_scene(p, check_consistency=False) for p in scene_paths(args.scenes)]
     tasks = [(i, g) for i, s in enumerate(scenes) for g in s.training_goals]
     runs = {
@@ -79,9 +92,10 @@ def main() -> None:
     }
     for mode in ("gradients", "rollouts"):
         for wire in wires:
-            runs[f"launch, {mode}, {wire} wire"] = distributed(
-                args.agent, args.scenes, args.seconds, args.actors, mode, args.envs, wire
-            )
+            for link in links:
+                runs[f"launch, {mode}, {wire}, {link}"] = distributed(
+                    args.agent, args.scenes, args.seconds, args.actors, mode, args.envs, wire, secure=link == "tls"
+                )
     print(
         f"agent {args.agent}, {len(tasks)} tasks in {len(scenes)} scenes, {args.seconds:.0f} s each; distributed: "
         f"{args.actors} actors x {args.envs} envs"

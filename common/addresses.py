@@ -23,6 +23,12 @@ def endpoint_host(endpoint: str) -> str:
     return check_endpoint(endpoint).split("/", 1)[1].rsplit(":", 1)[0].strip("[]")
 
 
+def endpoint_port(endpoint: str) -> int | None:
+    """The port of a Zenoh endpoint (tls/10.0.0.1:7447 -> 7447), None for one without (a Unix socket)."""
+    port = check_endpoint(endpoint).split("/", 1)[1].split("#", 1)[0].rsplit(":", 1)[-1]
+    return int(port) if port.isdigit() else None
+
+
 def endpoint_interface(endpoint: str) -> str:
     """The IP address a Zenoh endpoint such as tcp/127.0.0.1:7447 listens on: the dashboard's too."""
     host = endpoint_host(endpoint)

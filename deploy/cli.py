@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import argparse
+import os
 import signal
+import socket
 import sys
 import time
 from collections.abc import Callable
@@ -198,11 +200,15 @@ def cmd_learner(args) -> int:
 def cmd_actor(args) -> int:
     """One actor: N tasks in the vector env, pushing gradients or rollouts to the learner."""
     from actor.worker import run_actor
+    from common.wire.identity import certificate_name
 
     zenoh_config, name = args.zenoh_config, args.name
+    if args.replica and (not args.secure or args.name):
+        raise ValueError("--replica names an actor after the certificate it shares: give --secure, and no --name")
     if args.secure:
         zenoh_config = _secure_config(args, Path(args.secure))
-        name = name or Path(args.secure).resolve().name  # its certificate's name
+        certified = certificate_name(args.secure)
+        name = f"{certified}.{socket.gethostname()}-{os.getpid()}" if args.replica else name or certified
         _tls_only("--connect", tuple(args.connect))
     run_actor(
         ActorSpec(
@@ -513,7 +519,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--secure",
         metavar="FOLDER",
         help="mutual TLS with the identity in FOLDER (DIR/actors/NAME of usfnav secure init); the name defaults "
-        "to NAME, and --connect must be a tls/ endpoint",
+        "to its certificate's, NAME, and --connect must be a tls/ endpoint",
+    )
+    actor.add_argument(
+        "--replica",
+        action="store_true",
+        help="one of several actors that share the --secure certificate (compose's deploy.replicas): named "
+        "NAME.HOST-PID, which that certificate also proves",
     )
 
     secure = _command(

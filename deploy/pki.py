@@ -119,6 +119,20 @@ ACTOR_RULES = [
 ]
 
 
+# deploy/zenoh/multi-host.json5's settings (tests/test_deploy_files.py keeps the two equal): a secure run spans
+# machines, where shared memory carries nothing (off, so that a run on one machine sends its bytes through TLS
+# too), a learner pausing for a checkpoint must keep its actors (the lease), and tens of MB of gradient must fit
+MULTI_HOST_TRANSPORT = {
+    "shared_memory": {"enabled": False},
+    "link": {"tx": {"lease": 20000, "keep_alive": 4}, "rx": {"max_message_size": 268435456}},
+}
+
+
+def _transport(tls: dict) -> dict:
+    link = {**MULTI_HOST_TRANSPORT["link"], "protocols": ["tls"], "tls": {**tls, "enable_mtls": True}}
+    return {**MULTI_HOST_TRANSPORT, "link": link}
+
+
 def learner_zenoh_config() -> dict:
     """The learner's Zenoh settings: TLS only, only clients whose certificate the CA signed, and for them
     only what an actor does (default deny): an actor cannot publish weights or control."""
@@ -136,13 +150,12 @@ def learner_zenoh_config() -> dict:
         "subjects": [{"id": "ca-signed", "link_protocols": ["tls"]}],
         "policies": [{"id": "actors", "rules": [r["id"] for r in rules], "subjects": ["ca-signed"]}],
     }
-    link = {"protocols": ["tls"], "tls": {**tls, "enable_mtls": True}}
-    return {"transport": {"link": link}, "access_control": access_control}
+    return {"transport": _transport(tls), "access_control": access_control}
 
 
 def actor_zenoh_config() -> dict:
     tls = {"root_ca_certificate": CA_FILE, "connect_certificate": CERT_FILE, "connect_private_key": KEY_FILE}
-    return {"transport": {"link": {"protocols": ["tls"], "tls": {**tls, "enable_mtls": True}}}}
+    return {"transport": _transport(tls)}
 
 
 def _write_identity(folder: Path, key, certificate, ca_pem: bytes, zenoh: dict) -> None:
@@ -150,6 +163,15 @@ def _write_identity(folder: Path, key, certificate, ca_pem: bytes, zenoh: dict) 
     _public(folder / CERT_FILE, _pem(certificate))
     _public(folder / CA_FILE, ca_pem)
     _public(folder / "zenoh.json5", (json.dumps(zenoh, indent=2) + "\n").encode())
+
+
+def _certificate_name(name: str) -> str:
+    """An actor name without a dot: a certificate for NAME also proves NAME.SUFFIX, the names of replicas that
+    share it (`common/wire/identity.py`), so a dotted certificate name could claim another's replicas."""
+    check_name("actor", name)
+    if "." in name:
+        raise ValueError(f"actor certificate name {name}: no dots (a certificate for NAME also proves NAME.SUFFIX)")
+    return name
 
 
 def _load_ca(directory: Path) -> tuple[ec.EllipticCurvePrivateKey, x509.Certificate]:
@@ -175,7 +197,7 @@ def init_pki(
         raise ValueError("--learner-host: name at least one host (IP or DNS) that actors will connect to")
     if days < 1:
         raise ValueError(f"--days: at least 1, got {days}")
-    names = [check_name("actor", a) for a in actors]
+    names = [_certificate_name(a) for a in actors]
     if len(set(names)) != len(names):
         raise ValueError("--actors: each name once")
     if (directory / "ca-key.pem").exists():
@@ -204,7 +226,7 @@ def init_pki(
 def add_actor(directory: str | Path, name: str, days: int = DEFAULT_DAYS) -> Path:
     """A CA-signed identity for one more actor, in DIR/actors/NAME: it can join a running secure learner."""
     directory = Path(directory)
-    check_name("actor", name)
+    _certificate_name(name)
     folder = directory / "actors" / name
     if folder.exists():
         raise ValueError(f"{folder} exists already: an actor name is one identity")

@@ -18,10 +18,25 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
+import numpy as np
+import torch
 import zenoh
 
+from common.agents.registry import build_network
+from common.scenes.format import load_scene
+from common.wire.identity import prove
 from common.wire.keys import Keys
-from common.wire.messages import Status, decode_status
+from common.wire.messages import (
+    Gradient,
+    Hello,
+    ModelSpec,
+    Status,
+    decode_status,
+    decode_weights,
+    decode_welcome,
+    encode_gradient,
+    encode_hello,
+)
 from common.wire.session import zenoh_config
 
 
@@ -93,9 +108,9 @@ def wait_for(condition, timeout: float, what: str, interval: float = 0.25):
 class Observer:
     """A Zenoh client of the run, as a user's script would be: queries the learner's status and weights."""
 
-    def __init__(self, endpoint: str, run: str):
+    def __init__(self, endpoint: str, run: str, base: str | Path | None = None):
         self.keys = Keys(run)
-        self.session = zenoh.open(zenoh_config("client", connect=[endpoint]))
+        self.session = zenoh.open(zenoh_config("client", connect=[endpoint], base=base))
 
     def status(self, timeout: float = 3.0) -> Status | None:
         for reply in self.session.get(self.keys.status, timeout=timeout):
@@ -107,14 +122,107 @@ class Observer:
         self.session.close()
 
 
-def connect_observer(endpoint: str, run: str, timeout: float = 60.0) -> Observer:
+def connect_observer(endpoint: str, run: str, timeout: float = 60.0, base: str | Path | None = None) -> Observer:
     def attempt():
         try:
-            return Observer(endpoint, run)
+            return Observer(endpoint, run, base)
         except zenoh.ZError:
             return None
 
     return wait_for(attempt, timeout, f"a learner at {endpoint}")
+
+
+# what a ProtocolClient claims by default: the envs and t_max of the runs it joins
+ENVS, T_MAX = 8, 5
+
+
+class ProtocolClient:
+    """A Zenoh client of the run that speaks the protocol as a hostile or buggy actor would. `base`: the Zenoh
+    config to connect with (an identity folder's zenoh.json5 in the secure profile)."""
+
+    def __init__(self, endpoint: str, scenes_dir: Path, run: str, base: str | Path | None = None):
+        self.observer = connect_observer(endpoint, run, base=base)
+        self.run, self.session, self.keys = run, self.observer.session, Keys(run)
+        self.scenes = [load_scene(p) for p in sorted(scenes_dir.glob("*.h5"))]
+        self.net = build_network("zhu", self.scenes[0].feature_dim, 1, len(self.scenes))
+        self.spec = ModelSpec(self.net)
+        self.status()  # the learner's queryables are declared
+        self.tokens: dict[str, str] = {}
+
+    def weights(self):
+        def fetch():
+            for reply in self.session.get(self.keys.weights_query, timeout=3):
+                if reply.ok is not None:
+                    return decode_weights(reply.ok.payload.to_bytes(), self.run, self.spec)
+            return None
+
+        return wait_for(fetch, 30, "the learner's weights")
+
+    def status(self):
+        return wait_for(self.observer.status, 30, "the learner's status")
+
+    def put(self, key: str, payload: bytes) -> None:
+        self.session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
+
+    def hello(self, name: str, envs: int = ENVS, identity: str | Path | None = None) -> list:
+        """Register `name` (proven with the certificate in `identity`, if given); its welcome's token then goes
+        into every update and stats this client builds."""
+        proof = prove(identity, self.run, name) if identity else None
+        payload = encode_hello(self.run, Hello(name, "gradients", envs, "test", os.getpid(), proof))
+        replies = list(self.session.get(self.keys.hello, payload=payload, timeout=5))
+        for reply in replies:
+            if reply.ok is not None:
+                self.tokens[name] = decode_welcome(reply.ok.payload.to_bytes(), self.run).token
+        return replies
+
+    def hello_raw(self, payload: bytes) -> list:
+        return list(self.session.get(self.keys.hello, payload=payload, timeout=5))
+
+    def gradient(self, actor: str, value: float = 0.01, frames: int = ENVS * T_MAX, **fields) -> bytes:
+        w = self.weights()
+        grads = {n: torch.full_like(p, value) for n, p in self.net.named_parameters() if n.endswith("bias")}
+        base = dict(actor=actor, incarnation=w.incarnation, version=w.version, frames=frames, kl=None)
+        base.update(token=self.tokens.get(actor, ""))
+        base.update(losses={"loss": 0.1, "entropy": 1.0, "policy_loss": 0.0, "value_loss": 0.0, "sf_loss": 0.0})
+        base.update(fields)
+        return encode_gradient(self.run, Gradient(grads=grads, **base))
+
+    def rollout_fields(self, actor: str, steps: int = T_MAX, envs: int = ENVS) -> dict:
+        w = self.weights()
+        rng = np.random.default_rng(0)
+        states = self.scenes[0].num_states
+        ids = lambda *shape: rng.integers(0, states, size=shape).astype(np.int32)  # noqa: E731
+        return dict(
+            actor=actor,
+            incarnation=w.incarnation,
+            token=self.tokens.get(actor, ""),
+            version=w.version,
+            states=ids(steps, envs, 1),
+            next_states=ids(steps, envs, 1),
+            last_states=ids(envs, 1),
+            goals=ids(envs, 1),
+            scene_index=np.zeros(envs, np.int32),
+            actions=rng.integers(0, 4, size=(steps, envs)).astype(np.uint8),
+            rewards=np.full((steps, envs), -0.01, np.float32),
+            terminated=np.zeros((steps, envs), bool),
+            truncated=np.zeros((steps, envs), bool),
+            behaviour_logits=np.zeros((steps, envs, 4), np.float32),
+        )
+
+    def stats_fields(self, actor: str, episodes: list) -> dict:
+        return dict(
+            actor=actor,
+            token=self.tokens.get(actor, ""),
+            frames=40,
+            frames_per_second=40.0,
+            bytes_sent=1,
+            version=0,
+            episodes=episodes,
+            weight_latencies=[],
+        )
+
+    def close(self) -> None:
+        self.observer.close()
 
 
 def read_json(path: Path) -> dict | None:

@@ -13,116 +13,21 @@ import msgpack
 import numpy as np
 import pytest
 import torch
-import zenoh
 
 from common.addresses import free_endpoint
-from common.agents.registry import build_network
-from common.scenes.format import load_scene
-from common.wire.keys import Keys
 from common.wire.messages import (
     PROTOCOL_VERSION,
-    Gradient,
     Hello,
-    ModelSpec,
     decode_weights,
-    decode_welcome,
-    encode_gradient,
     encode_hello,
     pack,
 )
 from learner.parameter_server import HandOff
-from tests.service import Processes, alive, connect_observer, output, usfnav, wait_for
+from tests.service import ENVS, T_MAX, Processes, ProtocolClient, alive, output, usfnav, wait_for
 
 pytestmark = pytest.mark.xdist_group("hostile")  # the regression tests share one learner (the module's fixture)
 RUN = "hostile"
 FAST = ["--set", "history=1", "--set", "status_seconds=1", "--set", "actor_envs=8", "--set", "checkpoint_seconds=1"]
-ENVS, T_MAX = 8, 5
-
-
-class Client:
-    """A Zenoh client of the run that speaks the protocol as a hostile or buggy actor would."""
-
-    def __init__(self, endpoint: str, scenes_dir: Path):
-        self.observer = connect_observer(endpoint, RUN)
-        self.session, self.keys = self.observer.session, Keys(RUN)
-        self.scenes = [load_scene(p) for p in sorted(scenes_dir.glob("*.h5"))]
-        self.net = build_network("zhu", self.scenes[0].feature_dim, 1, len(self.scenes))
-        self.spec = ModelSpec(self.net)
-        self.status()  # the learner's queryables are declared
-        self.tokens: dict[str, str] = {}
-
-    def weights(self):
-        def fetch():
-            for reply in self.session.get(self.keys.weights_query, timeout=3):
-                if reply.ok is not None:
-                    return decode_weights(reply.ok.payload.to_bytes(), RUN, self.spec)
-            return None
-
-        return wait_for(fetch, 30, "the learner's weights")
-
-    def status(self):
-        return wait_for(self.observer.status, 30, "the learner's status")
-
-    def put(self, key: str, payload: bytes) -> None:
-        self.session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
-
-    def hello(self, name: str, envs: int = ENVS) -> list:
-        """Register `name`; its welcome's token then goes into every update and stats this client builds."""
-        payload = encode_hello(RUN, Hello(name, "gradients", envs, "test", os.getpid()))
-        replies = list(self.session.get(self.keys.hello, payload=payload, timeout=5))
-        for reply in replies:
-            if reply.ok is not None:
-                self.tokens[name] = decode_welcome(reply.ok.payload.to_bytes(), RUN).token
-        return replies
-
-    def hello_raw(self, payload: bytes) -> list:
-        return list(self.session.get(self.keys.hello, payload=payload, timeout=5))
-
-    def gradient(self, actor: str, value: float = 0.01, frames: int = ENVS * T_MAX, **fields) -> bytes:
-        w = self.weights()
-        grads = {n: torch.full_like(p, value) for n, p in self.net.named_parameters() if n.endswith("bias")}
-        base = dict(actor=actor, incarnation=w.incarnation, version=w.version, frames=frames, kl=None)
-        base.update(token=self.tokens.get(actor, ""))
-        base.update(losses={"loss": 0.1, "entropy": 1.0, "policy_loss": 0.0, "value_loss": 0.0, "sf_loss": 0.0})
-        base.update(fields)
-        return encode_gradient(RUN, Gradient(grads=grads, **base))
-
-    def rollout_fields(self, actor: str, steps: int = T_MAX, envs: int = ENVS) -> dict:
-        w = self.weights()
-        rng = np.random.default_rng(0)
-        states = self.scenes[0].num_states
-        ids = lambda *shape: rng.integers(0, states, size=shape).astype(np.int32)  # noqa: E731
-        return dict(
-            actor=actor,
-            incarnation=w.incarnation,
-            token=self.tokens.get(actor, ""),
-            version=w.version,
-            states=ids(steps, envs, 1),
-            next_states=ids(steps, envs, 1),
-            last_states=ids(envs, 1),
-            goals=ids(envs, 1),
-            scene_index=np.zeros(envs, np.int32),
-            actions=rng.integers(0, 4, size=(steps, envs)).astype(np.uint8),
-            rewards=np.full((steps, envs), -0.01, np.float32),
-            terminated=np.zeros((steps, envs), bool),
-            truncated=np.zeros((steps, envs), bool),
-            behaviour_logits=np.zeros((steps, envs, 4), np.float32),
-        )
-
-    def stats_fields(self, actor: str, episodes: list) -> dict:
-        return dict(
-            actor=actor,
-            token=self.tokens.get(actor, ""),
-            frames=40,
-            frames_per_second=40.0,
-            bytes_sent=1,
-            version=0,
-            episodes=episodes,
-            weight_latencies=[],
-        )
-
-    def close(self) -> None:
-        self.observer.close()
 
 
 def start_learner(processes: Processes, scenes: Path, run: Path, endpoint: str, *extra: str):
@@ -176,7 +81,7 @@ def service(tiny_dir, tmp_path_factory):
     endpoint = free_endpoint()
     try:
         learner = start_learner(processes, tiny_dir, folder / "run", endpoint, "--minutes", "10")
-        client = Client(endpoint, tiny_dir)
+        client = ProtocolClient(endpoint, tiny_dir, RUN)
         assert any(r.ok is not None for r in client.hello("mallory"))
         yield learner, client, folder / "run"
         client.close()
@@ -184,7 +89,7 @@ def service(tiny_dir, tmp_path_factory):
         processes.close()
 
 
-def rejected_after(client: Client, before: int, more: int) -> object:
+def rejected_after(client: ProtocolClient, before: int, more: int) -> object:
     return wait_for(
         lambda: (s := client.status()) and sum(s.rejected.values()) >= before + more and s,
         30,
@@ -405,7 +310,7 @@ def test_fuzz_thousands_of_mutated_messages_change_nothing_and_are_all_counted(t
     endpoint, run = free_endpoint(), tmp_path / "run"
     try:
         learner = start_learner(processes, tiny_dir, run, endpoint, "--minutes", "10", "--set", "queue_size=4096")
-        client = Client(endpoint, tiny_dir)
+        client = ProtocolClient(endpoint, tiny_dir, RUN)
         assert any(r.ok is not None for r in client.hello("fuzz"))
         weights = client.weights()
         before = saved(run, 0)

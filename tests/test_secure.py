@@ -5,23 +5,47 @@ this machine."""
 from __future__ import annotations
 
 import json
+import signal
+import socket
 import stat
 import time
 
 import pytest
+import torch
 import zenoh
 from cryptography import x509
 
 from common.addresses import free_endpoint, plaintext_beyond_loopback
-from common.wire.messages import pack
+from common.wire.identity import prove
+from common.wire.messages import Hello, decode_weights, encode_hello, pack
 from common.wire.session import read_zenoh_config, zenoh_config
-from tests.service import output, usfnav, wait_for
+from tests.service import ProtocolClient, output, usfnav, wait_for
 
 pytestmark = pytest.mark.xdist_group("secure")
 
 
 def certificate(path) -> x509.Certificate:
     return x509.load_pem_x509_certificate(path.read_bytes())
+
+
+def key_lines(*pkis) -> set[str]:
+    """The base64 lines of every private key in these PKI folders: none may ever show in a log."""
+    return {
+        line
+        for pki in pkis
+        for key in pki.rglob("*key.pem")
+        for line in key.read_text().splitlines()
+        if not line.startswith("-----")
+    }
+
+
+def run_texts(run) -> str:
+    """Everything a run folder holds as text: metrics (rejection reasons among them), summary, config."""
+    return " ".join(p.read_text() for p in run.iterdir() if p.suffix in (".json", ".jsonl", ".toml"))
+
+
+def leaked(logs: str, *pkis) -> list[str]:
+    return [line for line in key_lines(*pkis) if line in logs] + (["PRIVATE KEY"] if "PRIVATE KEY" in logs else [])
 
 
 def test_secure_init_writes_a_ca_and_one_folder_per_machine_with_private_keys_0600(tmp_path):
@@ -52,13 +76,15 @@ def test_secure_init_writes_a_ca_and_one_folder_per_machine_with_private_keys_06
     assert again.returncode != 0 and "exists already" in again.stderr
     twice = usfnav("secure", "init", str(pki), "--learner-host", "127.0.0.1")
     assert twice.returncode != 0 and "already holds a CA" in twice.stderr
+    dotted = usfnav("secure", "add-actor", str(pki), "a2.x")  # a2's certificate proves a2.x: no overlap
+    assert dotted.returncode != 0 and "no dots" in dotted.stderr
     nowhere = usfnav("secure", "add-actor", str(tmp_path / "none"), "a3")
     assert nowhere.returncode != 0 and len(nowhere.stderr.strip().splitlines()) == 1
 
 
 def test_a_secure_learner_admits_only_actors_its_ca_signed_and_new_ones_while_it_runs(tiny_dir, tmp_path, processes):
     pki, rogue = tmp_path / "pki", tmp_path / "rogue"
-    assert usfnav("secure", "init", str(pki), "--learner-host", "127.0.0.1", "--actors", "a0").returncode == 0
+    assert usfnav("secure", "init", str(pki), "--learner-host", "127.0.0.1", "--actors", "a0,pool").returncode == 0
     assert usfnav("secure", "init", str(rogue), "--learner-host", "127.0.0.1", "--actors", "a0").returncode == 0
     port = free_endpoint().rsplit(":", 1)[1]
     tls, tcp = f"tls/127.0.0.1:{port}", f"tcp/127.0.0.1:{port}"
@@ -70,6 +96,13 @@ def test_a_secure_learner_admits_only_actors_its_ca_signed_and_new_ones_while_it
     )  # fmt: skip
     wait_for(lambda: (run / "learner.json").is_file(), 60, "the learner to listen")
     signed = processes.start("a0", "actor", "--secure", str(pki / "actors" / "a0"), "--connect", tls, "--envs", "4")
+    # compose's replicas: two actors share one certificate, each named pool.HOST-PID
+    replicas = [
+        processes.start(
+            f"pool{i}", "actor", "--secure", str(pki / "actors" / "pool"), "--replica", "--connect", tls, "--envs", "2"
+        )  # fmt: skip
+        for i in range(2)
+    ]
     strangers = [
         processes.start("plain", "actor", "--connect", tcp, "--name", "plain", "--envs", "4"),
         processes.start(
@@ -99,13 +132,96 @@ def test_a_secure_learner_admits_only_actors_its_ca_signed_and_new_ones_while_it
     processes.start("late", "actor", "--secure", str(pki / "actors" / "late"), "--connect", tls, "--envs", "4")
     wait_for(lambda: "actor late joined" in output(learner), 90, "the actor added later to join")
     time.sleep(3)
-    assert all("no learner at" in output(p) for p in strangers)  # refused at the TLS handshake
+    # refused at the TLS handshake, and each says so in one line rather than "no learner"
+    assert "a secure learner speaks tls/ only" in output(strangers[0])
+    assert "the learner refused this actor's certificate" in output(strangers[1])
     assert learner.wait(timeout=120) == 0 and signed.wait(timeout=30) == 0
     summary = json.loads((run / "summary.json").read_text())
     assert summary["actors"]["a0"]["frames"] > 0 and summary["actors"]["late"]["frames"] > 0
-    assert set(summary["actors"]) == {"a0", "late"}  # neither stranger nor thief ever registered
-    logs = " ".join(output(p) for p in (learner, signed, thief, *strangers))
-    assert "PRIVATE KEY" not in logs
+    pooled = {f"pool.{socket.gethostname()}-{p.pid}" for p in replicas}
+    assert set(summary["actors"]) == {"a0", "late", *pooled}  # neither stranger nor thief ever registered
+    assert all(summary["actors"][name]["frames"] > 0 for name in pooled)
+    assert signed.returncode == 0 and "ignored a" not in output(signed)  # it never saw the insider's messages
+    logs = " ".join(output(p) for p in (learner, signed, thief, *strangers, *replicas)) + run_texts(run)
+    assert leaked(logs, pki, rogue) == []
+
+
+def test_every_refused_sender_leaves_the_secure_learners_parameters_bit_for_bit_unchanged(
+    tiny_dir, tmp_path, processes
+):
+    pki, rogue, run_name = tmp_path / "pki", tmp_path / "rogue", "guarded"
+    assert usfnav("secure", "init", str(pki), "--learner-host", "127.0.0.1", "--actors", "a0,a1,a2").returncode == 0
+    assert usfnav("secure", "init", str(rogue), "--learner-host", "127.0.0.1", "--actors", "a0").returncode == 0
+    port = free_endpoint().rsplit(":", 1)[1]
+    tls, tcp = f"tls/127.0.0.1:{port}", f"tcp/127.0.0.1:{port}"
+    run = tmp_path / "run"
+    learner = processes.start(
+        "learner", "learner", "--scenes", str(tiny_dir), "--out", str(run), "--secure", str(pki), "--listen", tls,
+        "--run", run_name, "--set", "history=1", "--set", "status_seconds=1", "--set", "dashboard=false",
+    )  # fmt: skip
+    identity = {name: pki / "actors" / name for name in ("a0", "a1", "a2")}
+    a0, a1, spy = (ProtocolClient(tls, tiny_dir, run_name, base=identity[n] / "zenoh.json5") for n in identity)
+    try:
+        before = a0.weights()
+        assert any(r.ok is not None for r in a1.hello("a1", identity=identity["a1"]))
+
+        # a plain tcp/ client, and a client whose certificate another CA signed: refused at the handshake
+        for config in (zenoh_config("client", connect=[tcp]), zenoh_config("client", connect=[tls],
+                       base=rogue / "actors" / "a0" / "zenoh.json5")):  # fmt: skip
+            with pytest.raises(zenoh.ZError):
+                zenoh.open(config).close()
+
+        # a valid certificate, used for what no actor may do (the access-control list): overhear another actor's
+        # updates (and so its token), answer hellos in the learner's place (and so see another's proof), and
+        # broadcast weights and control to the actors
+        overheard, hijacked, weights, control = [], [], [], []
+        spy.session.declare_subscriber(spy.keys.gradients("a0"), overheard.append)
+        spy.session.declare_queryable(spy.keys.hello, hijacked.append)
+        a0.session.declare_subscriber(a0.keys.weights, lambda sample: weights.append(sample.payload.to_bytes()))
+        a0.session.declare_subscriber(a0.keys.control, control.append)
+        time.sleep(1)
+        for _ in range(3):
+            spy.put(spy.keys.weights, b"spoofed weights")
+            spy.put(spy.keys.control, pack("finished", run_name, version=10**9))
+        welcomed = a0.hello("a0", identity=identity["a0"])
+        assert [r.ok is not None for r in welcomed] == [True]  # the learner's welcome, and no hijacker's reply
+
+        # a valid actor sending under another actor's name: with its own token, with none, and a hello that
+        # claims the name with its own certificate
+        rejected = sum(a0.status().rejected.values())
+        a1.put(a1.keys.gradients("a0"), a1.gradient("a0", token=a1.tokens["a1"]))
+        a1.put(a1.keys.gradients("a0"), a1.gradient("a0", token=""))
+        stolen = encode_hello(run_name, Hello("a0", "gradients", 8, "h", 1, prove(identity["a1"], run_name, "a0")))
+        refused = a1.hello_raw(stolen)
+        refused_why = "proof: the certificate names ['a1'], not a0"
+        assert [r.err.payload.to_bytes().decode() for r in refused] == [refused_why]
+        status = wait_for(
+            lambda: (s := a0.status()) and sum(s.rejected.values()) >= rejected + 3 and s, 30, "the rejections"
+        )
+        reasons = [r["reason"] for r in status.rejections[-3:]]
+        assert sum("not the token of actor a0's registration" in r for r in reasons) == 2 and refused_why in reasons
+        time.sleep(1)
+        assert hijacked == [] and control == []
+        # what reached a0 on the weights key is the learner's own broadcast of its unchanged weights
+        assert all(decode_weights(w, run_name, a0.spec).incarnation == before.incarnation for w in weights)
+
+        after = a0.weights()
+        assert status.updates == 0 and after.version == before.version
+        assert all(torch.equal(before.state[k], after.state[k]) for k in before.state)  # bit for bit
+        # the same gradient from its registered sender is applied, so the check above could see a change; and
+        # the spy never hears it (nor the token it carries)
+        a0.put(a0.keys.gradients("a0"), a0.gradient("a0"))
+        wait_for(lambda: (s := a0.status()) and s.updates == 1, 30, "the genuine update")
+        changed = wait_for(lambda: (w := a0.weights()).version > before.version and w, 30, "the new weights")
+        assert not all(torch.equal(before.state[k], changed.state[k]) for k in before.state)
+        time.sleep(1)
+        assert overheard == []
+    finally:
+        for client in (a0, a1, spy):
+            client.close()
+    learner.send_signal(signal.SIGINT)
+    assert learner.wait(timeout=60) == 0
+    assert leaked(output(learner) + run_texts(run), pki, rogue) == []
 
 
 def test_secure_refuses_plain_endpoints_and_mixed_configs(tiny_dir, tmp_path):
@@ -135,17 +251,27 @@ def test_plaintext_endpoints_beyond_loopback_are_the_ones_warned_about():
     ]
 
 
-def test_launch_secure_trains_over_mutual_tls_with_a_throwaway_pki(tiny_dir, tmp_path):
+@pytest.mark.learning
+def test_launch_secure_learns_the_tiny_scene_over_mutual_tls_with_a_throwaway_pki(tiny_dir, tmp_path):
+    """The distributed learning test of tests/test_distributed.py (gradient mode, the CI threshold of 3x the
+    shortest path), over TLS."""
     run = tmp_path / "run"
     done = usfnav(
-        "launch", "--scenes", str(tiny_dir), "--out", str(run), "--secure", "--actors", "2", "--envs", "8",
-        "--minutes", "0.4", "--set", "history=1", "--set", "dashboard=false", timeout=300,
+        "launch", "--scenes", str(tiny_dir), "--out", str(run), "--secure", "--actors", "2", "--mode", "gradients",
+        "--envs", "32", "--minutes", "7", "--set", "history=1", "--set", "target_ratio=3", "--set", "lr=0.001",
+        "--set", "status_seconds=10", "--set", "dashboard=false", timeout=600,
     )  # fmt: skip
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
-    assert "launch: learner on tls/127.0.0.1:" in done.stdout
+    assert "launch: learner on tls/127.0.0.1:" in done.stdout + done.stderr
     summary = json.loads((run / "summary.json").read_text())
-    assert summary["updates"] > 0 and all(a["frames"] > 0 for a in summary["actors"].values())
+    assert summary["reached_target"], summary["tasks"]
+    for task in summary["tasks"]:
+        assert task["episodes"] >= 100 and task["mean_length_last_100"] <= 3.0 * task["mean_shortest_last_100"]
+    assert set(summary["actors"]) == {"actor-0", "actor-1"} and summary["rejected"] == {}
     pki = run / "pki"
+    assert {p.name for p in pki.iterdir()} == {"ca.pem", "ca-key.pem", "learner", "actors"}
     assert sorted(p.name for p in (pki / "actors").iterdir()) == ["actor-0", "actor-1"]
-    assert {p.name for p in (pki / "learner").iterdir()} == {"ca.pem", "cert.pem", "key.pem", "zenoh.json5"}
-    assert "PRIVATE KEY" not in done.stdout + done.stderr
+    for folder in (pki / "learner", pki / "actors" / "actor-0", pki / "actors" / "actor-1"):
+        assert {p.name for p in folder.iterdir()} == {"ca.pem", "cert.pem", "key.pem", "zenoh.json5"}
+        assert stat.S_IMODE((folder / "key.pem").stat().st_mode) == 0o600
+    assert leaked(done.stdout + done.stderr + run_texts(run), pki) == []

@@ -4,8 +4,9 @@ certificate, and a received sample carries no authenticated sender. So the learn
 the hello. Its welcome, which only the querier receives, then carries a secret token, and every update and
 stats message must carry that token (docs/protocol.md).
 
-The signature covers the run and the name. It travels only inside the TLS link to the learner, so nobody
-else sees it to replay it.
+The signature covers the run and the name. It travels only inside the TLS link to the learner, and the
+access control lets no actor declare a queryable on the hello key (deploy/pki.py), so nobody else sees it to
+replay it.
 """
 
 from __future__ import annotations
@@ -54,7 +55,7 @@ def verify(proof: object, ca: x509.Certificate, run: str, actor: str) -> None:
     if not cert.not_valid_before_utc <= now <= cert.not_valid_after_utc:
         raise IdentityError(f"proof: the certificate is not valid now (until {cert.not_valid_after_utc:%Y-%m-%d})")
     names = [a.value for a in cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)]
-    if names != [actor]:
+    if len(names) != 1 or not proves(names[0], actor):
         raise IdentityError(f"proof: the certificate names {shown(names)}, not {actor}")
     public_key = cert.public_key()
     if not isinstance(public_key, ec.EllipticCurvePublicKey):
@@ -63,6 +64,26 @@ def verify(proof: object, ca: x509.Certificate, run: str, actor: str) -> None:
         public_key.verify(signature, _signed_bytes(run, actor), ec.ECDSA(hashes.SHA256()))
     except InvalidSignature:
         raise IdentityError("proof: the signature does not match the certificate") from None
+
+
+def proves(common_name: str, actor: str) -> bool:
+    """A certificate for NAME proves the actor names NAME and NAME.SUFFIX: the second for replicas that share
+    one certificate (compose's `deploy.replicas`, `usfnav actor --replica`). Certificate names hold no dot
+    (deploy/pki.py), so no certificate's names overlap another's."""
+    return "." not in common_name and (actor == common_name or actor.startswith(common_name + "."))
+
+
+def certificate_name(folder: str | Path) -> str:
+    """The common name of the certificate in an identity folder: the actor name it proves."""
+    path = Path(folder) / "cert.pem"
+    try:
+        cert = x509.load_pem_x509_certificate(path.read_bytes())
+    except (OSError, ValueError):
+        raise ValueError(f"--secure: {path} is not a readable PEM certificate (usfnav secure init)") from None
+    names = [a.value for a in cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)]
+    if len(names) != 1:
+        raise ValueError(f"--secure: {path} names {shown(names)}; an actor certificate names one actor")
+    return names[0]
 
 
 def load_ca(path: str | Path) -> x509.Certificate:

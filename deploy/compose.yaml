@@ -1,0 +1,57 @@
+# usfnav's secure profile on one Docker host: a learner and N actors over mutual TLS (deploy/README.md,
+# "Containers, compose and Kubernetes"). Run from the repository root, after
+#   usfnav secure init pki --learner-host learner --actors compose-actor
+#   mkdir -p runs && export USFNAV_UID=$(id -u) USFNAV_GID=$(id -g)
+#   docker compose -f deploy/compose.yaml up --build
+# Relative paths are resolved against this file's folder, so ../ is the repository root.
+name: usfnav
+
+services:
+  learner:
+    build: {context: .., target: cpu}
+    image: usfnav:0.1.0
+    # the host user's uid: the bind-mounted key is 0600 and owned by whoever ran secure init, and the run
+    # folder stays theirs
+    user: "${USFNAV_UID:-10001}:${USFNAV_GID:-10001}"
+    # resume when the run folder holds a checkpoint: a second `up` must continue the run, not overwrite it
+    # ($$ is a literal $ for compose, which would read $( as a broken variable)
+    entrypoint: [sh, -c]
+    command:
+      - >-
+        exec usfnav learner --secure /pki --listen tls/0.0.0.0:7447
+        --agent zhu --scenes /data/scenes --out /runs/zhu --minutes 600
+        $$(test -f /runs/zhu/checkpoint.pt && echo --resume)
+    # only for actors on other hosts; their certificate check needs this host's name in --learner-host
+    ports: ["7447:7447"]
+    volumes:
+      - ../pki/learner:/pki:ro
+      - ../scenes/thesis:/data/scenes:ro
+      - ../runs:/runs
+    # SIGTERM makes the learner write its checkpoint and summary first
+    stop_grace_period: 2m
+
+  actor:
+    image: usfnav:0.1.0
+    user: "${USFNAV_UID:-10001}:${USFNAV_GID:-10001}"
+    # --replica: the replicas share one certificate, so each takes the name compose-actor.HOST-PID, which
+    # that certificate proves; a certificate per replica is impossible in compose (docker compose up --scale)
+    command:
+      - actor
+      - --secure
+      - /pki
+      - --replica
+      - --connect
+      - tls/learner:7447
+      - --scenes
+      - /data/scenes
+      - --envs
+      - "16"
+    volumes:
+      - ../pki/actors/compose-actor:/pki:ro
+      - ../scenes/thesis:/data/scenes:ro
+    # only the start order: actors retry the connection with backoff until the learner listens
+    depends_on: [learner]
+    # an actor ends with 0 when the learner finishes the run; a crash restarts it, and it registers afresh
+    restart: on-failure
+    deploy:
+      replicas: 4
