@@ -32,7 +32,7 @@ from common.dashboard.telemetry import actor_recorder
 from common.dashboard.trace import EnvTracer
 from common.env.episodes import Episode
 from common.env.vector import VectorNavigationEnv
-from common.logs import configure_logging, one_line, reason
+from common.logs import configure_logging, one_line, reason, shown
 from common.scenes.format import Scene, load_scene, scene_paths
 from common.training.config import GRADIENTS, ROLLOUTS, ActorSpec
 from common.training.precision import for_the_wire
@@ -42,6 +42,7 @@ from common.wire.identity import prove
 from common.wire.keys import Keys, check_name
 from common.wire.messages import (
     DashboardRef,
+    Finished,
     Gradient,
     Hello,
     ModelSpec,
@@ -308,10 +309,25 @@ class Actor:
 
     def checked_weights(self, payload: bytes, keys: Keys) -> Weights:
         weights = decode_weights(payload, keys.run, self.model)
-        most = self.welcome.version + MAX_UPDATES_PER_SECOND * (time.monotonic() - self.welcomed_at + 1.0)
-        if weights.incarnation == self.welcome.incarnation and weights.version > most:
-            raise ProtocolError(f"version {weights.version:,} is further ahead than the learner can have got")
+        if weights.incarnation == self.welcome.incarnation:
+            self.check_plausible(weights.version)
         return weights
+
+    def checked_finished(self, payload: bytes, keys: Keys) -> Finished:
+        """The end of the run, from the learner this actor registered with, at a version it can have got to."""
+        finished = decode_finished(payload, keys.run)
+        welcome = self.welcome
+        if welcome is None or finished.incarnation != welcome.incarnation:
+            registered = welcome.incarnation if welcome else "none yet"
+            raise ProtocolError(f"learner {shown(finished.incarnation)} is not the one registered with ({registered})")
+        self.check_plausible(finished.version)
+        return finished
+
+    def check_plausible(self, version: int) -> None:
+        """A version of the registered learner no further ahead of its welcome than it can have got since."""
+        most = self.welcome.version + MAX_UPDATES_PER_SECOND * (time.monotonic() - self.welcomed_at + 1.0)
+        if version > most:
+            raise ProtocolError(f"version {version:,} is further ahead than the learner can have got")
 
     # --- acting --------------------------------------------------------------------------------------
     def act(self, session: zenoh.Session, keys: Keys, weights_sub: zenoh.Subscriber) -> None:
@@ -403,7 +419,7 @@ class Actor:
                 (self.learner_present.set if sample.kind == zenoh.SampleKind.PUT else self.learner_present.clear)()
 
             def on_control(sample: zenoh.Sample) -> None:
-                if self.received("control", decode_finished, sample.payload.to_bytes(), keys.run) is not None:
+                if self.received("control", self.checked_finished, sample.payload.to_bytes(), keys) is not None:
                     self.finished.set()
                     self.stop.set()
 

@@ -1,7 +1,7 @@
 """The distributed service against the in-process reference design, side by side in one run.
 
     python bench/distributed_throughput.py --scenes scenes/thesis [--agent zhu] [--seconds 60] [--actors 2]
-        [--wire bf16,fp32] [--links tcp,tls]
+        [--wire bf16,fp32] [--links tcp,multi-host,tls] [--modes gradients,rollouts]
 
 These configurations, one after the other on this machine:
 - the in-process reference design (one task per Hogwild worker thread, batch-1 acting, 5-step gradients),
@@ -9,7 +9,10 @@ These configurations, one after the other on this machine:
 - `usfnav launch` in gradient mode: a learner and N actor processes, actors push A3C gradients;
 - `usfnav launch` in rollout mode: actors push rollouts by reference, the learner computes the gradients;
 each launch once per `--wire` precision (weights and gradients in bfloat16 or float32 on the wire) and per
-`--links`: plain TCP, or mutual TLS with a throwaway PKI (`usfnav launch --secure`), for the cost of TLS.
+`--links`: plain TCP (on one machine, Zenoh's shared memory carries the large payloads); plain TCP with
+deploy/zenoh/multi-host.json5 (shared memory off, every byte through the socket, as between machines); or
+mutual TLS with a throwaway PKI (`usfnav launch --secure`, whose configs also turn shared memory off). TLS
+against multi-host is the cost of encryption.
 For each it prints frames/s (frames the learner applied, per second of the learner's run), the ratio to
 the reference design, bytes on the wire per frame, learner updates/s, weight-broadcast latency p50/p99
 (from publishing to an actor acting with the new version) and policy lag.
@@ -31,6 +34,10 @@ from common.training.config import LearnerSpec, load_config  # noqa: E402
 from common.training.precision import WIRE_PRECISIONS  # noqa: E402
 from deploy.launch import launch  # noqa: E402
 
+LINKS = ("tcp", "multi-host", "tls")
+MODES = ("gradients", "rollouts")
+MULTI_HOST = Path(__file__).resolve().parent.parent / "deploy" / "zenoh" / "multi-host.json5"
+
 
 def distributed(
     agent: str,
@@ -40,7 +47,7 @@ def distributed(
     mode: str,
     envs: int,
     wire_precision: str = "bf16",
-    secure: bool = False,
+    link: str = "tcp",
 ) -> dict:
     config = load_config(
         None,
@@ -55,7 +62,9 @@ def distributed(
         },
     )
     with tempfile.TemporaryDirectory() as out:
-        return launch(LearnerSpec(config, scene_dir, Path(out) / "run", listen=()), actors, secure=secure)
+        zenoh_config = str(MULTI_HOST) if link == "multi-host" else None
+        spec = LearnerSpec(config, scene_dir, Path(out) / "run", listen=(), zenoh_config=zenoh_config)
+        return launch(spec, actors, secure=link == "tls")
 
 
 def launch_arguments(description: str) -> argparse.ArgumentParser:
@@ -75,14 +84,19 @@ def main() -> None:
     parser = launch_arguments(__doc__)
     parser.add_argument("--wire", default="bf16,fp32", help="comma-separated wire precisions to run launch with")
     parser.add_argument(
-        "--links", default="tcp", help="comma-separated: tcp (plain), tls (mutual TLS, usfnav launch --secure)"
+        "--links",
+        default="tcp",
+        help="comma-separated: tcp (plain), multi-host (plain, shared memory off), tls (usfnav launch --secure)",
     )
+    parser.add_argument("--modes", default="gradients,rollouts", help="comma-separated launch modes")
     args = parser.parse_args()
-    wires, links = args.wire.split(","), args.links.split(",")
+    wires, links, modes = args.wire.split(","), args.links.split(","), args.modes.split(",")
     if not set(wires) <= set(WIRE_PRECISIONS):
         parser.error(f"--wire: expected some of {', '.join(WIRE_PRECISIONS)}, got {args.wire!r}")
-    if not set(links) <= {"tcp", "tls"}:
-        parser.error(f"--links: expected some of tcp, tls, got {args.links!r}")
+    if not set(links) <= set(LINKS):
+        parser.error(f"--links: expected some of {', '.join(LINKS)}, got {args.links!r}")
+    if not set(modes) <= set(MODES):
+        parser.error(f"--modes: expected some of {', '.join(MODES)}, got {args.modes!r}")
     scenes = [load_scene(p, check_consistency=False) for p in scene_paths(args.scenes)]
     tasks = [(i, g) for i, s in enumerate(scenes) for g in s.training_goals]
     runs = {
@@ -90,18 +104,18 @@ def main() -> None:
             args.agent, scenes, tasks, args.seconds, workers=len(tasks), envs_per_worker=1, tasks_per_worker=1
         )
     }
-    for mode in ("gradients", "rollouts"):
+    for mode in modes:
         for wire in wires:
             for link in links:
                 runs[f"launch, {mode}, {wire}, {link}"] = distributed(
-                    args.agent, args.scenes, args.seconds, args.actors, mode, args.envs, wire, secure=link == "tls"
+                    args.agent, args.scenes, args.seconds, args.actors, mode, args.envs, wire, link
                 )
     print(
         f"agent {args.agent}, {len(tasks)} tasks in {len(scenes)} scenes, {args.seconds:.0f} s each; distributed: "
         f"{args.actors} actors x {args.envs} envs"
     )
     print(
-        f"{'configuration':<30} {'frames/s':>9} {'ratio':>7} {'bytes/frame':>12} {'updates/s':>10} "
+        f"{'configuration':<36} {'frames/s':>9} {'ratio':>7} {'bytes/frame':>12} {'updates/s':>10} "
         f"{'weights p50/p99 ms':>19} {'lag min/mean/max':>17}"
     )
     base = runs["in-process reference design"]["frames_per_second"]
@@ -114,7 +128,7 @@ def main() -> None:
         lag_text = f"{lag['min']:.0f}/{lag['mean']:.1f}/{lag['max']:.0f}" if lag and lag["mean"] is not None else "-"
         wire = f"{s['bytes_per_frame']:,.0f}" if "bytes_per_frame" in s else "-"
         print(
-            f"{name:<30} {fps:>9,.0f} {fps / base:>6.2f}x {wire:>12} {updates:>10,.1f} {latency_text:>19} "
+            f"{name:<36} {fps:>9,.0f} {fps / base:>6.2f}x {wire:>12} {updates:>10,.1f} {latency_text:>19} "
             f"{lag_text:>17}"
         )
 

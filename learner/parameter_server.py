@@ -569,7 +569,7 @@ class ParameterServer(TrainingState):
             self.stop.set()
             for t in threads:
                 t.join(timeout=30)
-            session.put(self.keys.control, encode_finished(self.keys.run, Finished(self.version)))
+            session.put(self.keys.control, encode_finished(self.keys.run, Finished(self.incarnation, self.version)))
             if self.errors:
                 raise self.errors[0]
             return self.finish(start_frames, start)

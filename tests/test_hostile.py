@@ -414,7 +414,10 @@ def test_fuzz_thousands_of_mutated_messages_change_nothing_and_are_all_counted(t
                 state={k: v.to(torch.bfloat16) for k, v in real.state.items()},
             )
         )
-        finished = msgpack.unpackb(pack("finished", RUN, version=1))
+        finished = msgpack.unpackb(pack("finished", RUN, incarnation=real.incarnation, version=1))
+        # well-formed ends of the run, but from another learner, or further ahead than this one can have got
+        strangers_end = pack("finished", RUN, incarnation="0" * 12, version=1)
+        too_far = pack("finished", RUN, incarnation=real.incarnation, version=real.version + 10**9)
         client.put(client.keys.weights, msgpack.packb({"v": nested(), "type": "weights", "run": RUN}))
         client.put(client.keys.control, msgpack.packb({"v": nested(), "type": "finished", "run": RUN}))
         wsent = 2
@@ -423,8 +426,10 @@ def test_fuzz_thousands_of_mutated_messages_change_nothing_and_are_all_counted(t
                 client.put(client.keys.weights, msgpack.packb(spoofed))  # valid but implausibly far ahead
             elif i % 3 == 1:
                 client.put(client.keys.weights, mutate(spoofed, ["incarnation", "version", "state", "beta"], [], {}))
-            else:
+            elif i % 6 == 2:
                 client.put(client.keys.control, mutate(finished, ["version"], [], {"version": [-1, "x"]}))
+            else:
+                client.put(client.keys.control, strangers_end if i % 12 == 5 else too_far)
             wsent += 1
         frames = client.status().actors["real"]["frames"]
         wait_for(lambda: client.status().actors["real"]["frames"] > frames, 30, "the actor to go on acting")

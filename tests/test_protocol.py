@@ -275,7 +275,7 @@ def test_every_message_decodes_to_what_was_encoded():
         losses={"loss": 0.5},
     )
     assert decode_status(encode_status(RUN, status), RUN) == status
-    assert decode_finished(encode_finished(RUN, Finished(9)), RUN) == Finished(9)
+    assert decode_finished(encode_finished(RUN, Finished("a1b2", 9)), RUN) == Finished("a1b2", 9)
 
 
 def test_a_welcome_with_a_config_the_actor_cannot_run_is_refused():

@@ -122,7 +122,7 @@ def test_a_secure_learner_admits_only_actors_its_ca_signed_and_new_ones_while_it
     insider = zenoh.open(zenoh_config("client", connect=[tls], base=pki / "actors" / "a0" / "zenoh.json5"))
     try:
         for _ in range(5):
-            insider.put("usfnav/run/control", pack("finished", "run", version=1))
+            insider.put("usfnav/run/control", pack("finished", "run", incarnation="", version=1))
             insider.put("usfnav/run/weights", b"\xc1garbage")
         time.sleep(3)
     finally:
@@ -182,7 +182,7 @@ def test_every_refused_sender_leaves_the_secure_learners_parameters_bit_for_bit_
         time.sleep(1)
         for _ in range(3):
             spy.put(spy.keys.weights, b"spoofed weights")
-            spy.put(spy.keys.control, pack("finished", run_name, version=10**9))
+            spy.put(spy.keys.control, pack("finished", run_name, incarnation=before.incarnation, version=1))
         welcomed = a0.hello("a0", identity=identity["a0"])
         assert [r.ok is not None for r in welcomed] == [True]  # the learner's welcome, and no hijacker's reply
 

@@ -30,7 +30,7 @@ from common.wire.keys import NAME
 # 2: float tensors may be bfloat16 ("bf16"). 3: a hello may leave mode and envs to the run and may carry a
 # proof of identity; the welcome's token rides in every update and stats; a gradient's losses and kl are
 # bounded; the status tells verified frames from claimed ones.
-PROTOCOL_VERSION = 3
+PROTOCOL_VERSION = 4
 MAX_HELLO_BYTES = 64 * 1024
 MAX_WELCOME_BYTES = 16 * 1024 * 1024
 MAX_CONTROL_BYTES = 64 * 1024
@@ -581,14 +581,16 @@ def decode_status(payload: bytes, run: str) -> Status:
 
 @dataclasses.dataclass(frozen=True)
 class Finished:
-    """The learner ended the run (on its control key): actors stop."""
+    """The learner ended the run (on its control key): actors stop, if it is the learner they registered with."""
 
+    incarnation: str
     version: int
 
 
 def encode_finished(run: str, finished: Finished) -> bytes:
-    return pack("finished", run, version=finished.version)
+    return pack("finished", run, **dataclasses.asdict(finished))
 
 
 def decode_finished(payload: bytes, run: str) -> Finished:
-    return Finished(count(unpack(payload, "finished", run, MAX_CONTROL_BYTES), "version"))
+    message = unpack(payload, "finished", run, MAX_CONTROL_BYTES)
+    return Finished(field(message, "incarnation", str), count(message, "version"))
