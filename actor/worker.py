@@ -158,7 +158,8 @@ class Actor:
                 raise ValueError(f"several runs share this router ({', '.join(runs)}): pick one with --run")
             return runs[0] if runs else None
 
-        return self.retry(attempt, "connected, but no learner has announced a run yet")
+        hidden = ", or the learner's access control hides it from this certificate" if self.spec.identity else ""
+        return self.retry(attempt, f"connected, but no learner has announced a run yet{hidden}")
 
     def register(self, session: zenoh.Session, keys: Keys) -> Welcome:
         """The learner's welcome. Mode and envs not given are the run's, which the learner fills in. A

@@ -224,6 +224,26 @@ def test_every_refused_sender_leaves_the_secure_learners_parameters_bit_for_bit_
     assert leaked(output(learner) + run_texts(run), pki, rogue) == []
 
 
+def test_an_actor_that_the_access_control_keeps_from_the_learner_says_so(tiny_dir, tmp_path, processes):
+    pki = tmp_path / "pki"
+    assert usfnav("secure", "init", str(pki), "--learner-host", "127.0.0.1", "--actors", "a0").returncode == 0
+    config_path = pki / "learner" / "zenoh.json5"
+    config = json.loads(config_path.read_text())  # a user's own ACL that forgot the learner's liveliness
+    hidden = {"actor-finds-learner-in", "learner-token-out", "actor-watches-learner-in"}
+    acl = config["access_control"]
+    acl["rules"] = [r for r in acl["rules"] if r["id"] not in hidden]
+    acl["policies"][0]["rules"] = [r for r in acl["policies"][0]["rules"] if r not in hidden]
+    config_path.write_text(json.dumps(config))
+    tls = "tls/127.0.0.1:" + free_endpoint().rsplit(":", 1)[1]
+    processes.start(
+        "learner", "learner", "--scenes", str(tiny_dir), "--out", str(tmp_path / "run"), "--secure", str(pki),
+        "--listen", tls, "--set", "history=1", "--set", "dashboard=false",
+    )  # fmt: skip
+    actor = processes.start("a0", "actor", "--secure", str(pki / "actors" / "a0"), "--connect", tls)
+    wait_for(lambda: "the learner's access control hides it from this certificate" in output(actor), 60, "the reason")
+    assert actor.poll() is None  # it keeps trying: the learner may come back with another config
+
+
 def test_secure_refuses_plain_endpoints_and_mixed_configs(tiny_dir, tmp_path):
     pki = tmp_path / "pki"
     assert usfnav("secure", "init", str(pki), "--learner-host", "127.0.0.1").returncode == 0
