@@ -129,9 +129,8 @@ class Actor:
             try:
                 return zenoh.open(zenoh_config("client", connect=self.spec.connect, base=self.spec.zenoh_config))
             except zenoh.ZError:
-                listening[:] = [
-                    e for e in self.spec.connect if endpoint_port(e) and reachable(endpoint_host(e), endpoint_port(e))
-                ]
+                ports = {e: endpoint_port(e) for e in self.spec.connect}
+                listening[:] = [e for e, port in ports.items() if port and reachable(endpoint_host(e), port)]
                 return None
 
         def waiting_for() -> str:

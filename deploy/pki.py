@@ -27,7 +27,7 @@ from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
-from common.wire.keys import check_name
+from common.wire.keys import Keys, check_name
 
 CA_NAME = "usfnav-ca"
 LEARNER_NAME = "learner"
@@ -99,9 +99,10 @@ def _issue(
     return key, builder.sign(ca_key, hashes.SHA256())
 
 
-UPDATES = ["usfnav/*/gradients/*", "usfnav/*/rollouts/*", "usfnav/*/stats/*"]
-QUERIES = ["usfnav/*/learner/hello", "usfnav/*/learner/weights", "usfnav/*/learner/status"]
-BROADCASTS = ["usfnav/*/weights", "usfnav/*/control"]
+ANY_RUN = Keys.every_run()
+UPDATES = [ANY_RUN.gradients_all, ANY_RUN.rollouts_all, ANY_RUN.stats_all]
+QUERIES = [ANY_RUN.hello, ANY_RUN.weights_query, ANY_RUN.status]
+BROADCASTS = [ANY_RUN.weights, ANY_RUN.control]
 # What an actor may do, seen from the learner (the router): everything else is denied. The two egress
 # declarations are easy to miss: without the learner's subscriber declarations going out, an actor's declared
 # publisher never sends, and without the liveliness subscriber coming in, it never sees the learner leave.
@@ -111,10 +112,10 @@ ACTOR_RULES = [
     ("learner-replies-out", "egress", "reply", QUERIES),
     ("actor-subscribes-in", "ingress", "declare_subscriber", BROADCASTS),
     ("learner-broadcasts-out", "egress", "put", BROADCASTS),
-    ("actor-token-in", "ingress", "liveliness_token", ["usfnav/*/alive/actors/*"]),
-    ("actor-finds-learner-in", "ingress", "liveliness_query", ["usfnav/*/alive/learner"]),
-    ("actor-watches-learner-in", "ingress", "declare_liveliness_subscriber", ["usfnav/*/alive/learner"]),
-    ("learner-token-out", "egress", "liveliness_token", ["usfnav/*/alive/learner"]),
+    ("actor-token-in", "ingress", "liveliness_token", [ANY_RUN.actors_alive]),
+    ("actor-finds-learner-in", "ingress", "liveliness_query", [ANY_RUN.learner_alive]),
+    ("actor-watches-learner-in", "ingress", "declare_liveliness_subscriber", [ANY_RUN.learner_alive]),
+    ("learner-token-out", "egress", "liveliness_token", [ANY_RUN.learner_alive]),
     ("learner-subscribers-out", "egress", "declare_subscriber", UPDATES),
 ]
 

@@ -15,7 +15,7 @@ import torch
 import zenoh
 from cryptography import x509
 
-from common.addresses import free_endpoint, plaintext_beyond_loopback
+from common.addresses import endpoint_port, free_endpoint, plaintext_beyond_loopback
 from common.wire.identity import prove
 from common.wire.messages import Hello, decode_weights, encode_hello, pack
 from common.wire.session import read_zenoh_config, zenoh_config
@@ -86,7 +86,7 @@ def test_a_secure_learner_admits_only_actors_its_ca_signed_and_new_ones_while_it
     pki, rogue = tmp_path / "pki", tmp_path / "rogue"
     assert usfnav("secure", "init", str(pki), "--learner-host", "127.0.0.1", "--actors", "a0,pool").returncode == 0
     assert usfnav("secure", "init", str(rogue), "--learner-host", "127.0.0.1", "--actors", "a0").returncode == 0
-    port = free_endpoint().rsplit(":", 1)[1]
+    port = endpoint_port(free_endpoint())
     tls, tcp = f"tls/127.0.0.1:{port}", f"tcp/127.0.0.1:{port}"
     run = tmp_path / "run"
     fast = ["--set", "history=1", "--set", "status_seconds=1", "--set", "dashboard=false"]
@@ -152,7 +152,7 @@ def test_every_refused_sender_leaves_the_secure_learners_parameters_bit_for_bit_
     pki, rogue, run_name = tmp_path / "pki", tmp_path / "rogue", "guarded"
     assert usfnav("secure", "init", str(pki), "--learner-host", "127.0.0.1", "--actors", "a0,a1,a2").returncode == 0
     assert usfnav("secure", "init", str(rogue), "--learner-host", "127.0.0.1", "--actors", "a0").returncode == 0
-    port = free_endpoint().rsplit(":", 1)[1]
+    port = endpoint_port(free_endpoint())
     tls, tcp = f"tls/127.0.0.1:{port}", f"tcp/127.0.0.1:{port}"
     run = tmp_path / "run"
     learner = processes.start(
@@ -234,7 +234,7 @@ def test_an_actor_that_the_access_control_keeps_from_the_learner_says_so(tiny_di
     acl["rules"] = [r for r in acl["rules"] if r["id"] not in hidden]
     acl["policies"][0]["rules"] = [r for r in acl["policies"][0]["rules"] if r not in hidden]
     config_path.write_text(json.dumps(config))
-    tls = "tls/127.0.0.1:" + free_endpoint().rsplit(":", 1)[1]
+    tls = f"tls/127.0.0.1:{endpoint_port(free_endpoint())}"
     processes.start(
         "learner", "learner", "--scenes", str(tiny_dir), "--out", str(tmp_path / "run"), "--secure", str(pki),
         "--listen", tls, "--set", "history=1", "--set", "dashboard=false",

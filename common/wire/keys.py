@@ -28,7 +28,18 @@ def check_name(kind: str, name: str) -> str:
 
 class Keys:
     def __init__(self, run: str):
-        self.run = check_name("run", run)
+        self._lay_out(check_name("run", run))
+
+    @classmethod
+    def every_run(cls) -> Keys:
+        """The same layout with `*` for the run: key expressions that match those keys of every run (the
+        secure profile's access control, deploy/pki.py)."""
+        keys = cls.__new__(cls)
+        keys._lay_out("*")
+        return keys
+
+    def _lay_out(self, run: str) -> None:
+        self.run = run
         prefix = f"{ROOT}/{run}"
         self.hello = f"{prefix}/learner/hello"
         self.weights_query = f"{prefix}/learner/weights"
