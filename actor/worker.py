@@ -255,6 +255,7 @@ class Actor:
             max_episode_steps=config.max_episode_steps,
             time_limit_terminal=config.time_limit_terminal,
             input_tables=tables,
+            start_curriculum=config.start_curriculum,
         )
         self.collector = RolloutCollector(
             self.env,

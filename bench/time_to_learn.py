@@ -2,7 +2,7 @@
 `--ratio` of its shortest path, and report the wall time and frames it took.
 
     python bench/time_to_learn.py --scenes scenes/tiny --agent sfdp [--ratio 1.5] [--minutes 60]
-        [--set KEY=VALUE ...] [--launch [--actors 2]] [--out DIR]
+        [--set KEY=VALUE ...] [--launch [--actors 2]] [--out DIR] [--finished]
 
 It runs `usfnav train` (or, with --launch, `usfnav launch`: a learner and actors on this machine) as a
 user would, its status lines showing progress, then reads the run folder and prints one line: agent, seed,
@@ -26,38 +26,72 @@ from common.run_folder import RunFolder, write_json_atomically  # noqa: E402
 from common.training.episode_log import EPISODE_WINDOW  # noqa: E402
 
 
-def worst_goal_curve(rows: list[dict], goals: int) -> tuple[list[int], list[float], list[float]]:
-    """(frames, seconds since the first episode, worst goal's mean length / mean shortest path over its last
-    EPISODE_WINDOW episodes), at every episode once each of the `goals` training goals has finished one."""
+def worst_goal_curve(rows: list[dict], goals: int) -> dict[str, list]:
+    """The worst goal's mean length / mean shortest path over its last EPISODE_WINDOW episodes, at every
+    episode: "frames", "seconds" (since the first episode), "worst_ratio", and "goals_counted".
+
+    Episodes started under a start curriculum are left out, as the stopping rule leaves them out. Without a
+    curriculum, the curve begins once each of the `goals` training goals has finished an episode. With one,
+    it begins at the first episode from a goal's own starts, over the goals past the curriculum so far.
+    """
     windows: dict[tuple[str, int], collections.deque] = collections.defaultdict(
         lambda: collections.deque(maxlen=EPISODE_WINDOW)
     )
-    frames, seconds, worst = [], [], []
+    needed = 1 if any(row.get("curriculum") for row in rows) else goals
+    curve: dict[str, list] = {"frames": [], "seconds": [], "worst_ratio": [], "goals_counted": []}
     start = rows[0]["wall"]
     for row in rows:
-        windows[(row["scene"], row["goal"])].append((row["length"], row["shortest"]))
-        if len(windows) < goals:
+        if row.get("curriculum"):  # started near its goal: not the run's own start distribution
             continue
-        ratios = [sum(e[0] for e in w) / max(sum(e[1] for e in w), 1) for w in windows.values()]
-        frames.append(row["frames"])
-        seconds.append(row["wall"] - start)
-        worst.append(max(ratios))
-    return frames, seconds, worst
+        windows[(row["scene"], row["goal"])].append((row["length"], row["shortest"]))
+        if len(windows) < needed:
+            continue
+        curve["frames"].append(row["frames"])
+        curve["seconds"].append(row["wall"] - start)
+        curve["worst_ratio"].append(max(sum(e[0] for e in w) / max(sum(e[1] for e in w), 1) for w in windows.values()))
+        curve["goals_counted"].append(len(windows))
+    return curve
 
 
-def plot(frames: list[int], seconds: list[float], worst: list[float], ratio: float, title: str, out: Path) -> Path:
+def past_curriculum(rows: list[dict]) -> dict[str, int]:
+    """ "scene:goal" -> frames at its first episode from the run's own starts, for runs with a start curriculum."""
+    if not any(row.get("curriculum") for row in rows):
+        return {}
+    first: dict[str, int] = {}
+    for row in rows:
+        if not row.get("curriculum"):
+            first.setdefault(f"{row['scene']}:{row['goal']}", row["frames"])
+    return first
+
+
+def curriculum_note(past: dict[str, int], summary: dict) -> str:
+    if not past:
+        return ""
+    if len(past) < len(summary["tasks"]):
+        return f"; {len(past)} of {len(summary['tasks'])} goals past the start curriculum"
+    return f"; the last goal past the start curriculum at {max(past.values()):,} frames"
+
+
+def plot(curve: dict[str, list], goals: int, ratio: float, title: str, out: Path) -> Path:
     import matplotlib
 
     matplotlib.use("Agg")
     from matplotlib import pyplot as plt
 
+    partial = any(n < goals for n in curve["goals_counted"])
     figure, axes = plt.subplots(1, 2, figsize=(10, 3.6), sharey=True)
-    for axis, x, label in ((axes[0], frames, "frames"), (axes[1], [s / 60 for s in seconds], "wall time (min)")):
-        axis.plot(x, worst)
+    minutes = [s / 60 for s in curve["seconds"]]
+    for axis, x, label in ((axes[0], curve["frames"], "frames"), (axes[1], minutes, "wall time (min)")):
+        axis.plot(x, curve["worst_ratio"])
         axis.axhline(ratio, linestyle="--", color="grey")
         axis.set_xlabel(label)
         axis.set_yscale("log")
         axis.grid(alpha=0.3)
+        if partial:  # a start curriculum: how many goals the worst is taken over
+            counted = axis.twinx()
+            counted.step(x, curve["goals_counted"], where="post", color="tab:orange", alpha=0.7)
+            counted.set_ylim(0, goals + 0.5)
+            counted.set_ylabel("goals past the start curriculum", color="tab:orange")
     axes[0].set_ylabel(f"worst goal: mean length / shortest\n(last {EPISODE_WINDOW} episodes)")
     figure.suptitle(title)
     figure.tight_layout()
@@ -76,23 +110,31 @@ def main() -> None:
     parser.add_argument("--launch", action="store_true", help="train with usfnav launch instead of usfnav train")
     parser.add_argument("--actors", type=int, default=2, help="with --launch: actor processes")
     parser.add_argument("--out", default="runs/time-to-learn", help="run folder")
+    parser.add_argument(
+        "--finished", action="store_true", help="do not train: report on OUT, a run that already ended (same options)"
+    )
     args = parser.parse_args()
     command = ["launch", "--actors", str(args.actors)] if args.launch else ["train"]
     overrides = [f"target_ratio={args.ratio}", *args.set]
     command += ["--agent", args.agent, "--scenes", args.scenes, "--minutes", str(args.minutes), "--out", args.out]
     command += [arg for item in overrides for arg in ("--set", item)]
     print("usfnav " + " ".join(command), flush=True)
-    done = subprocess.run([sys.executable, "-m", "deploy.cli", *command])
-    if done.returncode != 0:
-        sys.exit(done.returncode)
+    if not args.finished:
+        done = subprocess.run([sys.executable, "-m", "deploy.cli", *command])
+        if done.returncode != 0:
+            sys.exit(done.returncode)
     folder = RunFolder(args.out)
+    if not folder.summary.is_file():
+        sys.exit(f"{folder.summary} does not exist: the run in {args.out} has not ended")
     summary = json.loads(folder.summary.read_text())
-    frames, seconds, worst = worst_goal_curve(episode_rows(folder.path), len(summary["tasks"]))
+    rows = episode_rows(folder.path)
+    curve = worst_goal_curve(rows, len(summary["tasks"]))
+    worst = curve["worst_ratio"]
     reached = bool(summary["reached_target"])
     seed = next((item.split("=", 1)[1] for item in args.set if item.startswith("seed=")), "0")
     mode = f"launch, {args.actors} actors" if args.launch else "train"
     title = f"{args.agent} (seed {seed}, {mode}): {'reached' if reached else 'not reached'} {args.ratio}x"
-    png = plot(frames, seconds, worst, args.ratio, title, folder.path / "time_to_learn.png")
+    png = plot(curve, len(summary["tasks"]), args.ratio, title, folder.path / "time_to_learn.png")
     within = [
         t for t in summary["tasks"] if t["mean_length_last_100"] <= args.ratio * max(t["mean_shortest_last_100"], 1)
     ]
@@ -108,15 +150,17 @@ def main() -> None:
         "worst_ratio_at_end": worst[-1] if worst else None,
         "goals": len(summary["tasks"]),
         "goals_within_ratio": len(within),  # over each goal's last 100 episodes (fewer if it has fewer)
-        "curve": {"frames": frames, "seconds": seconds, "worst_ratio": worst},
+        "past_curriculum_at_frames": past_curriculum(rows),
+        "curve": curve,
     }
     write_json_atomically(folder.path / "time_to_learn.json", result)
     minutes, rest = divmod(summary["wall_seconds"], 60)
+    worst_note = f"the worst at {worst[-1]:.2f}x" if worst else "no curve: a goal has no episode from its own starts"
     print(
         f"time to learn: {args.agent}, seed {seed}, {mode}: {'reached' if reached else 'NOT reached'} {args.ratio}x "
         f"in {summary['frames']:,} frames, {int(minutes)} min {rest:.0f} s "
         f"({summary['frames_per_second']:,.0f} frames/s); {len(within)} of {len(summary['tasks'])} goals within "
-        f"{args.ratio}x, the worst at {worst[-1]:.2f}x; {png}"
+        f"{args.ratio}x, {worst_note}{curriculum_note(result['past_curriculum_at_frames'], summary)}; {png}"
     )
 
 

@@ -239,9 +239,9 @@ def test_bad_messages_are_rejected_counted_and_never_applied(tiny_dir, tmp_path,
             observer.keys.stats("evil"): [
                 b"\xc1",
                 pack("stats", "faults", **stats_fields, episodes=[])[:-2],
-                pack("stats", "faults", **stats_fields, episodes=[[0, 1, 2, 3, 4.0, 5.0]] * 60_000),
+                pack("stats", "faults", **stats_fields, episodes=[[0, 1, 2, 3, 4.0, 5.0, False]] * 60_000),
                 pack("stats", "faults", **stats_fields, episodes=[[0, 1, 2]]),
-                pack("stats", "faults", **stats_fields, episodes=[[0, 1, 2, 3, float("nan"), 5.0]]),
+                pack("stats", "faults", **stats_fields, episodes=[[0, 1, 2, 3, float("nan"), 5.0, False]]),
             ],
         }
         for key, payloads in bad.items():

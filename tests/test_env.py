@@ -10,6 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import common.env  # noqa: F401  registers usfnav/Navigation-v0
+from common.env.curriculum import FIRST_RADIUS
 from common.env.expert import ShortestPathExpert
 from common.env.navigation import NavigationEnv
 from common.env.vector import VectorNavigationEnv
@@ -179,3 +180,32 @@ def test_vector_env_agrees_with_single_envs_step_for_step(tiny_path, public_like
     for i, (s, g) in enumerate(tasks):
         if s == 0:
             assert vec.expert_actions()[i] == expert.action(local[i], g)
+
+
+def test_start_curriculum_starts_near_the_goal_and_widens_to_every_start_as_the_agent_copes(tiny_path):
+    scene = load_scene(tiny_path)
+    goal = int(scene.training_goals[0])
+    distance = scene.distance[:, goal]
+    env = VectorNavigationEnv([scene], [(0, goal)] * 4, start_curriculum=True, max_episode_steps=50)
+    _, info = env.reset(seed=0)
+    starts = list(info["state"])
+
+    def run(policy, steps: int) -> list[bool]:
+        flags = []
+        for _ in range(steps):
+            _, _, _, _, info = env.step(policy())
+            if "curriculum" in info:
+                ended = info["episode_length"] > 0
+                flags += info["curriculum"][ended].tolist()
+                starts.extend(info["state"][ended].tolist())
+        return flags
+
+    # turning on the spot never gets there: the starts stay within the first radius, every episode marked
+    assert all(run(lambda: np.ones(4, dtype=np.int64), 500))
+    assert max(distance[starts]) <= FIRST_RADIUS and env.curriculum.completed_rows() == 0
+    # the expert copes: the radius grows until the starts are the scene's own, and episodes are no longer marked
+    starts.clear()
+    flags = run(env.expert_actions, 3000)
+    assert env.curriculum.completed_rows() == 1
+    assert flags[0] and not flags[-1]
+    assert max(distance[starts]) == distance.max() and min(distance[starts]) >= 1

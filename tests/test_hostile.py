@@ -150,9 +150,9 @@ def test_claims_beyond_what_an_actor_can_have_done_are_refused(service):
     before, frames = sum(status.rejected.values()), status.frames
     client.put(client.keys.gradients("mallory"), client.gradient("mallory", frames=10_000_000))
     goal = client.scenes[0].training_goals[0] if client.scenes[0].training_goals else 0
-    fake = [[0, goal, 1, 5, 1.0, 1.0]] * 50  # shorter than their shortest path: no real episode is
+    fake = [[0, goal, 1, 5, 1.0, 1.0, False]] * 50  # shorter than their shortest path: no real episode is
     client.put(client.keys.stats("mallory"), pack("stats", RUN, **client.stats_fields("mallory", fake)))
-    unknown_goals = [[0, g, 9, 3, 1.0, 1.0] for g in range(5000)]
+    unknown_goals = [[0, g, 9, 3, 1.0, 1.0, False] for g in range(5000)]
     client.put(client.keys.stats("mallory"), pack("stats", RUN, **client.stats_fields("mallory", unknown_goals)))
     status = rejected_after(client, before, 3)
     reasons = " ".join(r["reason"] for r in status.rejections[-3:])
@@ -319,7 +319,7 @@ def test_fuzz_thousands_of_mutated_messages_change_nothing_and_are_all_counted(t
         gradient = msgpack.unpackb(client.gradient("fuzz"))
         gradient_tensors = gradient["grads"]
         rollout = msgpack.unpackb(pack("rollout", RUN, **client.rollout_fields("fuzz")))
-        stats = msgpack.unpackb(pack("stats", RUN, **client.stats_fields("fuzz", [[0, 0, 9, 3, 1.0, 1.0]])))
+        stats = msgpack.unpackb(pack("stats", RUN, **client.stats_fields("fuzz", [[0, 0, 9, 3, 1.0, 1.0, False]])))
         hello = msgpack.unpackb(encode_hello(RUN, Hello("fuzz-new", "gradients", 4, "h", 1)))
         ahead = weights.version + 1_000_000
         kinds = {
@@ -336,7 +336,13 @@ def test_fuzz_thousands_of_mutated_messages_change_nothing_and_are_all_counted(t
             "stats": (
                 stats,
                 ["actor", "frames", "frames_per_second", "episodes", "weight_latencies", "version"],
-                {"episodes": [[[0, 999_999, 9, 3, 1.0, 1.0]], [[7, 0, 9, 3, 1.0, 1.0]], [[0, 0, 1, 3, 1.0, 1.0]]]},
+                {
+                    "episodes": [
+                        [[0, 999_999, 9, 3, 1.0, 1.0, False]],
+                        [[7, 0, 9, 3, 1.0, 1.0, False]],
+                        [[0, 0, 1, 3, 1.0, 1.0, False]],
+                    ]
+                },
             ),
             "hello": (hello, ["actor", "mode", "envs", "host", "pid"], {"envs": [-1, 10**6], "mode": ["push"]}),
         }

@@ -206,13 +206,18 @@ def test_weights_stats_and_hello_are_checked():
         frames_per_second=5.0,
         bytes_sent=100,
         version=1,
-        episodes=[[0, 3, 7, 4, 9.3, 1.5]],
+        episodes=[[0, 3, 7, 4, 9.3, 1.5, False]],
         weight_latencies=[0.01],
         token="t0",
     )
     assert decode_stats(stats, RUN, num_scenes=1).episodes == (Episode(0, 3, 7, 4, 9.3, 1.5),)
     with pytest.raises(ProtocolError, match="episodes"):
         decode_stats(stats, RUN, num_scenes=0)
+    for entry in ([0, 3, 7, 4, 9.3, 1.5], [0, 3, 7, 4, 9.3, 1.5, 1]):  # protocol 4's episode; a number for the flag
+        unflagged = msgpack.unpackb(stats)
+        unflagged["episodes"] = [entry]
+        with pytest.raises(ProtocolError, match="curriculum"):
+            decode_stats(msgpack.packb(unflagged), RUN, num_scenes=1)
     with pytest.raises(ProtocolError, match="mode"):
         decode_hello(pack("hello", RUN, actor="a0", mode="telepathy", envs=4, host="h", pid=1), RUN)
 
@@ -254,7 +259,15 @@ def test_every_message_decodes_to_what_was_encoded():
         {"loss": 1.5},
     )
     assert all(torch.equal(gradient.grads[k], v) for k, v in grads.items())
-    stats = Stats("a0", 100, 50.0, 2048, 7, (Episode(0, 3, 7, 4, 9.3, 1.5), Episode(1, 2, 5, 5, 9.6, -1.0)), (0.01,))
+    stats = Stats(
+        "a0",
+        100,
+        50.0,
+        2048,
+        7,
+        (Episode(0, 3, 7, 4, 9.3, 1.5), Episode(1, 2, 5, 5, 9.6, -1.0, curriculum=True)),
+        (0.01,),
+    )
     assert decode_stats(encode_stats(RUN, stats), RUN, num_scenes=2) == stats
     status = Status(
         incarnation="i0",

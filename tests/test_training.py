@@ -10,6 +10,8 @@ import pytest
 import torch
 
 from common.agents.registry import AGENT_NAMES, AGENTS
+from common.dashboard.plot import episode_rows
+from common.env.curriculum import FIRST_RADIUS, RADIUS_STEP
 from common.scenes.format import load_scene
 from common.training.config import load_config
 from tests.service import USFNAV, usfnav
@@ -224,3 +226,22 @@ def test_standardized_inputs_are_what_every_role_feeds_the_network(tiny_path):
     assert abs(table.std(axis=0)[raw.std(axis=0) > 1e-3] - 1).max() < 1e-3
     _, (cnn_table,) = build_agent(load_config(None, {"agent": "zhu-cnn", "standardize_inputs": True}), [scene])
     assert cnn_table.shape == (len(raw), 110 * 110) and abs(cnn_table.mean(axis=0)).max() < 1e-4
+
+
+def test_a_start_curriculum_is_logged_but_not_counted_toward_the_target(tiny_dir, tmp_path):
+    run = tmp_path / "run"
+    done = usfnav(
+        "train", "--agent", "zhu", "--scenes", str(tiny_dir), "--frames", "6000", "--out", str(run), *FAST,
+        "--set", "start_curriculum=true", "--set", "max_episode_steps=200",
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    assert "goals past the curriculum" in done.stdout
+    episodes = [row for row in episode_rows(run) if row["kind"] == "episode"]
+    marked = [e for e in episodes if e["curriculum"]]
+    assert episodes[0]["curriculum"] and max(e["shortest"] for e in marked) <= FIRST_RADIUS + RADIUS_STEP
+    summary = json.loads((run / "summary.json").read_text())
+    for task in summary["tasks"]:  # only episodes from the run's own starts count
+        own = [e for e in episodes if e["goal"] == task["goal"] and not e["curriculum"]][-100:]
+        assert task["episodes"] == len(own)
+        if own:
+            assert task["mean_length_last_100"] == pytest.approx(sum(e["length"] for e in own) / len(own))

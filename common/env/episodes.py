@@ -14,3 +14,6 @@ class Episode:
     shortest: int  # shortest-path length from the episode's start to the goal
     reward: float  # the episode's summed reward
     max_value: float  # the highest value the acting policy predicted in the episode (-inf: none)
+    # started near its goal under a start curriculum (common/env/curriculum.py), not from the run's own start
+    # distribution: drawn and logged, but left out of the statistics that the stopping rule and summary read
+    curriculum: bool = False

@@ -7,11 +7,12 @@ stepping stays cheap and rollouts can travel by reference.
 
 Episodes reset in the same step they end: the returned ids, and ``info``'s state, distance, location
 and rotation, are the new episode's first frame, while ``info["final_state"]``,
-``info["final_ids"]``, ``info["episode_length"]`` and ``info["episode_return"]`` (present when any
-episode ended; -1 and 0 elsewhere, and ``final_ids`` is only meaningful on ended rows) describe the
-ended one. Start states are drawn from one generator per task, seeded ``seed + i`` like gymnasium's vector
-envs, with the same draw as :class:`~common.env.navigation.NavigationEnv`, so task i agrees step for
-step with a single env reset with ``seed + i``.
+``info["final_ids"]``, ``info["episode_length"]``, ``info["episode_return"]``, ``info["episode_shortest"]``
+(the shortest path from its start) and ``info["curriculum"]`` (present when any episode ended; -1, 0 or
+false elsewhere, and ``final_ids`` is only meaningful on ended rows) describe the ended one. Start
+states are drawn from one generator per task, seeded ``seed + i`` like gymnasium's vector envs, with the
+same draw as :class:`~common.env.navigation.NavigationEnv`, so task i agrees step for step with a single
+env reset with ``seed + i`` (unless a start curriculum draws them).
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from collections.abc import Sequence
 import numpy as np
 from gymnasium.utils import seeding
 
+from common.env.curriculum import StartCurriculum
 from common.env.rules import MAX_EPISODE_STEPS, reward_scheme, sample_start, shortest_path_actions, valid_starts
 from common.scenes.format import Scene
 
@@ -37,11 +39,15 @@ class VectorNavigationEnv:
         time_limit_terminal: bool = True,
         feature_sample: int = 0,
         input_tables: Sequence[np.ndarray] | None = None,
+        start_curriculum: bool = False,
     ):
         """``tasks`` are (scene index, goal state id) pairs, one per environment.
 
         ``input_tables`` replaces each scene's ``resnet_feature`` sample as what :meth:`features`
         returns (e.g. grey frames for CNN agents): one (N, D) array per scene.
+
+        ``start_curriculum`` draws starts near each goal first (:mod:`common.env.curriculum`, opt-in);
+        ``info["curriculum"]`` then marks the ended episodes that started under a curriculum radius.
         """
         if not tasks:
             raise ValueError("a vector env needs at least one (scene, goal) task")
@@ -82,6 +88,11 @@ class VectorNavigationEnv:
                 raise ValueError(f"goal {g} of {self.scenes[s].name} cannot be reached from any other state")
             self._starts.append(starts + self.offsets[s])
         self.task_row = np.array([task_row[t] for t in self.tasks], dtype=np.int64)
+        self.curriculum = (
+            StartCurriculum(self._starts, [self.goal_distance[row, s] for row, s in enumerate(self._starts)])
+            if start_curriculum
+            else None
+        )
         self.goal = np.array([self.offsets[s] + g for s, g in self.tasks], dtype=np.int64)
         self.scene_index = np.array([s for s, _ in self.tasks], dtype=np.int64)
 
@@ -91,14 +102,23 @@ class VectorNavigationEnv:
         self.history_ids = np.zeros((self.num_envs, history), dtype=np.int64)
         self.episode_length = np.zeros(self.num_envs, dtype=np.int64)
         self.episode_return = np.zeros(self.num_envs, dtype=np.float64)
+        self.started_in_curriculum = np.zeros(self.num_envs, dtype=bool)
+        self.start_distance = np.zeros(self.num_envs, dtype=np.int64)
         self._rngs = [seeding.np_random(None)[0] for _ in range(self.num_envs)]
         self._env_index = np.arange(self.num_envs)
 
     # --- episode bookkeeping -------------------------------------------------------------------
     def _restart(self, envs: np.ndarray) -> None:
+        curriculum = self.curriculum
         for i in envs:  # only the tasks whose episode just ended
-            self.state[i] = sample_start(self._rngs[i], self._starts[self.task_row[i]])
+            row = self.task_row[i]
+            if curriculum is None:
+                self.state[i] = sample_start(self._rngs[i], self._starts[row])
+            else:
+                self.started_in_curriculum[i] = not curriculum.complete(row)
+                self.state[i] = curriculum.draw(self._rngs[i], row)
         self.history_ids[envs] = self.state[envs, None]
+        self.start_distance[envs] = self.goal_distance[self.task_row[envs], self.state[envs]]
         self.episode_length[envs] = 0
         self.episode_return[envs] = 0.0
 
@@ -115,6 +135,8 @@ class VectorNavigationEnv:
             raise ValueError("reset_to needs one start per env, each able to reach its goal and not on it")
         self.state = states.copy()
         self.history_ids[:] = states[:, None]
+        self.start_distance[:] = self.goal_distance[self.task_row, states]
+        self.started_in_curriculum[:] = False
         self.episode_length[:] = 0
         self.episode_return[:] = 0.0
         return self.history_ids.copy(), self._info(np.zeros(self.num_envs, dtype=bool))
@@ -156,7 +178,11 @@ class VectorNavigationEnv:
                 "final_ids": self.history_ids.copy(),  # rows of ended episodes: their last history
                 "episode_length": np.where(done, self.episode_length, 0),
                 "episode_return": np.where(done, self.episode_return, 0.0),
+                "episode_shortest": np.where(done, self.start_distance, 0),
+                "curriculum": done & self.started_in_curriculum,
             }
+            for i in np.flatnonzero(ended["curriculum"]):
+                self.curriculum.record(self.task_row[i], int(self.episode_length[i]), int(self.start_distance[i]))
             self._restart(np.flatnonzero(done))
         info = self._info(collided)  # describes the returned ids: a new episode's start where one ended
         info["time_limit"] = cut

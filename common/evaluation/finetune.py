@@ -66,6 +66,7 @@ def finetune_trial(
         "seed": seed,
         "status_seconds": 1e9,
         "checkpoint_seconds": 1e9,
+        "start_curriculum": False,  # the protocol's episodes start as the thesis's do, whatever trained the agent
         **(overrides or {}),
     }
     trainer = HogwildTrainer(load_config(None, settings), scenes, [task], out)

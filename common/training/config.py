@@ -32,6 +32,7 @@ class TrainConfig:
     grad_clip: float = 40.0  # per tensor
     entropy: float = 0.01
     standardize_inputs: bool = False  # opt-in, not in the thesis: each input dimension at mean 0, sd 1 per scene
+    start_curriculum: bool = False  # opt-in, not in the thesis: episodes start near their goals first
     value_coef: float | None = None  # None: the agent's default (0.5 for usf-hybrid, Algorithm 13, else 0.25)
     sf_coef: float | None = None  # None: the agent's default (0.005 sfdp, 0.1 usf-ma and usf-hybrid, else 0.0005)
     hybrid_lambda: float = 1e-8  # usf-hybrid's weight of A_psi in its advantage

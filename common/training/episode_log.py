@@ -36,8 +36,15 @@ class EpisodeLog:
         with self.lock:
             if self.frozen:
                 return
+            if episode.curriculum:
+                return
             self.by_task[(scene, episode.goal)].append(episode)
             self.count += 1
+
+    def tasks_seen(self) -> int:
+        """Tasks with an episode in their window: under a start curriculum, those whose starts cover the scene."""
+        with self.lock:
+            return sum(1 for window in self.by_task.values() if window)
 
     def per_task(self) -> PerTask:
         with self.lock:

@@ -53,6 +53,7 @@ class HogwildTrainer(TrainingState):
             max_episode_steps=cfg.max_episode_steps,
             time_limit_terminal=cfg.time_limit_terminal,
             input_tables=self.input_tables,
+            start_curriculum=cfg.start_curriculum,
         )
         # a lone worker acts and learns on the shared parameters themselves: a copy would only cost time
         local = self.net if cfg.workers == 1 else copy.deepcopy(self.net)

@@ -112,7 +112,6 @@ class RolloutCollector:
         self.goal_ids = env.goal_ids()
         self.goal = torch.from_numpy(env.features(self.goal_ids)).to(device)
         self.scene = torch.from_numpy(env.scene_index).to(device)
-        self.start_distance = info["distance"].copy()
         self.max_value = np.full(env.num_envs, -np.inf)
 
     def collect(self, version: int = 0) -> Rollout:
@@ -144,12 +143,12 @@ class RolloutCollector:
                             scene,
                             goal,
                             int(info["episode_length"][i]),
-                            int(self.start_distance[i]),
+                            int(info["episode_shortest"][i]),
                             float(info["episode_return"][i]),
                             float(self.max_value[i]),
+                            bool(info["curriculum"][i]),
                         )
                     )
-                self.start_distance[done] = info["distance"][done]
                 self.max_value[done] = -np.inf
             states.append(self.ids)
             actions.append(action)

@@ -258,6 +258,8 @@ class TrainingState:
 
     def status_line(self, fps: float) -> str:
         parts = [f"frames {self.frames:,}", f"{fps:,.0f} frames/s", f"updates {self.updates:,}", *self.status_parts()]
+        if self.config.start_curriculum:
+            parts.append(f"goals past the curriculum {self.episodes.tasks_seen()}/{len(set(self.tasks))}")
         for scene, (length, shortest) in sorted(self.episodes.per_scene().items()):
             parts.append(f"{scene} len {length:.1f} (shortest {shortest:.1f})")
         losses = self.latest_losses

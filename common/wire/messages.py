@@ -30,7 +30,7 @@ from common.wire.keys import NAME
 # 2: float tensors may be bfloat16 ("bf16"). 3: a hello may leave mode and envs to the run and may carry a
 # proof of identity; the welcome's token rides in every update and stats; a gradient's losses and kl are
 # bounded; the status tells verified frames from claimed ones.
-PROTOCOL_VERSION = 4
+PROTOCOL_VERSION = 5
 MAX_HELLO_BYTES = 64 * 1024
 MAX_WELCOME_BYTES = 16 * 1024 * 1024
 MAX_CONTROL_BYTES = 64 * 1024
@@ -489,7 +489,7 @@ class Stats:
 
 def encode_stats(run: str, stats: Stats) -> bytes:
     fields = dataclasses.asdict(stats)
-    # an episode travels as [scene, goal, length, shortest, reward, max_value]: a few bytes each
+    # an episode travels as [scene, goal, length, shortest, reward, max_value, curriculum]: a few bytes each
     fields["episodes"] = [dataclasses.astuple(e) for e in stats.episodes]
     return pack("stats", run, **fields)
 
@@ -503,11 +503,14 @@ def decode_stats(payload: bytes, run: str, num_scenes: int) -> Stats:
     for entry in episodes:
         if not (
             isinstance(entry, list)
-            and len(entry) == 6
-            and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in entry)
+            and len(entry) == 7
+            and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in entry[:6])
+            and isinstance(entry[6], bool)
         ):
-            raise ProtocolError("field 'episodes': each entry is [scene, goal, length, shortest, reward, max_value]")
-        scene, goal, length, shortest, reward, max_value = entry
+            raise ProtocolError(
+                "field 'episodes': each entry is [scene, goal, length, shortest, reward, max_value, curriculum]"
+            )
+        scene, goal, length, shortest, reward, max_value, curriculum = entry
         if not (
             isinstance(scene, int)
             and 0 <= scene < num_scenes
@@ -518,7 +521,7 @@ def decode_stats(payload: bytes, run: str, num_scenes: int) -> Stats:
             raise ProtocolError(f"field 'episodes': bad entry {shown(entry)}")
         if not (math.isfinite(reward) and (math.isfinite(max_value) or max_value == -math.inf)):
             raise ProtocolError("field 'episodes': reward or max value not finite")
-        checked.append(Episode(scene, goal, length, shortest, float(reward), float(max_value)))
+        checked.append(Episode(scene, goal, length, shortest, float(reward), float(max_value), curriculum))
     latencies = field(message, "weight_latencies", list)
     if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in latencies):
         raise ProtocolError("field 'weight_latencies': expected finite numbers")
