@@ -135,8 +135,10 @@ def main() -> None:
     mode = f"launch, {args.actors} actors" if args.launch else "train"
     title = f"{args.agent} (seed {seed}, {mode}): {'reached' if reached else 'not reached'} {args.ratio}x"
     png = plot(curve, len(summary["tasks"]), args.ratio, title, folder.path / "time_to_learn.png")
-    within = [
-        t for t in summary["tasks"] if t["mean_length_last_100"] <= args.ratio * max(t["mean_shortest_last_100"], 1)
+    within = [  # a goal still under its start curriculum has no episodes of its own yet
+        t
+        for t in summary["tasks"]
+        if t["episodes"] and t["mean_length_last_100"] <= args.ratio * max(t["mean_shortest_last_100"], 1)
     ]
     result = {
         "agent": args.agent,

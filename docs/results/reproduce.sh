@@ -1,6 +1,9 @@
 #!/usr/bin/env bash
-# Reproduces docs/results.md: train zhu, usf, sfdp and vusfa on the thesis preset with one budget
-# (deploy/configs/thesis-reproduction.toml) and 3 seeds each, then evaluate every run.
+# Reproduces docs/results.md.
+#   bash docs/results/reproduce.sh converged        (the four agents with the opt-in start curriculum, seed 0,
+#                                                     each until 1.5x on all 20 goals or 58 minutes, then the report)
+# The earlier 500,000-frame budget without learning (docs/results/budget-500k/): zhu, usf, sfdp and vusfa
+# with deploy/configs/thesis-reproduction.toml and 3 seeds each, then every run evaluated.
 #   bash docs/results/reproduce.sh [train|evaluate|all]     (JOBS=2 runs at a time, one per core)
 #   bash docs/results/reproduce.sh longer                   (zhu seed 0 continued to 3,000,000 frames)
 # Runs that finished (summary.json present) and evaluations already in place are skipped, so an
@@ -33,7 +36,20 @@ if [ "$STAGE" = evaluate ] || [ "$STAGE" = all ]; then
   # sampled actions; fine-tuning: each agent's seed-0 run, 5 trials x 4 distances x 30,000 frames
   usfnav report "${checkpoints[@]}" --scenes "$SCENES" --out "$OUT" --goals-per-scene 100 \
     --finetune-frames 30000 --finetune-per-agent 1 --jobs "$JOBS"
-  cp "$OUT/report.md" "$OUT/zero_shot.png" "$OUT/finetune.png" docs/results/
+  cp "$OUT/report.md" "$OUT/zero_shot.png" "$OUT/finetune.png" docs/results/budget-500k/
+fi
+
+if [ "$STAGE" = converged ]; then
+  # time to learn with deploy/configs/start-curriculum.toml's settings, lr annealed over 20 M frames
+  mkdir -p runs/ttl
+  for agent in zhu vusfa usf sfdp; do echo "$agent"; done |
+    xargs -P "$JOBS" -L 1 sh -c 'out="runs/ttl/thesis-$1-curriculum"; [ -f "$out/time_to_learn.json" ] ||
+      python bench/time_to_learn.py --scenes "$0" --agent "$1" --minutes 58 --set standardize_inputs=true \
+        --set start_curriculum=true --set lr=0.002 --set frames=20000000 --set lr_anneal_frames=20000000 \
+        --set dashboard=false --set status_seconds=60 --out "$out" > "$out.log" 2>&1' "$SCENES"
+  usfnav report runs/ttl/thesis-{zhu,usf,sfdp,vusfa}-curriculum/checkpoint.pt --scenes "$SCENES" \
+    --out runs/thesis-curriculum-report --goals-per-scene 100 --finetune-frames 30000 --finetune-per-agent 1 --jobs "$JOBS"
+  cp runs/thesis-curriculum-report/{report.md,zero_shot.png,finetune.png} docs/results/
 fi
 
 if [ "$STAGE" = longer ]; then
@@ -42,5 +58,5 @@ if [ "$STAGE" = longer ]; then
   [ -d runs/thesis-long/zhu-seed0 ] || cp -r "$RUNS/zhu-seed0" runs/thesis-long/zhu-seed0
   usfnav train --agent zhu --scenes "$SCENES" --out runs/thesis-long/zhu-seed0 --resume --frames 3000000 > runs/thesis-long/zhu-seed0.log 2>&1
   usfnav report runs/thesis-long/zhu-seed0/checkpoint.pt --scenes "$SCENES" --out runs/thesis-long-report --goals-per-scene 100 --finetune-frames 0
-  mkdir -p docs/results/longer-zhu && cp runs/thesis-long-report/report.md runs/thesis-long-report/zero_shot.png docs/results/longer-zhu/
+  mkdir -p docs/results/budget-500k/longer-zhu && cp runs/thesis-long-report/report.md runs/thesis-long-report/zero_shot.png docs/results/budget-500k/longer-zhu/
 fi
