@@ -35,18 +35,18 @@ class StartCurriculum:
             self.sorted_distances.append(row_distances[order])
         self.radius = [FIRST_RADIUS] * len(starts)
         self.windows = [collections.deque(maxlen=ADVANCE_WINDOW) for _ in starts]
+        # how many of the row's sorted starts lie within its radius: counted when the radius changes, not per draw
+        self.within = [self._count_within(row) for row in range(len(starts))]
+
+    def _count_within(self, row: int) -> int:
+        return int(np.searchsorted(self.sorted_distances[row], self.radius[row], side="right"))
 
     def complete(self, row: int) -> bool:
         """The row's radius covers every start: its episodes are the run's own start distribution."""
-        return self.radius[row] >= self.sorted_distances[row][-1]
+        return self.within[row] == len(self.sorted_starts[row])
 
     def draw(self, rng: np.random.Generator, row: int) -> int:
-        if self.complete(row):
-            starts = self.sorted_starts[row]
-        else:
-            within = int(np.searchsorted(self.sorted_distances[row], self.radius[row], side="right"))
-            starts = self.sorted_starts[row][:within]
-        return int(starts[rng.integers(len(starts))])
+        return int(self.sorted_starts[row][rng.integers(self.within[row])])
 
     def record(self, row: int, length: int, shortest: int) -> None:
         """An episode that started within the row's current radius has ended."""
@@ -56,6 +56,7 @@ class StartCurriculum:
         window.append((length, shortest))
         if len(window) == ADVANCE_WINDOW and sum(e[0] for e in window) <= ADVANCE_RATIO * sum(e[1] for e in window):
             self.radius[row] += RADIUS_STEP
+            self.within[row] = self._count_within(row)
             window.clear()
 
     def completed_rows(self) -> int:

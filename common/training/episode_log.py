@@ -44,7 +44,7 @@ class EpisodeLog:
     def tasks_seen(self) -> int:
         """Tasks with an episode in their window: under a start curriculum, those whose starts cover the scene."""
         with self.lock:
-            return sum(1 for window in self.by_task.values() if window)
+            return len(self.by_task)  # a task's window exists once an episode was added to it
 
     def per_task(self) -> PerTask:
         with self.lock:
