@@ -367,7 +367,7 @@ class Actor:
     def encode_update(self, keys: Keys, rollout) -> bytes:
         """What this actor pushes for one rollout: its gradients, or the rollout itself."""
         if self.mode == GRADIENTS:
-            update = compute_update(self.net, rollout, self.env.feature_table, self.config, self.beta)
+            update = compute_update(self.net, rollout, self.collector.table, self.config, self.beta)
             named = {
                 name: for_the_wire(g, self.config.wire_precision)
                 for (name, _), g in zip(self.net.named_parameters(), update.grads)

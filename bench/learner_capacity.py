@@ -173,7 +173,7 @@ def build_update(
     collector = RolloutCollector(env, net, config, device, seed=config.seed, on_episode=lambda episode: None)
     rollout = collector.collect(weights.version)
     if mode == GRADIENTS:
-        update = compute_update(net, rollout, env.feature_table, config, weights.beta)
+        update = compute_update(net, rollout, collector.table, config, weights.beta)
         grads = {
             name: for_the_wire(g, config.wire_precision)
             for (name, _), g in zip(net.named_parameters(), update.grads)

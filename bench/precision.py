@@ -42,7 +42,7 @@ def measure(precision: str, args: argparse.Namespace, scenes, tasks) -> dict[str
     return {
         "acting (one rollout)": best_ms(collector.collect, args.repeats),
         "learning step (loss, gradients, clipping)": best_ms(
-            lambda: compute_update(net, rollout, env.feature_table, config), args.repeats
+            lambda: compute_update(net, rollout, collector.table, config), args.repeats
         ),
     }
 

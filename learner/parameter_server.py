@@ -51,7 +51,7 @@ from common.run_folder import write_json_atomically
 from common.scenes.format import load_scene, scene_paths
 from common.training.config import GRADIENTS, ROLLOUTS, LearnerSpec, training_tasks
 from common.training.precision import for_the_wire
-from common.training.rollout import Rollout, Update
+from common.training.rollout import Rollout, Update, input_table
 from common.training.state import TrainingState
 from common.wire.identity import load_ca, verify
 from common.wire.keys import Keys
@@ -168,7 +168,8 @@ class ParameterServer(TrainingState):
         table_env = VectorNavigationEnv(
             self.scenes, self.tasks[:1], history=self.config.history, input_tables=self.input_tables
         )
-        self.feature_table, self.num_states = table_env.feature_table, int(table_env.offsets[-1])
+        self.num_states, self.feature_dim = int(table_env.offsets[-1]), table_env.feature_table.shape[1]
+        self.input_table = input_table(table_env.feature_table, self.config.precision, self.device)
         cfg = self.config
         self.fleet = Fleet(
             cfg.max_policy_lag, cfg.t_max, cfg.max_updates_in_flight, cfg.max_episode_steps, cfg.mode, cfg.actor_envs
@@ -330,7 +331,7 @@ class ParameterServer(TrainingState):
 
     def _admit_rollout(self, key: str, payload: bytes) -> Rollout | None:
         message = decode_rollout(
-            payload, self.keys.run, self.num_states, len(self.scenes), self.config.history, self.feature_table.shape[1]
+            payload, self.keys.run, self.num_states, len(self.scenes), self.config.history, self.feature_dim
         )
         self._check_sender(message.actor, key)
         if message.rollout.rewards.size and np.abs(message.rollout.rewards).max() > TRAINING_REWARD_BOUND:
@@ -353,7 +354,7 @@ class ParameterServer(TrainingState):
             by_length[(r.actions.shape[0], r.by_reference)].append(r)
         for group in by_length.values():
             joined = Rollout.concatenate(group)
-            self.learn(local, joined, self.feature_table, self.config.vtrace)
+            self.learn(local, joined, self.input_table, self.config.vtrace)
             self.fleet.count_applied(joined.frames, verified=True)
 
     # --- weights -------------------------------------------------------------------------------------

@@ -242,22 +242,62 @@ def test_bfloat16_gradients_point_where_float32_gradients_do(agent, tiny_dir):
     from common.env.vector import VectorNavigationEnv
     from common.scenes.format import load_scene
     from common.training.config import load_config
-    from common.training.rollout import RolloutCollector, compute_update
+    from common.training.rollout import RolloutCollector, compute_update, input_table
 
+    cpu = torch.device("cpu")
     scenes = [load_scene(p) for p in sorted(tiny_dir.glob("*.h5"))]
     tasks = [(0, g) for g in scenes[0].training_goals]
     configs = {p: load_config(None, {"agent": agent, "history": 1, "precision": p}) for p in ("fp32", "bf16")}
     torch.manual_seed(0)
     net = build_network(agent, scenes[0].feature_dim, 1, 1)
     env = VectorNavigationEnv(scenes, [tasks[k % len(tasks)] for k in range(16)], history=1)
-    rollout = RolloutCollector(env, net, configs["fp32"], torch.device("cpu"), 0, lambda episode: None).collect()
+    rollout = RolloutCollector(env, net, configs["fp32"], cpu, 0, lambda episode: None).collect()
     updates = {}
     for precision, config in configs.items():
         torch.manual_seed(1)  # vusfa samples its goal code: the same noise in both
-        updates[precision] = compute_update(net, rollout, env.feature_table, config)
+        updates[precision] = compute_update(net, rollout, input_table(env.feature_table, precision, cpu), config)
     for (name, _), exact, rounded in zip(net.named_parameters(), updates["fp32"].grads, updates["bf16"].grads):
         assert (exact is None) == (rounded is None), name
         if exact is not None and exact.norm() > 1e-6:
             cosine = torch.nn.functional.cosine_similarity(exact.flatten(), rounded.flatten(), dim=0)
             assert cosine > 0.99, (name, float(cosine))
     assert updates["fp32"].losses.keys() == updates["bf16"].losses.keys()
+
+
+@pytest.mark.parametrize("agent", ["usf", "vusfa"])
+@pytest.mark.parametrize("time_limit_terminal", [True, False])
+def test_the_successor_targets_read_the_state_after_each_step(agent, time_limit_terminal, tiny_dir):
+    """The outputs the SF returns and the time-limit bootstrap read, reused from the rollout's own forward pass
+    where an episode went on, equal a forward pass over every next state, ended episodes' final states included."""
+    from common.env.vector import VectorNavigationEnv
+    from common.scenes.format import load_scene
+    from common.training.config import load_config
+    from common.training.rollout import RolloutCollector, _after_each_step, _observations
+
+    cpu = torch.device("cpu")
+    scenes = [load_scene(p) for p in sorted(tiny_dir.glob("*.h5"))]
+    tasks = [(0, g) for g in scenes[0].training_goals]
+    config = load_config(None, {"agent": agent, "history": 2, "precision": "fp32", "t_max": 6})
+    torch.manual_seed(0)
+    net = build_network(agent, scenes[0].feature_dim, 2, 1).eval()  # vusfa: the goal mean, no sampled noise
+    env = VectorNavigationEnv(
+        scenes, [tasks[k % len(tasks)] for k in range(8)], history=2, max_episode_steps=3,
+        time_limit_terminal=time_limit_terminal,
+    )  # fmt: skip
+    collector = RolloutCollector(env, net, config, cpu, 0, lambda episode: None)
+    collector.collect()
+    rollout = collector.collect()  # starts mid-episode, and episodes end within it
+    assert (rollout.terminated | rollout.truncated).any() and not (rollout.terminated | rollout.truncated).all()
+    table, steps = collector.table, rollout.actions.shape[0]
+    scenes_per_step = torch.as_tensor(rollout.scene_index).repeat(steps)
+    with torch.no_grad():
+        goal_code = tuple(c.repeat(steps, 1) for c in net.encode_goal(_observations(rollout.goals, table, cpu)))
+        out = net(_observations(rollout.states, table, cpu).flatten(0, 1), None, scenes_per_step, goal_code)
+        boot = net(
+            _observations(rollout.last_states, table, cpu), None, torch.as_tensor(rollout.scene_index),
+            tuple(c[: rollout.goals.shape[0]] for c in goal_code),
+        )  # fmt: skip
+        reused = _after_each_step(net, rollout, out, boot, table, scenes_per_step, goal_code)
+        direct = net(_observations(rollout.next_states, table, cpu).flatten(0, 1), None, scenes_per_step, goal_code)
+    for name in ("value", "psi", "phi"):
+        torch.testing.assert_close(getattr(reused, name), getattr(direct, name), rtol=1e-5, atol=1e-5, msg=name)

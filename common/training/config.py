@@ -39,11 +39,13 @@ class TrainConfig:
     pretrained: str = ""  # usf-ma, usf-hybrid: the file `usfnav pretrain` wrote
     info_budget: float = 0.2  # I_c
     beta_step: float = 1e-6  # alpha_beta of the dual ascent
-    # one worker stepping 128 tasks at once (batched acting, one gradient over t_max x 128 frames) reached
-    # 1.5x on the tiny preset 2.4x sooner than 32 tasks, in as many frames (docs/agents.md); the reference
-    # design (batch-1 acting, a Hogwild thread per task) is deploy/configs/reference.toml
+    # one worker stepping 256 tasks at once (batched acting, one gradient over t_max x 256 frames): 128 tasks
+    # reached 1.5x on the tiny preset 2.4x sooner than 32, in as many frames, and 256 keep the matrix units
+    # busy enough for 0.78 of this machine's bfloat16 bound, against 0.53 at 128 (docs/agents.md,
+    # docs/benchmarks.md); the reference design (batch-1 acting, a Hogwild thread per task) is
+    # deploy/configs/reference.toml
     workers: int = 1  # Hogwild threads
-    envs_per_worker: int = 128  # tasks each worker steps at once; 1: the reference design's batch-1 acting
+    envs_per_worker: int = 256  # tasks each worker steps at once; 1: the reference design's batch-1 acting
     tasks_per_worker: int = 0  # 0: every worker runs every task; 1: the reference's one task per worker
     max_episode_steps: int = 5000
     time_limit_terminal: bool = True

@@ -67,7 +67,7 @@ class HogwildTrainer(TrainingState):
             collector.on_step = tracer.step
         while not self.stop.is_set():
             self.sync(local)
-            self.learn(local, collector.collect(self.updates), env.feature_table)
+            self.learn(local, collector.collect(self.updates), collector.table)
 
     def run(self) -> dict:
         """Train until the frame budget, the time limit, the target or Ctrl-C; returns the summary."""

@@ -7,7 +7,8 @@ learner takes the same learning step on it.
 
 A rollout holds state *ids* (indices into the feature table built from the scene files), so it can travel
 by reference: the learner loads the same scenes and looks the features up itself. A rollout that carries
-feature vectors instead (by value) is accepted everywhere too.
+feature vectors instead (by value) is accepted everywhere too. Ids are looked up in an `input_table`: the
+feature table as a tensor on the network's device, in the number format its matrix products read.
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ from common.agents.optim import clip_per_tensor
 from common.env.episodes import Episode
 from common.env.vector import VectorNavigationEnv
 from common.training.config import TrainConfig
-from common.training.precision import compute
+from common.training.precision import compute, uses_bf16
 
 EpisodeCallback = Callable[[Episode], None]
 # (actions, the env's step info, done, policy version): what a tracer sees after every step
@@ -92,6 +93,22 @@ class Rollout:
         return Rollout(**fields, version=min(r.version for r in rollouts))
 
 
+def input_table(feature_table: np.ndarray, precision: str, device: torch.device) -> torch.Tensor:
+    """The (S, D) feature table as the networks read it: on their device, and in bfloat16 where autocast would
+    round every input to bfloat16 anyway. Looking rows up there moves half the bytes of float32 and skips
+    autocast's cast of each batch (docs/benchmarks.md)."""
+    dtype = torch.bfloat16 if uses_bf16(precision, device) else torch.float32
+    return torch.as_tensor(feature_table).to(device=device, dtype=dtype)
+
+
+def _observations(array: np.ndarray, table: torch.Tensor | None, device: torch.device) -> torch.Tensor:
+    """Ids (..., H) looked up in `table` as (..., H, D); feature vectors (by value) as they are."""
+    if np.issubdtype(array.dtype, np.integer):
+        ids = torch.as_tensor(array, device=table.device).flatten()
+        return table.index_select(0, ids).view(*array.shape, table.shape[1])
+    return torch.as_tensor(array, device=device)
+
+
 class RolloutCollector:
     """Acts with `net` in `env` for t_max steps at a time; reports every finished episode."""
 
@@ -108,9 +125,10 @@ class RolloutCollector:
         self.on_episode = on_episode
         self.on_step: StepCallback | None = None  # set by a tracer, once the env has been reset here
         self.rng = torch.Generator().manual_seed(seed)
+        self.table = input_table(env.feature_table, config.precision, device)
         self.ids, info = env.reset(seed=seed)
         self.goal_ids = env.goal_ids()
-        self.goal = torch.from_numpy(env.features(self.goal_ids)).to(device)
+        self.goal = _observations(self.goal_ids, self.table, device)
         self.scene = torch.from_numpy(env.scene_index).to(device)
         self.max_value = np.full(env.num_envs, -np.inf)
 
@@ -125,7 +143,7 @@ class RolloutCollector:
         states, actions, rewards, terminated, truncated, next_states, logits = [], [], [], [], [], [], []
         goal_code = self.net.encode_goal(self.goal)
         for _ in range(self.config.t_max):
-            out = self.net(torch.from_numpy(env.features(self.ids)).to(self.device), None, self.scene, goal_code)
+            out = self.net(_observations(self.ids, self.table, self.device), None, self.scene, goal_code)
             step_logits = out.logits.float().cpu()
             action = torch.multinomial(torch.softmax(step_logits, dim=1), 1, generator=self.rng).squeeze(1).numpy()
             self.max_value = np.maximum(self.max_value, out.value.float().cpu().numpy())
@@ -184,22 +202,53 @@ def _float32(out: AgentOutput) -> AgentOutput:
     return AgentOutput(*(None if t is None else t.float() for t in out))
 
 
-def _observations(array: np.ndarray, feature_table: np.ndarray | None, device: torch.device) -> torch.Tensor:
-    if np.issubdtype(array.dtype, np.integer):
-        array = feature_table[array]
-    return torch.as_tensor(array, device=device)
+def _after_each_step(
+    net: torch.nn.Module,
+    rollout: Rollout,
+    out: AgentOutput,
+    boot: AgentOutput,
+    table: torch.Tensor | None,
+    scenes: torch.Tensor,
+    every_step: tuple[torch.Tensor, ...],
+) -> AgentOutput:
+    """The (detached) outputs for the state after each of the T x B steps. Where an episode went on, that state
+    is the one the next step acted from (after the last step, the bootstrap state), whose outputs are already
+    computed; only the final states of ended episodes need a forward pass of their own. That saves a whole
+    forward pass over the rollout for every successor-feature agent."""
+    steps, envs = rollout.actions.shape
+
+    def shifted(now: torch.Tensor | None, last: torch.Tensor | None) -> torch.Tensor | None:
+        if now is None or now.dim() == 0:  # absent, or a batch-wide scalar such as the KL
+            return None
+        now = now.detach().view(steps, envs, *now.shape[1:])
+        return torch.cat([now[1:], last.detach()[None]]).flatten(0, 1)
+
+    after = AgentOutput(*(shifted(now, last) for now, last in zip(out, boot)))
+    ended = np.flatnonzero(rollout.terminated | rollout.truncated)  # (T, B) flattened as the batch is
+    if len(ended):
+        rows = torch.as_tensor(ended, device=scenes.device)
+        finals = rollout.next_states.reshape(steps * envs, *rollout.next_states.shape[2:])[ended]
+        with torch.no_grad():
+            theirs = _float32(
+                net(_observations(finals, table, scenes.device), None, scenes[rows], tuple(c[rows] for c in every_step))
+            )
+        for mine, their in zip(after, theirs):
+            if mine is not None:
+                mine[rows] = their
+    return after
 
 
 def rollout_loss(
     net: torch.nn.Module,
     rollout: Rollout,
-    feature_table: np.ndarray | None,
+    table: torch.Tensor | None,
     config: TrainConfig,
     beta: float = 0.0,
     vtrace: bool = False,
 ) -> LossTerms:
     """The agent's loss on one rollout (thesis sections 4.1 and 5.2): n-step or V-trace returns, SF returns,
-    and the time-limit bootstrap from the state an episode was cut in."""
+    and the time-limit bootstrap from the state an episode was cut in. `table` is the `input_table` the
+    rollout's ids index (None for a rollout by value)."""
     agent = config.agent_spec
     device = next(net.parameters()).device
     steps, envs = rollout.actions.shape
@@ -212,17 +261,13 @@ def rollout_loss(
     successor = agent.successor_features
     with compute(config.precision, device):
         # each env's goal is encoded once, and its code serves all T steps (its gradient sums over them)
-        goal_code = net.encode_goal(_observations(rollout.goals, feature_table, device))
+        goal_code = net.encode_goal(_observations(rollout.goals, table, device))
         every_step = tuple(c.repeat(steps, *([1] * (c.dim() - 1))) for c in goal_code)
         with torch.no_grad():
-            boot = net(_observations(rollout.last_states, feature_table, device), None, scene, _detached(goal_code))
-            if successor or cut.any():  # phi of every next state, or values where an episode was cut
-                next_states = _observations(rollout.next_states, feature_table, device).flatten(0, 1)
-                nxt = _float32(net(next_states, None, scenes, _detached(every_step)))
-            boot = _float32(boot)
-        out = _float32(
-            net(_observations(rollout.states, feature_table, device).flatten(0, 1), None, scenes, every_step)
-        )
+            boot = _float32(net(_observations(rollout.last_states, table, device), None, scene, _detached(goal_code)))
+        out = _float32(net(_observations(rollout.states, table, device).flatten(0, 1), None, scenes, every_step))
+        if successor or cut.any():  # phi of every next state, or values where an episode was cut
+            nxt = _after_each_step(net, rollout, out, boot, table, scenes, _detached(every_step))
     if cut.any():  # a time-limit truncation is not a terminal: bootstrap from the state it stopped in
         rewards = rewards + gamma * cut * nxt.value.view(steps, envs)
     ended = done | cut
@@ -273,14 +318,14 @@ class Update:
 def compute_update(
     net: torch.nn.Module,
     rollout: Rollout,
-    feature_table: np.ndarray | None,
+    table: torch.Tensor | None,
     config: TrainConfig,
     beta: float = 0.0,
     vtrace: bool = False,
 ) -> Update:
     """Per-tensor clipped gradients of `rollout_loss` with respect to `net`'s parameters (None where a
     parameter took no part, such as another scene's branch)."""
-    loss = rollout_loss(net, rollout, feature_table, config, beta, vtrace)
+    loss = rollout_loss(net, rollout, table, config, beta, vtrace)
     net.zero_grad(set_to_none=True)
     loss.total.backward()
     grads = clip_per_tensor([p.grad for p in net.parameters()], config.grad_clip)

@@ -131,12 +131,10 @@ class TrainingState:
             for mine, shared in zip(local.parameters(), self.net.parameters()):
                 mine.copy_(shared)
 
-    def learn(
-        self, local: torch.nn.Module, rollout: Rollout, feature_table: np.ndarray | None, vtrace: bool = False
-    ) -> int:
+    def learn(self, local: torch.nn.Module, rollout: Rollout, table: torch.Tensor | None, vtrace: bool = False) -> int:
         """One learning step from one rollout, as the trainer's workers and the learner's appliers take it:
         the gradients of `local` (synced before) on the rollout, applied to the shared parameters."""
-        update = compute_update(local, rollout, feature_table, self.config, self.beta, vtrace)
+        update = compute_update(local, rollout, table, self.config, self.beta, vtrace)
         return self.apply_update(update)
 
     # --- telemetry: the dashboard's recording and metrics.jsonl ----------------------------------
