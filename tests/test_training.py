@@ -245,3 +245,28 @@ def test_a_start_curriculum_is_logged_but_not_counted_toward_the_target(tiny_dir
         assert task["episodes"] == len(own)
         if own:
             assert task["mean_length_last_100"] == pytest.approx(sum(e["length"] for e in own) / len(own))
+
+
+def test_a_resumed_run_keeps_each_goals_start_curriculum_radius(tiny_dir, tmp_path):
+    run = tmp_path / "run"
+    settings = [*FAST, "--set", "start_curriculum=true", "--set", "max_episode_steps=200"]
+    first = usfnav(
+        "train", "--agent", "zhu", "--scenes", str(tiny_dir), "--frames", "3000", "--out", str(run), *settings
+    )
+    assert first.returncode == 0, first.stderr
+    checkpoint = torch.load(run / "checkpoint.pt", weights_only=True)
+    saved = {(scene, goal): radius for scene, goal, radius in checkpoint["curriculum"]}
+    assert sorted(saved) == sorted((s, g) for s, g in checkpoint["tasks"])
+    assert all(radius >= FIRST_RADIUS for radius in saved.values())
+    # as if the run had widened every goal's radius past its farthest start before it stopped
+    checkpoint["curriculum"] = [[scene, goal, 1000] for scene, goal in saved]
+    torch.save(checkpoint, run / "checkpoint.pt")
+    logged = len(episode_rows(run))
+    resumed = usfnav(
+        "train", "--agent", "zhu", "--scenes", str(tiny_dir), "--frames", "5000", "--out", str(run), "--resume",
+        *settings,
+    )  # fmt: skip
+    assert resumed.returncode == 0, resumed.stderr
+    after = [row for row in episode_rows(run)[logged:] if row["kind"] == "episode"]
+    assert after and not any(e["curriculum"] for e in after)  # not back at radius 2: the run's own starts
+    assert {radius for _, _, radius in torch.load(run / "checkpoint.pt", weights_only=True)["curriculum"]} == {1000}

@@ -59,5 +59,12 @@ class StartCurriculum:
             self.within[row] = self._count_within(row)
             window.clear()
 
+    def widen_to(self, row: int, radius: int) -> None:
+        """Resume a row at a radius it reached before (a checkpoint's): never narrower than it is now."""
+        if radius > self.radius[row]:
+            self.radius[row] = radius
+            self.within[row] = self._count_within(row)
+            self.windows[row].clear()
+
     def completed_rows(self) -> int:
         return sum(self.complete(row) for row in range(len(self.radius)))

@@ -189,6 +189,21 @@ class VectorNavigationEnv:
         info.update(ended)
         return self.history_ids.copy(), rewards, terminated, truncated, info
 
+    # --- the start curriculum across restarts --------------------------------------------------
+    def curriculum_radii(self) -> dict[tuple[int, int], int]:
+        """Each task's start radius ({} without a curriculum), for a checkpoint."""
+        if self.curriculum is None:
+            return {}
+        return {self.tasks[i]: self.curriculum.radius[self.task_row[i]] for i in range(self.num_envs)}
+
+    def resume_curriculum(self, radii: dict[tuple[int, int], int]) -> None:
+        """Widen each task's radius to the one saved for it; episodes already under way keep their starts."""
+        if self.curriculum is None:
+            return
+        for i, task in enumerate(self.tasks):
+            if task in radii:
+                self.curriculum.widen_to(self.task_row[i], radii[task])
+
     # --- what models and experts need ----------------------------------------------------------
     def features(self, ids: np.ndarray) -> np.ndarray:
         """Feature vectors for global state ids of any shape: (..., D) float32."""

@@ -23,16 +23,28 @@ from common.training.state import TrainingState
 class HogwildTrainer(TrainingState):
     errors: list[BaseException]
     interrupted = False
+    envs: list[VectorNavigationEnv]  # each worker's, once it has made it
+
+    def curriculum_radii(self) -> dict[tuple[int, int], int]:
+        """Workers that share a task each widen its radius on their own episodes: the widest is saved (and none
+        narrower than the radius resumed from)."""
+        radii = dict(self.resumed_radii)
+        for env in list(self.envs):
+            for task, radius in env.curriculum_radii().items():
+                radii[task] = max(radius, radii.get(task, 0))
+        return radii
 
     def worker_tasks(self, index: int) -> list[tuple[int, int]]:
+        """The tasks of worker `index`'s envs. Without tasks_per_worker, the workers deal the run's tasks out in
+        turn, so that every task has an env even when one worker has fewer envs than there are tasks."""
         cfg = self.config
         if cfg.tasks_per_worker:
             mine = [
                 self.tasks[(index * cfg.tasks_per_worker + k) % len(self.tasks)] for k in range(cfg.tasks_per_worker)
             ]
-        else:
-            mine = self.tasks
-        return [mine[k % len(mine)] for k in range(max(cfg.envs_per_worker, 1))]
+            return [mine[k % len(mine)] for k in range(max(cfg.envs_per_worker, 1))]
+        envs = max(cfg.envs_per_worker, 1)
+        return [self.tasks[(index * envs + k) % len(self.tasks)] for k in range(envs)]
 
     def run_worker(self, index: int) -> None:
         try:
@@ -55,6 +67,8 @@ class HogwildTrainer(TrainingState):
             input_tables=self.input_tables,
             start_curriculum=cfg.start_curriculum,
         )
+        env.resume_curriculum(self.resumed_radii)
+        self.envs.append(env)
         # a lone worker acts and learns on the shared parameters themselves: a copy would only cost time
         local = self.net if cfg.workers == 1 else copy.deepcopy(self.net)
         local.train()
@@ -72,7 +86,7 @@ class HogwildTrainer(TrainingState):
     def run(self) -> dict:
         """Train until the frame budget, the time limit, the target or Ctrl-C; returns the summary."""
         cfg = self.config
-        self.errors = []
+        self.errors, self.envs = [], []
         self.begin(self.folder.default_run_name, "127.0.0.1")
         torch.set_num_threads(max(1, (torch.get_num_threads() or 1) // cfg.workers))
         start_frames, start = self.frames, time.perf_counter()

@@ -94,6 +94,8 @@ class TrainingState:
         # set to a list to keep (frames, length, shortest) per episode
         self.curve: list[tuple[int, int, int]] | None = None
         self.telemetry: RunTelemetry | None = None
+        # each task's start-curriculum radius from the checkpoint resumed (start_curriculum only)
+        self.resumed_radii: dict[tuple[int, int], int] = {}
         if resume:
             self.restore(self.folder.checkpoint)
 
@@ -182,6 +184,10 @@ class TrainingState:
         self.telemetry.scalars(self.metrics(fps, ups, seconds), self.times())
 
     # --- checkpoints ---------------------------------------------------------------------------
+    def curriculum_radii(self) -> dict[tuple[int, int], int]:
+        """Each task's start radius, where this trainer's own environments keep a curriculum."""
+        return {}
+
     def state(self) -> dict:
         return {
             "agent": self.config.agent,
@@ -195,6 +201,7 @@ class TrainingState:
             "config": self.config.to_dict(),
             "scenes": [{"name": s.name, "content_hash": s.content_hash, "states": s.num_states} for s in self.scenes],
             "tasks": [list(t) for t in self.tasks],
+            "curriculum": [[scene, goal, radius] for (scene, goal), radius in self.curriculum_radii().items()],
         }
 
     def restore(self, path: Path) -> None:
@@ -221,8 +228,14 @@ class TrainingState:
         broken = next((name for name, t in tensors.items() if not torch.isfinite(t).all()), None)
         if broken is not None or not math.isfinite(state["beta"]):
             raise ValueError(f"{path} holds NaN or infinity (in {broken or 'beta'}): resume from an earlier checkpoint")
+        radii = state.get("curriculum", [])  # checkpoints before radii were saved have none
+        if not isinstance(radii, list) or not all(
+            isinstance(r, list) and len(r) == 3 and all(type(v) is int and v >= 0 for v in r) for r in radii
+        ):
+            raise ValueError(f"{path}: its start-curriculum radii are not (scene, goal, radius) counts")
         self.beta, self.frames, self.updates = state["beta"], counts["frames"], counts["updates"]
         self.version_base = version - self.updates
+        self.resumed_radii = {(scene, goal): radius for scene, goal, radius in radii}
 
     def checkpoint(self) -> Path:
         return save_checkpoint(self.folder.checkpoint, self.state())
