@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Reproduces docs/results.md.
 #   bash docs/results/reproduce.sh converged        (the four agents with the opt-in start curriculum, seed 0,
-#                                                     each until 1.5x on all 20 goals or 58 minutes, then the report)
+#                                                     each until 1.5x on all 20 goals or 58 minutes, then the report;
+#                                                     about an hour with JOBS=2, then the report, about 40 minutes)
 # The earlier 500,000-frame budget without learning (docs/results/budget-500k/): zhu, usf, sfdp and vusfa
 # with deploy/configs/thesis-reproduction.toml and 3 seeds each, then every run evaluated.
 #   bash docs/results/reproduce.sh [train|evaluate|all]     (JOBS=2 runs at a time, one per core)
@@ -40,14 +41,15 @@ if [ "$STAGE" = evaluate ] || [ "$STAGE" = all ]; then
 fi
 
 if [ "$STAGE" = converged ]; then
-  # time to learn with deploy/configs/start-curriculum.toml's settings, lr annealed over 20 M frames
+  # time to learn with deploy/configs/start-curriculum.toml's settings: zhu as first measured (128 envs, lr
+  # annealed over 20 M frames), the others as rerun after the faster learning step (256 envs, 30 M frames)
   mkdir -p runs/ttl
-  for agent in zhu vusfa usf sfdp; do echo "$agent"; done |
-    xargs -P "$JOBS" -L 1 sh -c 'out="runs/ttl/thesis-$1-curriculum"; [ -f "$out/time_to_learn.json" ] ||
+  printf '%s\n' "vusfa -256 256 30000000" "sfdp -256 256 30000000" "usf -256 256 30000000" "zhu '' 128 20000000" |
+    xargs -P "$JOBS" -L 1 sh -c 'out="runs/ttl/thesis-$1-curriculum$2"; [ -f "$out/time_to_learn.json" ] ||
       python bench/time_to_learn.py --scenes "$0" --agent "$1" --minutes 58 --set standardize_inputs=true \
-        --set start_curriculum=true --set lr=0.002 --set frames=20000000 --set lr_anneal_frames=20000000 \
-        --set dashboard=false --set status_seconds=60 --out "$out" > "$out.log" 2>&1' "$SCENES"
-  usfnav report runs/ttl/thesis-{zhu,usf,sfdp,vusfa}-curriculum/checkpoint.pt --scenes "$SCENES" \
+        --set start_curriculum=true --set lr=0.002 --set envs_per_worker="$3" --set frames="$4" \
+        --set lr_anneal_frames="$4" --set dashboard=false --set status_seconds=60 --out "$out" > "$out.log" 2>&1' "$SCENES"
+  usfnav report runs/ttl/thesis-zhu-curriculum/checkpoint.pt runs/ttl/thesis-{usf,sfdp,vusfa}-curriculum-256/checkpoint.pt --scenes "$SCENES" \
     --out runs/thesis-curriculum-report --goals-per-scene 100 --finetune-frames 30000 --finetune-per-agent 1 --jobs "$JOBS"
   cp runs/thesis-curriculum-report/{report.md,zero_shot.png,finetune.png} docs/results/
 fi
