@@ -76,7 +76,7 @@ def launch_arguments(description: str) -> argparse.ArgumentParser:
     parser.add_argument("--agent", default="zhu")
     parser.add_argument("--seconds", type=float, default=60.0, help="training time per run")
     parser.add_argument("--actors", type=int, default=2, help="actor processes of the distributed runs")
-    parser.add_argument("--envs", type=int, default=16, help="envs per actor")
+    parser.add_argument("--envs", type=int, default=128, help="envs per actor (the default actor_envs)")
     return parser
 
 

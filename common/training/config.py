@@ -62,7 +62,10 @@ class TrainConfig:
     mode: str = GRADIENTS  # what actors push: one of ACTOR_MODES
     wire_precision: str = "bf16"  # weights and gradients on the wire: bf16 (half the bytes) or fp32; masters stay fp32
     vtrace: bool = True  # rollouts: V-trace off-policy correction of the learner's returns (rho_bar = c_bar = 1)
-    actor_envs: int = 32  # tasks each actor steps at once in its vector env (batched inference)
+    # tasks each actor steps at once in its vector env (batched inference); each update then carries 5 x 128
+    # frames, so the weights and gradients on the wire are spread over 8x the frames of 16 envs: 4,057 frames/s
+    # in gradient mode against 695 (docs/benchmarks.md)
+    actor_envs: int = 128
     max_policy_lag: int = 100  # updates computed from weights more than this many versions old are dropped
     weights_seconds: float = 0.05  # how often the learner publishes new weights (when they changed)
     max_updates_in_flight: int = 2  # an actor waits while this many of its updates are not yet consumed by the learner
