@@ -168,7 +168,7 @@ class ParameterServer(TrainingState):
         table_env = VectorNavigationEnv(
             self.scenes, self.tasks[:1], history=self.config.history, input_tables=self.input_tables
         )
-        self.num_states, self.feature_dim = int(table_env.offsets[-1]), table_env.feature_table.shape[1]
+        self.num_states = int(table_env.offsets[-1])
         self.input_table = input_table(table_env.feature_table, self.config.precision, self.device)
         cfg = self.config
         self.fleet = Fleet(
@@ -331,7 +331,7 @@ class ParameterServer(TrainingState):
 
     def _admit_rollout(self, key: str, payload: bytes) -> Rollout | None:
         message = decode_rollout(
-            payload, self.keys.run, self.num_states, len(self.scenes), self.config.history, self.feature_dim
+            payload, self.keys.run, self.num_states, len(self.scenes), self.config.history, self.input_table.shape[1]
         )
         self._check_sender(message.actor, key)
         if message.rollout.rewards.size and np.abs(message.rollout.rewards).max() > TRAINING_REWARD_BOUND:

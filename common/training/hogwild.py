@@ -37,13 +37,12 @@ class HogwildTrainer(TrainingState):
     def worker_tasks(self, index: int) -> list[tuple[int, int]]:
         """The tasks of worker `index`'s envs. Without tasks_per_worker, the workers deal the run's tasks out in
         turn, so that every task has an env even when one worker has fewer envs than there are tasks."""
-        cfg = self.config
+        cfg, envs = self.config, self.config.envs_per_worker  # the config holds it at 1 or more
         if cfg.tasks_per_worker:
             mine = [
                 self.tasks[(index * cfg.tasks_per_worker + k) % len(self.tasks)] for k in range(cfg.tasks_per_worker)
             ]
-            return [mine[k % len(mine)] for k in range(max(cfg.envs_per_worker, 1))]
-        envs = max(cfg.envs_per_worker, 1)
+            return [mine[k % len(mine)] for k in range(envs)]
         return [self.tasks[(index * envs + k) % len(self.tasks)] for k in range(envs)]
 
     def run_worker(self, index: int) -> None:
