@@ -1,18 +1,24 @@
 """`usfnav launch`: a learner and N actor processes on this machine, started with spawn.
 
 Zenoh sessions do not survive a fork, so children are spawned. Ctrl-C reaches every child of the
-terminal's process group; each of them finishes cleanly (the learner writes its checkpoint and
+terminal's process group; SIGTERM to the launcher alone (a scheduler, `timeout`, `kill PID`) is passed on
+to each child. Either way each of them finishes cleanly (the learner writes its checkpoint and
 summary.json), and the launcher reaps every child it started, escalating to SIGTERM and SIGKILL only
 for one that does not exit in time.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import logging
 import multiprocessing
+import os
+import signal
+import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 from actor.worker import run_actor
@@ -36,6 +42,25 @@ def reap(process: multiprocessing.Process, seconds: float) -> None:
     if process.is_alive():
         process.kill()
         process.join()
+
+
+@contextlib.contextmanager
+def signals_end_the_run() -> Iterator[None]:
+    """Within it, SIGTERM, and SIGINT even where a shell started the launcher with it ignored (a background
+    job), end the run as Ctrl-C does; without this a SIGTERM killed the launcher and left its children running."""
+
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt
+
+    if threading.current_thread() is not threading.main_thread():  # handlers can only be set there
+        yield
+        return
+    previous = {number: signal.signal(number, interrupt) for number in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        yield
+    finally:
+        for number, handler in previous.items():
+            signal.signal(number, handler)
 
 
 def open_dashboard(out: Path, learner: multiprocessing.Process):
@@ -113,23 +138,27 @@ def launch(spec: LearnerSpec, actors: int, dashboard: bool = False, secure: bool
         f"{config.mode} mode; run folder {spec.out}"
     )
     started = time.perf_counter()
-    learner.start()
-    for process in fleet:
-        process.start()
-    viewer = open_dashboard(spec.out, learner) if dashboard else None
-    try:
+    with signals_end_the_run():
+        learner.start()
+        for process in fleet:
+            process.start()
+        viewer = open_dashboard(spec.out, learner) if dashboard else None
         try:
-            learner.join()
-        except KeyboardInterrupt:
-            LOG.info("launch: interrupted; waiting for the learner to save its checkpoint and summary")
-            learner.join(REAP_SECONDS)
-    finally:
-        for process in (learner, *fleet):
-            reap(process, REAP_SECONDS)
-        if viewer is not None and not has_display():
-            stop_process(viewer)  # the web viewer's server; a browser tab keeps what it has shown
-        if viewer is not None:
-            LOG.info(f"launch: the run's recording stays in {spec.out}; reopen it with usfnav dashboard {spec.out}")
+            try:
+                learner.join()
+            except KeyboardInterrupt:
+                LOG.info("launch: interrupted; waiting for the learner to save its checkpoint and summary")
+                for process in (learner, *fleet):  # a SIGTERM reached the launcher alone; each child handles it
+                    if process.is_alive():
+                        os.kill(process.pid, signal.SIGTERM)
+                learner.join(REAP_SECONDS)
+        finally:
+            for process in (learner, *fleet):
+                reap(process, REAP_SECONDS)
+            if viewer is not None and not has_display():
+                stop_process(viewer)  # the web viewer's server; a browser tab keeps what it has shown
+            if viewer is not None:
+                LOG.info(f"launch: the run's recording stays in {spec.out}; reopen it with usfnav dashboard {spec.out}")
     if learner.exitcode != 0 or not folder.summary.is_file():
         raise RuntimeError(
             f"the learner exited with code {learner.exitcode} after {time.perf_counter() - started:.0f} s; see its "

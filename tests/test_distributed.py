@@ -303,7 +303,9 @@ def test_bad_messages_are_rejected_counted_and_never_applied(tiny_dir, tmp_path,
         observer.close()
 
 
-def test_ctrl_c_stops_launch_cleanly_and_reaps_every_child(tiny_dir, tmp_path, processes):
+# Ctrl-C in a terminal signals the whole process group; a scheduler, `timeout` or `kill PID` the launcher alone
+@pytest.mark.parametrize("stop", ["ctrl-c", "sigterm"])
+def test_ctrl_c_or_sigterm_stops_launch_cleanly_and_reaps_every_child(stop, tiny_dir, tmp_path, processes):
     run = tmp_path / "run"
     launch = processes.start(
         "launch", "launch", "--scenes", str(tiny_dir), "--out", str(run), "--actors", "2", "--minutes", "5", *FAST
@@ -319,12 +321,15 @@ def test_ctrl_c_stops_launch_cleanly_and_reaps_every_child(tiny_dir, tmp_path, p
     finally:
         observer.close()
     pids = [ready["pid"], *(a["pid"] for a in status.actors.values())]
-    os.killpg(launch.pid, signal.SIGINT)  # what Ctrl-C in a terminal does: the whole process group
+    if stop == "ctrl-c":
+        os.killpg(launch.pid, signal.SIGINT)
+    else:
+        launch.send_signal(signal.SIGTERM)
     assert launch.wait(timeout=90) == 0, output(launch)[-2000:]
     assert not any(alive(pid) for pid in pids)
     summary = json.loads((run / "summary.json").read_text())
     assert summary["updates"] >= status.updates and (run / "checkpoint.pt").is_file()
-    assert "SIGINT: finishing" in output(launch)
+    assert ("SIGINT" if stop == "ctrl-c" else "SIGTERM") + ": finishing" in output(launch)
 
 
 def test_actor_waits_for_a_learner_that_is_not_there_yet(tiny_dir, tmp_path, processes):
