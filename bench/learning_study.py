@@ -55,7 +55,7 @@ def describe(result: dict) -> str:
     if result["reached"]:
         return f"{result['frames']:,} frames, {wall}"
     worst = result["worst_ratio_at_end"]
-    far = f", the worst {worst:.0f}x" if worst else ""
+    far = f", the worst {worst:.2f}x" if worst else ""
     within = f"{result['goals_within_ratio']} of {result['goals']} goals"
     return f"not in {wall}: {within} at {result['frames']:,} frames{far}"
 

@@ -129,17 +129,17 @@ def main() -> None:
     summary = json.loads(folder.summary.read_text())
     rows = episode_rows(folder.path)
     curve = worst_goal_curve(rows, len(summary["tasks"]))
-    worst = curve["worst_ratio"]
     reached = bool(summary["reached_target"])
     seed = next((item.split("=", 1)[1] for item in args.set if item.startswith("seed=")), "0")
     mode = f"launch, {args.actors} actors" if args.launch else "train"
     title = f"{args.agent} (seed {seed}, {mode}): {'reached' if reached else 'not reached'} {args.ratio}x"
     png = plot(curve, len(summary["tasks"]), args.ratio, title, folder.path / "time_to_learn.png")
-    within = [  # a goal still under its start curriculum has no episodes of its own yet
-        t
-        for t in summary["tasks"]
-        if t["episodes"] and t["mean_length_last_100"] <= args.ratio * max(t["mean_shortest_last_100"], 1)
+    # the stopping rule's own windows (summary.json): the curve also holds the episodes that actors or workers
+    # finished after the run had stopped, which can move a window that had already met the target
+    ratios = [  # a goal still under its start curriculum has no episodes of its own yet
+        t["mean_length_last_100"] / max(t["mean_shortest_last_100"], 1) for t in summary["tasks"] if t["episodes"]
     ]
+    within = [r for r in ratios if r <= args.ratio]
     result = {
         "agent": args.agent,
         "seed": int(seed),
@@ -149,7 +149,7 @@ def main() -> None:
         "frames": summary["frames"],
         "wall_seconds": summary["wall_seconds"],
         "frames_per_second": summary["frames_per_second"],
-        "worst_ratio_at_end": worst[-1] if worst else None,
+        "worst_ratio_at_end": max(ratios) if ratios else None,
         "goals": len(summary["tasks"]),
         "goals_within_ratio": len(within),  # over each goal's last 100 episodes (fewer if it has fewer)
         "past_curriculum_at_frames": past_curriculum(rows),
@@ -157,7 +157,7 @@ def main() -> None:
     }
     write_json_atomically(folder.path / "time_to_learn.json", result)
     minutes, rest = divmod(summary["wall_seconds"], 60)
-    worst_note = f"the worst at {worst[-1]:.2f}x" if worst else "no curve: a goal has no episode from its own starts"
+    worst_note = f"the worst at {max(ratios):.2f}x" if ratios else "no goal has an episode from its own starts yet"
     print(
         f"time to learn: {args.agent}, seed {seed}, {mode}: {'reached' if reached else 'NOT reached'} {args.ratio}x "
         f"in {summary['frames']:,} frames, {int(minutes)} min {rest:.0f} s "

@@ -156,6 +156,7 @@ class ParameterServer(TrainingState):
 
     def __init__(self, spec: LearnerSpec, scenes: list, tasks: list[tuple[int, int]], scene_files: list[str]):
         super().__init__(spec.config, scenes, tasks, spec.out, resume=spec.resume)
+        self.initial_lr = self.config.initial_lr(stale_gradients=self.config.mode == GRADIENTS)
         self.keys = Keys(spec.run_name)
         self.listen = list(spec.listen)
         self.zenoh_base = spec.zenoh_config
@@ -559,8 +560,9 @@ class ParameterServer(TrainingState):
                 t.start()
             self._write_ready_file()
             self.log.info(
-                f"learner: run {self.keys.run} ({cfg.agent}, {len(self.tasks)} tasks) listening on "
-                f"{', '.join(self.listen)}, version {self.version}, incarnation {self.incarnation}"
+                f"learner: run {self.keys.run} ({cfg.agent}, {len(self.tasks)} tasks, {cfg.mode}, lr "
+                f"{self.initial_lr:g}) listening on {', '.join(self.listen)}, version {self.version}, incarnation "
+                f"{self.incarnation}"
             )
             start_frames, start = self.frames, time.perf_counter()
             try:

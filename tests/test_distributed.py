@@ -28,13 +28,12 @@ from tests.service import alive, connect_observer, output, read_json, usfnav, wa
 
 FAST = ["--set", "history=1", "--set", "status_seconds=1", "--set", "actor_envs=8"]
 # The agents issue's CI learning threshold (every training goal within 3x of its shortest path over its
-# last 100 episodes, history 1), with two actors of 32 envs each. Gradient mode runs at lr 0.001: at the
-# in-process tests' 0.002, a policy lag of about 3 versions (two actors) kept it from learning in 7
-# minutes. Rollout mode keeps 0.002 with V-trace, one applier and two rollouts per learner gradient.
-# Measured alone on the 2-core machine: 2 min and 1.3 min (docs/benchmarks.md).
+# last 100 episodes, history 1), with two actors of 32 envs each, at each mode's default learning rate:
+# 0.001 in gradient mode (at 0.002 a policy lag of about 3 versions kept it from learning in 7 minutes),
+# 0.002 in rollout mode, here with one applier and two rollouts per learner gradient.
 LEARNING = {
-    "gradients": ["--set", "lr=0.001"],
-    "rollouts": ["--set", "lr=0.002", "--set", "appliers=1", "--set", "learner_batch=2"],
+    "gradients": [],
+    "rollouts": ["--set", "appliers=1", "--set", "learner_batch=2"],
 }
 
 

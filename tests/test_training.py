@@ -84,24 +84,34 @@ def pretrain(scene_dir, out, steps: int, *options: str, timeout: float = 600):
     return usfnav(*command, *options, timeout=timeout)
 
 
-# The measured settings of docs/agents.md: history 1, one worker of 128 batched envs; vusfa is run at 0.0015.
-LEARNING_RATES = {agent: 0.0015 if agent == "vusfa" else 0.002 for agent in AGENT_NAMES}
+# The settings every agent's 1.5x run in docs/agents.md ("Learning on the tiny preset") was measured with,
+# before standardized inputs became the default: history 1, one worker of 128 batched envs, the stored
+# features, lr 0.002 (vusfa 0.0015).
+MEASURED_BEFORE = {
+    agent: [
+        "history=1",
+        "envs_per_worker=128",
+        "standardize_inputs=false",
+        f"lr={0.0015 if agent == 'vusfa' else 0.002}",
+    ]
+    for agent in AGENT_NAMES
+}
 
 
-def train_side_by_side(agents: list[str], tiny_dir, out, ratio: float, minutes: float) -> dict[str, dict]:
-    """`usfnav train` for each agent at once, one thread each, until the mean length over the last 100
-    episodes of every training goal is within `ratio` of the shortest path; returns each summary.json."""
+def train_side_by_side(
+    agents: list[str], tiny_dir, out, ratio: float, minutes: float, settings: dict[str, list[str]] | None = None
+) -> dict[str, dict]:
+    """`usfnav train` for each agent at once, one thread each, with its `settings` (none: the defaults), until
+    the mean length over the last 100 episodes of every training goal is within `ratio` of the shortest
+    path; returns each summary.json."""
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
     runs = {agent: out / agent for agent in agents}
     processes: dict[str, subprocess.Popen] = {}
     try:
         for agent, run in runs.items():
             run.mkdir(parents=True)
-            settings = [
-                "history=1",
-                "workers=1",
-                "envs_per_worker=128",
-                f"lr={LEARNING_RATES[agent]}",
+            overrides = [
+                *(settings or {}).get(agent, []),
                 f"target_ratio={ratio}",
                 "status_seconds=30",
                 "dashboard_port=0",
@@ -110,7 +120,7 @@ def train_side_by_side(agents: list[str], tiny_dir, out, ratio: float, minutes: 
                 pretrained = out / "pretrained.pt"
                 if not pretrained.exists():  # docs/agents.md: losses at 0.001 to 0.04 by 300 steps
                     assert pretrain(tiny_dir, pretrained, 300, timeout=3600).returncode == 0
-                settings.append(f"pretrained={pretrained}")
+                overrides.append(f"pretrained={pretrained}")
             command = [
                 *USFNAV,
                 "train",
@@ -125,7 +135,7 @@ def train_side_by_side(agents: list[str], tiny_dir, out, ratio: float, minutes: 
             ]
             with open(run / "train.log", "w") as log:
                 processes[agent] = subprocess.Popen(
-                    command + [arg for item in settings for arg in ("--set", item)],
+                    command + [arg for item in overrides for arg in ("--set", item)],
                     stdout=log,
                     stderr=subprocess.STDOUT,
                     env=env,
@@ -151,13 +161,12 @@ def train_side_by_side(agents: list[str], tiny_dir, out, ratio: float, minutes: 
     return summaries
 
 
-# A random policy needs about 25x the shortest path on the tiny scene. Within CI's budget, sfdp and vusfa
-# get to 3x side by side, one core each, in the in-process trainer; zhu gets there through the distributed
-# path (tests/test_distributed.py), whose learner and actors take the same learning step. The 1.5x bound
-# takes each agent minutes to half an hour (docs/agents.md has the measured runs) and runs under -m slow.
+# A random policy needs about 25x the shortest path on the tiny scene. With every default (history 4, one
+# worker of 256 envs, standardized inputs, lr 0.002) sfdp and vusfa each reach 1.5x alone in under 2
+# minutes (docs/agents.md); here they run side by side, one core each, beside the rest of the suite.
 @pytest.mark.learning
-def test_sfdp_and_vusfa_learn_the_tiny_scene(tiny_dir, tmp_path):
-    train_side_by_side(["sfdp", "vusfa"], tiny_dir, tmp_path, ratio=3.0, minutes=12)
+def test_sfdp_and_vusfa_reach_one_and_a_half_times_the_shortest_path_with_the_defaults(tiny_dir, tmp_path):
+    train_side_by_side(["sfdp", "vusfa"], tiny_dir, tmp_path, ratio=1.5, minutes=10)
 
 
 # usf-ma is the agent of Ma et al. that the thesis could not train (section 6.1.3, Fig. 6.7); here too its
@@ -170,7 +179,7 @@ NOT_CONVERGING = pytest.mark.xfail(
 @pytest.mark.slow
 @pytest.mark.parametrize("agent", [pytest.param(a, marks=NOT_CONVERGING) if a == "usf-ma" else a for a in AGENT_NAMES])
 def test_agent_reaches_one_and_a_half_times_the_shortest_path(agent, tiny_dir, tmp_path):
-    train_side_by_side([agent], tiny_dir, tmp_path, ratio=1.5, minutes=60)
+    train_side_by_side([agent], tiny_dir, tmp_path, ratio=1.5, minutes=60, settings=MEASURED_BEFORE)
 
 
 def test_pretraining_feeds_usf_ma_and_usf_hybrid(tiny_dir, tmp_path):
@@ -219,13 +228,38 @@ def test_standardized_inputs_are_what_every_role_feeds_the_network(tiny_path):
 
     scene = load_scene(tiny_path)
     raw = scene.features[:, 0, :]
-    _, tables = build_agent(load_config(None, {"agent": "zhu", "history": 1}), [scene])
+    _, tables = build_agent(load_config(None, {"agent": "zhu", "history": 1, "standardize_inputs": False}), [scene])
     assert tables is None
-    _, (table,) = build_agent(load_config(None, {"agent": "zhu", "history": 1, "standardize_inputs": True}), [scene])
+    _, (table,) = build_agent(load_config(None, {"agent": "zhu", "history": 1}), [scene])  # the default
     assert abs(table.mean(axis=0)).max() < 1e-4
     assert abs(table.std(axis=0)[raw.std(axis=0) > 1e-3] - 1).max() < 1e-3
-    _, (cnn_table,) = build_agent(load_config(None, {"agent": "zhu-cnn", "standardize_inputs": True}), [scene])
+    _, (cnn_table,) = build_agent(load_config(None, {"agent": "zhu-cnn"}), [scene])
     assert cnn_table.shape == (len(raw), 110 * 110) and abs(cnn_table.mean(axis=0)).max() < 1e-4
+
+
+def test_runs_saved_before_inputs_were_standardized_by_default_still_read_the_stored_features(tiny_dir, tmp_path):
+    """A checkpoint or run folder written before `standardize_inputs` existed (and was on by default) trained
+    on the stored features: evaluating it, or resuming it, must not standardize them."""
+    from common.evaluation.zero_shot import load_policy
+    from common.training.config import run_config
+
+    run = tmp_path / "run"
+    done = usfnav(
+        "train", "--agent", "zhu", "--scenes", str(tiny_dir), "--frames", "600", "--out", str(run), *FAST,
+        "--set", "standardize_inputs=false",
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    checkpoint = torch.load(run / "checkpoint.pt", weights_only=True)
+    del checkpoint["config"]["standardize_inputs"]  # as an older version saved it
+    torch.save(checkpoint, run / "checkpoint.pt")
+    config_toml = run / "config.toml"
+    config_toml.write_text("".join(line for line in config_toml.open() if not line.startswith("standardize_inputs")))
+
+    scenes = [load_scene(path) for path in sorted(tiny_dir.glob("*.h5"))]
+    _, _, tables = load_policy(run / "checkpoint.pt", scenes, greedy=True, seed=0)
+    assert tables is None  # the stored features, as it was trained
+    assert not run_config(None, run, resume=True, overrides={}).standardize_inputs
+    assert load_config(config_toml).standardize_inputs  # a config file a user writes gets today's default
 
 
 def test_a_start_curriculum_is_logged_but_not_counted_toward_the_target(tiny_dir, tmp_path):

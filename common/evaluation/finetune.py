@@ -17,7 +17,7 @@ import numpy as np
 
 from common.scenes.format import Scene
 from common.training.checkpoint import check_scenes, load_checkpoint
-from common.training.config import load_config
+from common.training.config import saved_config
 from common.training.hogwild import HogwildTrainer
 
 DISTANCES = ("1", "2", "4", "random")
@@ -59,7 +59,6 @@ def finetune_trial(
 ) -> list[tuple[int, int, int]]:
     """Fine-tune from the checkpoint on one new goal; returns (frames so far, length, shortest) per episode."""
     settings = {
-        **checkpoint["config"],
         "frames": frames,
         "minutes": 0.0,
         "target_ratio": 0.0,
@@ -69,7 +68,7 @@ def finetune_trial(
         "start_curriculum": False,  # the protocol's episodes start as the thesis's do, whatever trained the agent
         **(overrides or {}),
     }
-    trainer = HogwildTrainer(load_config(None, settings), scenes, [task], out)
+    trainer = HogwildTrainer(saved_config(checkpoint["config"], settings), scenes, [task], out)
     trainer.net.load_state_dict(checkpoint["model"])
     trainer.optimizer.load_state_dict(checkpoint["optimizer"])
     trainer.beta = checkpoint["beta"]

@@ -24,7 +24,7 @@ from common.env.vector import VectorNavigationEnv
 from common.run_folder import CHECKPOINT
 from common.scenes.format import NUM_ACTIONS, Scene
 from common.training.checkpoint import check_scenes, load_checkpoint
-from common.training.config import load_config
+from common.training.config import saved_config
 from common.training.state import build_agent, pick_device
 
 # acts for the running episodes: (env, observation ids (B, H), running mask (B,)) -> actions (B,)
@@ -292,7 +292,7 @@ def load_policy(
     """The checkpoint's agent, checked against the scenes it must be evaluated on."""
     state = load_checkpoint(checkpoint)
     check_scenes(state, scenes, checkpoint)
-    config = load_config(None, state["config"])
+    config = saved_config(state["config"])
     device = pick_device(config.device)
     net, tables = build_agent(config, scenes, device)
     net.load_state_dict(state["model"])

@@ -19,19 +19,31 @@ from common.training.precision import PRECISIONS, WIRE_PRECISIONS
 GRADIENTS, ROLLOUTS = ACTOR_MODES = ("gradients", "rollouts")
 
 
+# On standardized inputs 0.002 learned the mid-sized case soonest (docs/agents.md, "The study"); on the raw
+# stored features at history 4 it diverges, and the reference's 7.0016e-4 is deploy/configs/reference.toml's.
+DEFAULT_LR = 0.002
+# Actors pushing gradients compute them on weights 2 to 3 versions older than those the learner applies them
+# to; at 0.002 such a run lost its policy again, at 0.001 it kept learning (docs/agents.md, "Gradient mode").
+STALE_GRADIENTS_LR = 0.001
+
+
 @dataclasses.dataclass
 class TrainConfig:
     agent: str = "zhu"
     history: int = 4
     gamma: float = 0.99
     t_max: int = 5  # steps per rollout before a gradient
-    lr: float = 7.0016e-4  # the reference's log-uniform "sample" at rate 0.4226, a constant
+    lr: float | None = None  # None: DEFAULT_LR, or STALE_GRADIENTS_LR on a learner of actors pushing gradients
     lr_anneal_frames: int = 10_000_000  # lr decays linearly to 0 over this many frames
     rmsprop_alpha: float = 0.99
     rmsprop_eps: float = 0.1
     grad_clip: float = 40.0  # per tensor
     entropy: float = 0.01
-    standardize_inputs: bool = False  # opt-in, not in the thesis: each input dimension at mean 0, sd 1 per scene
+    # each input dimension at mean 0, sd 1 over its scene's states: observation normalisation, on by default
+    # as in Sample Factory (normalize_input) and RLlib (MeanStdFilter); the agents' algorithms are unchanged.
+    # The generated scenes' features share most of their length, and on them no agent learned at history 4
+    # without it (docs/agents.md, "Learning at thesis scale"); reference.toml turns it off
+    standardize_inputs: bool = True
     start_curriculum: bool = False  # opt-in, not in the thesis: episodes start near their goals first
     value_coef: float | None = None  # None: the agent's default (0.5 for usf-hybrid, Algorithm 13, else 0.25)
     sf_coef: float | None = None  # None: the agent's default (0.005 sfdp, 0.1 usf-ma and usf-hybrid, else 0.0005)
@@ -139,6 +151,13 @@ class TrainConfig:
             hybrid_lambda=self.hybrid_lambda,
         )
 
+    def initial_lr(self, stale_gradients: bool) -> float:
+        """The learning rate annealing starts from: `lr`, or its default for where the gradients are computed
+        (`stale_gradients`: by actors, on weights older than those they are applied to)."""
+        if self.lr is not None:
+            return self.lr
+        return STALE_GRADIENTS_LR if stale_gradients else DEFAULT_LR
+
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
@@ -173,17 +192,25 @@ def _coerce(key: str, text: str) -> Any:
     return text
 
 
+# Keys added after runs had saved their configs, with the value a saved config without the key meant then:
+# a checkpoint or run folder from before standardize_inputs existed trained on the stored features, and must
+# not be read with today's default.
+MEANING_WHEN_MISSING_FROM_A_SAVED_CONFIG: dict[str, Any] = {"standardize_inputs": False}
+
+
+def _read_toml(path: str | Path) -> dict[str, Any]:
+    path = Path(path)
+    try:
+        return tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ValueError(f"config file {path} does not exist") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ValueError(f"config file {path}: {exc}") from None
+
+
 def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> TrainConfig:
     """Defaults, then the TOML file, then command-line overrides (strings are converted by field type)."""
-    values: dict[str, Any] = {}
-    if path is not None:
-        path = Path(path)
-        try:
-            values = tomllib.loads(path.read_text())
-        except FileNotFoundError:
-            raise ValueError(f"config file {path} does not exist") from None
-        except tomllib.TOMLDecodeError as exc:
-            raise ValueError(f"config file {path}: {exc}") from None
+    values: dict[str, Any] = _read_toml(path) if path is not None else {}
     for key, value in (overrides or {}).items():
         values[key] = (
             _coerce(key, value)
@@ -194,6 +221,11 @@ def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None
     if unknown:
         raise ValueError(f"unknown config keys: {', '.join(unknown)} (known: {', '.join(FIELDS)})")
     return TrainConfig(**values)
+
+
+def saved_config(values: dict[str, Any], overrides: dict[str, Any] | None = None) -> TrainConfig:
+    """The config a run saved (a checkpoint's "config", a run folder's config.toml), then `overrides`."""
+    return load_config(None, {**MEANING_WHEN_MISSING_FROM_A_SAVED_CONFIG, **values, **(overrides or {})})
 
 
 def parse_goals(text: str, scenes: list[Scene]) -> list[tuple[int, int]]:
@@ -230,7 +262,9 @@ def run_config(path: str | Path | None, out: str | Path, resume: bool, overrides
     """A run's config: the file at `path` (or, when resuming without one, the config.toml the run folder
     holds), then `overrides`."""
     saved = RunFolder(out).config
-    return load_config(path or (saved if resume and saved.is_file() else None), overrides)
+    if path is None and resume and saved.is_file():
+        return saved_config(_read_toml(saved), overrides)
+    return load_config(path, overrides)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -82,6 +82,7 @@ class TrainingState:
         self.device = pick_device(config.device)
         self.net, self.input_tables = build_agent(config, self.scenes, self.device)
         self.optimizer = SharedRMSProp(self.net.parameters(), config.rmsprop_alpha, config.rmsprop_eps)
+        self.initial_lr = config.initial_lr(stale_gradients=False)  # the learner's own gradients, on its weights
         self.beta = 0.0  # the bottleneck's Lagrange multiplier: shared and saved, but never differentiated
         self.frames = 0
         self.updates = 0
@@ -112,7 +113,7 @@ class TrainingState:
         """One shared-RMSProp step at the annealed rate, the dual-ascent beta, the counters; no lock, so
         concurrent callers race on the parameters exactly as Hogwild allows. Returns the new version."""
         cfg = self.config
-        self.optimizer.step(update.grads, annealed_lr(cfg.lr, self.frames, cfg.lr_anneal_frames))
+        self.optimizer.step(update.grads, annealed_lr(self.initial_lr, self.frames, cfg.lr_anneal_frames))
         if update.kl is not None:
             self.beta = dual_ascent_beta(self.beta, update.kl, cfg.info_budget, cfg.beta_step)
         self.latest_losses = update.losses or self.latest_losses
