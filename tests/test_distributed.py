@@ -73,6 +73,7 @@ def test_launch_learns_the_tiny_scene_through_the_distributed_path(mode, tiny_di
     assert summary["mode"] == mode and set(summary["actors"]) == {"actor-0", "actor-1"}
     assert summary["policy_lag"]["max"] <= 100 and summary["rejected"] == {}
     assert "policy lag min/mean/max" in output(launch) and "checkpoint" in output(launch)
+    assert f"{mode}, lr {0.001 if mode == 'gradients' else 0.002:g})" in output(launch)  # each mode's default
 
 
 def start_learner(processes, tiny_dir, run, endpoint, *extra):
