@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import signal
 import socket
 import sys
 import time
@@ -266,21 +265,17 @@ def cmd_launch(args) -> int:
 def cmd_dashboard(args) -> int:
     """Open the rerun viewer on a live run or a finished run's recording."""
     from common.dashboard.viewer import start_viewer, stop_process
+    from deploy.signals import interrupt_on_sigterm_and_sigint
 
-    def stop(signum, frame):
-        raise KeyboardInterrupt
-
-    # as the learner and actors do: both signals stop it, even where the shell started it with SIGINT
-    # ignored (a background job), and neither orphans the rerun viewer process
-    signal.signal(signal.SIGTERM, stop)
-    signal.signal(signal.SIGINT, stop)
-    run = Path(args.run_dir) if args.run_dir else None
-    viewer = start_viewer(run, args.connect, True if args.web else None, args.web_port)
-    try:
-        return viewer.wait()
-    except KeyboardInterrupt:
-        stop_process(viewer)
-        return 0
+    # as the learner and actors do: both signals stop it, and neither orphans the rerun viewer process
+    with interrupt_on_sigterm_and_sigint():
+        run = Path(args.run_dir) if args.run_dir else None
+        viewer = start_viewer(run, args.connect, True if args.web else None, args.web_port)
+        try:
+            return viewer.wait()
+        except KeyboardInterrupt:
+            stop_process(viewer)
+            return 0
 
 
 def cmd_plot(args) -> int:

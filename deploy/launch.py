@@ -9,16 +9,11 @@ for one that does not exit in time.
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import json
 import logging
 import multiprocessing
-import os
-import signal
-import threading
 import time
-from collections.abc import Iterator
 from pathlib import Path
 
 from actor.worker import run_actor
@@ -27,6 +22,7 @@ from common.dashboard.viewer import has_display, start_viewer, stop_process
 from common.run_folder import RunFolder
 from common.training.config import ActorSpec, LearnerSpec
 from deploy.pki import add_actor, init_pki
+from deploy.signals import interrupt_on_sigterm_and_sigint
 from learner.parameter_server import run_learner
 
 REAP_SECONDS = 30.0
@@ -42,25 +38,6 @@ def reap(process: multiprocessing.Process, seconds: float) -> None:
     if process.is_alive():
         process.kill()
         process.join()
-
-
-@contextlib.contextmanager
-def signals_end_the_run() -> Iterator[None]:
-    """Within it, SIGTERM, and SIGINT even where a shell started the launcher with it ignored (a background
-    job), end the run as Ctrl-C does; without this a SIGTERM killed the launcher and left its children running."""
-
-    def interrupt(signum, frame):
-        raise KeyboardInterrupt
-
-    if threading.current_thread() is not threading.main_thread():  # handlers can only be set there
-        yield
-        return
-    previous = {number: signal.signal(number, interrupt) for number in (signal.SIGTERM, signal.SIGINT)}
-    try:
-        yield
-    finally:
-        for number, handler in previous.items():
-            signal.signal(number, handler)
 
 
 def open_dashboard(out: Path, learner: multiprocessing.Process):
@@ -138,7 +115,7 @@ def launch(spec: LearnerSpec, actors: int, dashboard: bool = False, secure: bool
         f"{config.mode} mode; run folder {spec.out}"
     )
     started = time.perf_counter()
-    with signals_end_the_run():
+    with interrupt_on_sigterm_and_sigint():
         learner.start()
         for process in fleet:
             process.start()
@@ -150,7 +127,7 @@ def launch(spec: LearnerSpec, actors: int, dashboard: bool = False, secure: bool
                 LOG.info("launch: interrupted; waiting for the learner to save its checkpoint and summary")
                 for process in (learner, *fleet):  # a SIGTERM reached the launcher alone; each child handles it
                     if process.is_alive():
-                        os.kill(process.pid, signal.SIGTERM)
+                        process.terminate()
                 learner.join(REAP_SECONDS)
         finally:
             for process in (learner, *fleet):

@@ -154,9 +154,13 @@ def checked_update(update: Update, max_norm: float) -> Update:
 class ParameterServer(TrainingState):
     log = logging.getLogger("usfnav.learner")
 
+    @property
+    def stale_gradients(self) -> bool:
+        """Gradient-mode actors compute theirs on the weights they last received."""
+        return self.config.mode == GRADIENTS
+
     def __init__(self, spec: LearnerSpec, scenes: list, tasks: list[tuple[int, int]], scene_files: list[str]):
         super().__init__(spec.config, scenes, tasks, spec.out, resume=spec.resume)
-        self.initial_lr = self.config.initial_lr(stale_gradients=self.config.mode == GRADIENTS)
         self.keys = Keys(spec.run_name)
         self.listen = list(spec.listen)
         self.zenoh_base = spec.zenoh_config

@@ -66,6 +66,7 @@ class TrainingState:
     published after its last checkpoint)."""
 
     log = logging.getLogger("usfnav.train")  # status lines and the end of the run
+    stale_gradients = False  # whether the gradients it applies come from older weights than its own
 
     def __init__(
         self,
@@ -82,7 +83,7 @@ class TrainingState:
         self.device = pick_device(config.device)
         self.net, self.input_tables = build_agent(config, self.scenes, self.device)
         self.optimizer = SharedRMSProp(self.net.parameters(), config.rmsprop_alpha, config.rmsprop_eps)
-        self.initial_lr = config.initial_lr(stale_gradients=False)  # the learner's own gradients, on its weights
+        self.initial_lr = config.initial_lr(self.stale_gradients)
         self.beta = 0.0  # the bottleneck's Lagrange multiplier: shared and saved, but never differentiated
         self.frames = 0
         self.updates = 0
