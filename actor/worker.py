@@ -341,9 +341,9 @@ class Actor:
             while not self.stop.is_set():
                 if not self.learner_present.is_set():
                     raise LearnerGone
-                in_flight = self.pushed - self.consumed
-                self.take_new_weights(weights_sub, keys, wait=in_flight >= self.config.max_updates_in_flight)
-                if self.pushed - self.consumed >= self.config.max_updates_in_flight:
+                most = self.config.updates_in_flight(self.mode)
+                self.take_new_weights(weights_sub, keys, wait=self.pushed - self.consumed >= most)
+                if self.pushed - self.consumed >= most:
                     # credit-based flow control: the learner is behind, so wait rather than grow the policy
                     # lag, but never forever (a broadcast can be dropped, and an idle learner publishes nothing)
                     waiting_since = waiting_since or time.perf_counter()

@@ -76,7 +76,7 @@ from zenoh.handlers import RingChannel  # noqa: E402
 from common.addresses import free_endpoint  # noqa: E402
 from common.env.vector import VectorNavigationEnv  # noqa: E402
 from common.scenes.format import load_scene  # noqa: E402
-from common.training.config import ACTOR_MODES, GRADIENTS, load_config, parse_overrides  # noqa: E402
+from common.training.config import ACTOR_MODES, GRADIENTS, ROLLOUTS, load_config, parse_overrides  # noqa: E402
 from common.training.precision import for_the_wire  # noqa: E402
 from common.training.rollout import RolloutCollector, compute_update  # noqa: E402
 from common.training.state import build_agent  # noqa: E402
@@ -231,7 +231,7 @@ def helper_main(job: dict) -> None:
         }
         first = welcomes[job["names"][0]]
         encode, frames_per_update = build_update(first, fetch_weights(session, keys), keys, mode, envs)
-        incarnation, max_in_flight = first.incarnation, first.config.max_updates_in_flight
+        incarnation, max_in_flight = first.incarnation, first.config.updates_in_flight(mode)
         version = first.version
         update_key = keys.gradients if mode == GRADIENTS else keys.rollouts
         actors = [
@@ -777,7 +777,8 @@ def main() -> int:
     print(f"- command: {shlex.join(['python', *sys.argv])}")
     print(
         f"- learner: {config.agent}, history {config.history}, {config.appliers} appliers, queue_size "
-        f"{config.queue_size}, max_updates_in_flight {config.max_updates_in_flight}, weights every "
+        f"{config.queue_size}, updates in flight {config.updates_in_flight(GRADIENTS)} (gradients) and "
+        f"{config.updates_in_flight(ROLLOUTS)} (rollouts), weights every "
         f"{config.weights_seconds:g} s, {config.wire_precision} wire; scenes {args.scenes}"
     )
     print(

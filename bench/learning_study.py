@@ -1,14 +1,16 @@
 """A learning study: time to learn for several configs, each over several seeds, run a few at a time.
 
     python bench/learning_study.py --scenes SCENES --agent zhu --minutes 10 --seeds 0,1 --jobs 2 \\
-        --point "" --point "lr=0.002" --point "lr=0.002,t_max=20" [--set KEY=VALUE ...] [--out DIR]
+        --point "" --point "lr=0.002" --point "lr=0.002,t_max=20" [--set KEY=VALUE ...] [--out DIR] \\
+        [--milestones 8,9]
 
 Each --point is a comma-separated list of config overrides ("" is the defaults); --set applies to every
 point. Every (point, seed) is one `bench/time_to_learn.py` run in OUT/<point>/seed<S>, computing on one
 thread, `--jobs` of them side by side (so keep jobs at or below the number of cores, and say so beside
 the figures: runs that share cores each run slower). A finished run's time_to_learn.json is kept, so a
 study that was stopped picks up where it left off. At the end it prints a markdown table: per point, each
-seed's time to learn (or how far it got) and how many seeds reached the target.
+seed's time to learn (or how far it got) and how many seeds reached the target; with --milestones, also
+when each run first had that many goals within the ratio.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ import os
 import subprocess
 import sys
 import time
+from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -49,15 +52,23 @@ def one_run(args: argparse.Namespace, point: str, seed: int) -> dict:
     return result
 
 
-def describe(result: dict) -> str:
+def describe(result: dict, milestones: Sequence[int] = ()) -> str:
     minutes, seconds = divmod(result["wall_seconds"], 60)
     wall = f"{int(minutes)} min {seconds:.0f} s"
     if result["reached"]:
-        return f"{result['frames']:,} frames, {wall}"
-    worst = result["worst_ratio_at_end"]
-    far = f", the worst {worst:.2f}x" if worst else ""
-    within = f"{result['goals_within_ratio']} of {result['goals']} goals"
-    return f"not in {wall}: {within} at {result['frames']:,} frames{far}"
+        text = f"{result['frames']:,} frames, {wall}"
+    else:
+        worst = result["worst_ratio_at_end"]
+        far = f", the worst {worst:.2f}x" if worst else ""
+        within = f"{result['goals_within_ratio']} of {result['goals']} goals"
+        text = f"not in {wall}: {within} at {result['frames']:,} frames{far}"
+    first = result.get("goals_within_first_at")
+    if milestones and first is None:
+        raise ValueError(f"{result['command']}: no goals_within_first_at; rerun bench/time_to_learn.py --finished")
+    for k in milestones:
+        at = first.get(str(k))
+        text += f"; {k} of {result['goals']}: " + (f"{at['frames']:,} ({at['seconds']:.0f} s)" if at else "never")
+    return text
 
 
 def table(args: argparse.Namespace, results: dict[tuple[str, int], dict]) -> str:
@@ -70,7 +81,7 @@ def table(args: argparse.Namespace, results: dict[tuple[str, int], dict]) -> str
     ]
     for point in args.point:
         row = [results[(point, s)] for s in seeds]
-        cells = " | ".join(describe(r) for r in row)
+        cells = " | ".join(describe(r, args.milestone_list) for r in row)
         lines.append(f"| {point or 'defaults'} | {cells} | {sum(r['reached'] for r in row)} of {len(row)} |")
     return "\n".join(lines)
 
@@ -86,11 +97,21 @@ def main() -> None:
     parser.add_argument("--ratio", type=float, default=1.5, help="target: every goal within this of its shortest")
     parser.add_argument("--jobs", type=int, default=2, help="runs side by side, one thread each")
     parser.add_argument("--out", default="runs/learning-study", help="folder of the runs")
+    parser.add_argument(
+        "--milestones",
+        default="",
+        help="comma-separated goal counts: also give the frames and seconds at which that many goals first had "
+        "their last 100 episodes within the ratio (for runs that learn most goals but not all)",
+    )
     args = parser.parse_args()
     try:
         args.seed_list = [int(s) for s in args.seeds.split(",")]
     except ValueError:
         parser.error(f"--seeds: expected comma-separated integers, got {args.seeds!r}")
+    try:
+        args.milestone_list = [int(k) for k in args.milestones.split(",") if k]
+    except ValueError:
+        parser.error(f"--milestones: expected comma-separated integers, got {args.milestones!r}")
     if args.jobs < 1:
         parser.error("--jobs must be at least 1")
     runs = [(point, seed) for point in args.point for seed in args.seed_list]

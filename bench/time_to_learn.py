@@ -26,9 +26,10 @@ from common.run_folder import RunFolder, write_json_atomically  # noqa: E402
 from common.training.episode_log import EPISODE_WINDOW  # noqa: E402
 
 
-def worst_goal_curve(rows: list[dict], goals: int) -> dict[str, list]:
+def worst_goal_curve(rows: list[dict], goals: int, ratio: float) -> dict[str, list]:
     """The worst goal's mean length / mean shortest path over its last EPISODE_WINDOW episodes, at every
-    episode: "frames", "seconds" (since the first episode), "worst_ratio", and "goals_counted".
+    episode: "frames", "seconds" (since the first episode), "worst_ratio", "goals_counted", and
+    "goals_within" (the goals with EPISODE_WINDOW episodes whose window is within `ratio`).
 
     Episodes started under a start curriculum are left out, as the stopping rule leaves them out. Without a
     curriculum, the curve begins once each of the `goals` training goals has finished an episode. With one,
@@ -38,7 +39,7 @@ def worst_goal_curve(rows: list[dict], goals: int) -> dict[str, list]:
         lambda: collections.deque(maxlen=EPISODE_WINDOW)
     )
     needed = 1 if any(row.get("curriculum") for row in rows) else goals
-    curve: dict[str, list] = {"frames": [], "seconds": [], "worst_ratio": [], "goals_counted": []}
+    curve: dict[str, list] = {"frames": [], "seconds": [], "worst_ratio": [], "goals_counted": [], "goals_within": []}
     start = rows[0]["wall"]
     for row in rows:
         if row.get("curriculum"):  # started near its goal: not the run's own start distribution
@@ -48,9 +49,22 @@ def worst_goal_curve(rows: list[dict], goals: int) -> dict[str, list]:
             continue
         curve["frames"].append(row["frames"])
         curve["seconds"].append(row["wall"] - start)
-        curve["worst_ratio"].append(max(sum(e[0] for e in w) / max(sum(e[1] for e in w), 1) for w in windows.values()))
+        ratios = [sum(e[0] for e in w) / max(sum(e[1] for e in w), 1) for w in windows.values()]
+        curve["worst_ratio"].append(max(ratios))
         curve["goals_counted"].append(len(windows))
+        full = (len(w) == EPISODE_WINDOW for w in windows.values())
+        curve["goals_within"].append(sum(r <= ratio and f for r, f in zip(ratios, full)))
     return curve
+
+
+def first_within(curve: dict[str, list], goals: int) -> dict[str, dict[str, float]]:
+    """For each number of goals, the frames and seconds at which that many first had their last
+    EPISODE_WINDOW episodes within the ratio (absent: never)."""
+    first: dict[str, dict[str, float]] = {}
+    for frames, seconds, within in zip(curve["frames"], curve["seconds"], curve["goals_within"]):
+        for k in range(1, min(within, goals) + 1):
+            first.setdefault(str(k), {"frames": frames, "seconds": round(seconds, 1)})
+    return first
 
 
 def past_curriculum(rows: list[dict]) -> dict[str, int]:
@@ -128,7 +142,7 @@ def main() -> None:
         sys.exit(f"{folder.summary} does not exist: the run in {args.out} has not ended")
     summary = json.loads(folder.summary.read_text())
     rows = episode_rows(folder.path)
-    curve = worst_goal_curve(rows, len(summary["tasks"]))
+    curve = worst_goal_curve(rows, len(summary["tasks"]), args.ratio)
     reached = bool(summary["reached_target"])
     seed = next((item.split("=", 1)[1] for item in args.set if item.startswith("seed=")), "0")
     mode = f"launch, {args.actors} actors" if args.launch else "train"
@@ -152,6 +166,7 @@ def main() -> None:
         "worst_ratio_at_end": max(ratios) if ratios else None,
         "goals": len(summary["tasks"]),
         "goals_within_ratio": len(within),  # over each goal's last 100 episodes (fewer if it has fewer)
+        "goals_within_first_at": first_within(curve, len(summary["tasks"])),
         "past_curriculum_at_frames": past_curriculum(rows),
         "curve": curve,
     }

@@ -5,10 +5,12 @@ Threads, and what each may do:
   counts; the size is checked before the payload is copied). A slow callback would stall every subscriber
   on the connection and, past the lease, drop the link.
 - `appliers` threads decode and check each update, drop it when its policy is too old, and apply it with
-  the shared RMSProp without a lock. Rollouts are turned into gradients here, batched, by the same
-  learning step the in-process trainer takes (`TrainingState.learn`).
-- One publisher thread encodes the weights every `weights_seconds` when the version moved on, and keeps
-  the encoded blob for weight queries.
+  the shared RMSProp without a lock. Gradients of up to `learner_batch` actors are summed into one step,
+  the first waiting briefly for the others (`_gather`): each actor waits for the weights holding its last
+  gradient, so the actors compute on the same weights and no gradient is stale. Rollouts are turned into
+  gradients here, batched, by the same learning step the in-process trainer takes (`TrainingState.learn`).
+- One publisher thread encodes the weights when the version moved on: at once after a step on gradients
+  (their actors wait for it), else every `weights_seconds`; it keeps the encoded blob for weight queries.
 - One bookkeeper thread applies stats (finished episodes, frames/s) and actor joins and leaves.
 - The main thread prints status lines, writes checkpoints and applies the stopping rules.
 
@@ -85,6 +87,9 @@ EXPIRY_CHECK_SECONDS = 10.0
 # Versions are reserved in blocks, persisted before they are used: a learner resumed after a kill -9 starts
 # above every version the killed one can have published, so no version ever names two different weights.
 VERSION_BLOCK = 10_000
+# How long the first gradient of a step waits for the other actors' (`_gather`): about one actor's rollout
+# and gradient; a dead or slow actor delays the others' steps by at most this
+GATHER_SECONDS = 0.5
 TRAINING_REWARD_BOUND = max(abs(v) for v in dataclasses.astuple(REWARD_SCHEMES["training"]))
 
 
@@ -154,11 +159,6 @@ def checked_update(update: Update, max_norm: float) -> Update:
 class ParameterServer(TrainingState):
     log = logging.getLogger("usfnav.learner")
 
-    @property
-    def stale_gradients(self) -> bool:
-        """Gradient-mode actors compute theirs on the weights they last received."""
-        return self.config.mode == GRADIENTS
-
     def __init__(self, spec: LearnerSpec, scenes: list, tasks: list[tuple[int, int]], scene_files: list[str]):
         super().__init__(spec.config, scenes, tasks, spec.out, resume=spec.resume)
         self.keys = Keys(spec.run_name)
@@ -177,7 +177,12 @@ class ParameterServer(TrainingState):
         self.input_table = input_table(table_env.feature_table, self.config.precision, self.device)
         cfg = self.config
         self.fleet = Fleet(
-            cfg.max_policy_lag, cfg.t_max, cfg.max_updates_in_flight, cfg.max_episode_steps, cfg.mode, cfg.actor_envs
+            cfg.max_policy_lag,
+            cfg.t_max,
+            cfg.updates_in_flight(cfg.mode),
+            cfg.max_episode_steps,
+            cfg.mode,
+            cfg.actor_envs,
         )
         self.task_set = set(self.tasks)
         self.size_limits = {
@@ -186,6 +191,8 @@ class ParameterServer(TrainingState):
             "stats": MAX_STATS_BYTES,
             "hello": MAX_HELLO_BYTES,
         }
+        self.gathering = threading.Lock()
+        self.stepped = threading.Event()  # a step on gradients was taken: their actors wait for its weights
         self.update_queue = HandOff(cfg.queue_size, cfg.queue_megabytes * 1024 * 1024)
         self.book_queue = HandOff(4096, STATS_QUEUE_BYTES)
         self.bytes_received = collections.Counter()
@@ -300,39 +307,68 @@ class ParameterServer(TrainingState):
     def _applier(self, index: int) -> None:
         local = None
         while not self.stop.is_set():
-            try:
-                batch = [self.update_queue.get(timeout=0.2)]
-            except queue.Empty:
-                continue
-            if batch[0][0] == ROLLOUTS:
-                while len(batch) < self.config.learner_batch:
-                    try:
-                        batch.append(self.update_queue.get(timeout=0))
-                    except queue.Empty:
-                        break
-            rollouts = []
+            with self.gathering:  # one applier gathers at a time, so two never split one step's gradients
+                batch = self._gather()
+            gradients, rollouts = [], []
             for kind, key, payload in batch:
-                self.fleet.take(Keys.last_chunk(key))
                 if kind == GRADIENTS:
-                    self.guarded(kind, key, self._apply_gradient, key, payload)
+                    gradients.append((key, self.guarded(kind, key, self._admit_gradient, key, payload)))
                 else:
+                    self.fleet.take(Keys.last_chunk(key))
                     admitted = self.guarded(kind, key, self._admit_rollout, key, payload)
                     if admitted is not None:
                         rollouts.append((key, admitted))
+            if gradients:
+                admitted = [update for _, update in gradients if update is not None]
+                if admitted:
+                    self.guarded(GRADIENTS, gradients[0][0], self._apply_gradients, admitted)
+                for key, _ in gradients:
+                    # credit only once the step is taken: the weights that return it hold this gradient, so
+                    # an actor with one update in flight never computes a gradient that misses its last one
+                    self.fleet.take(Keys.last_chunk(key))
+                self.stepped.set()  # those actors wait for the new weights: publish them now
             if rollouts:
                 if local is None:
                     local = copy.deepcopy(self.net)
                 self.guarded(ROLLOUTS, rollouts[0][0], self._learn, local, [r for _, r in rollouts])
 
-    def _apply_gradient(self, key: str, payload: bytes) -> None:
+    def _gather(self) -> list[tuple[str, str, bytes]]:
+        """The updates of the next step: the rollouts queued now (up to `learner_batch`), or gradients from
+        up to `learner_batch` actors, waiting up to GATHER_SECONDS for one from each actor alive."""
+        try:
+            batch = [self.update_queue.get(timeout=0.2)]
+        except queue.Empty:
+            return []
+        wanted, deadline = self.config.learner_batch, time.monotonic()
+        if batch[0][0] == GRADIENTS:
+            wanted, deadline = min(wanted, self.fleet.alive()), deadline + GATHER_SECONDS
+        while len(batch) < wanted and not self.stop.is_set():
+            try:
+                batch.append(self.update_queue.get(timeout=max(deadline - time.monotonic(), 0)))
+            except queue.Empty:
+                break
+        return batch
+
+    def _admit_gradient(self, key: str, payload: bytes) -> Update | None:
         gradient = decode_gradient(payload, self.keys.run, self.model)
         self._check_sender(gradient.actor, key)
         if not self.fleet.admit(gradient, self.incarnation, self.version):
-            return
+            return None
         grads = [gradient.grads.get(name) for name in self.parameter_names]
         grads = [g.to(self.device) if g is not None else None for g in grads]
-        self.apply_update(Update(grads, gradient.frames, gradient.kl, gradient.losses))
-        self.fleet.count_applied(gradient.frames, verified=False)
+        return checked_update(Update(grads, gradient.frames, gradient.kl, gradient.losses), self.config.grad_clip)
+
+    def _apply_gradients(self, updates: list[Update]) -> None:
+        """One step on the sum of gradients computed on the same weights: a gradient of all their frames,
+        as one worker stepping all their envs would take it, and none of them stale to the others."""
+        summed = []
+        for column in zip(*(u.grads for u in updates)):  # one parameter's gradients; None: it took no part
+            present = [g for g in column if g is not None]
+            summed.append(sum(present) if present else None)
+        kls = [u.kl for u in updates if u.kl is not None]
+        frames = sum(u.frames for u in updates)
+        self.apply_update(Update(summed, frames, sum(kls) / len(kls) if kls else None, updates[-1].losses))
+        self.fleet.count_applied(frames, verified=False)
 
     def _admit_rollout(self, key: str, payload: bytes) -> Rollout | None:
         message = decode_rollout(
@@ -364,15 +400,18 @@ class ParameterServer(TrainingState):
 
     # --- weights -------------------------------------------------------------------------------------
     def encode_weights(self) -> bytes:
+        consumed = self.fleet.consumed()  # before the state is read: the state holds every update it credits
         version = self.version
         state = {k: for_the_wire(v, self.config.wire_precision) for k, v in self.net.state_dict().items()}
         self.weights_version = version
-        weights = Weights(self.incarnation, version, float(self.beta), time.time(), self.fleet.consumed(), state)
+        weights = Weights(self.incarnation, version, float(self.beta), time.time(), consumed, state)
         return encode_weights(self.keys.run, weights)
 
     def _publisher(self, publisher: zenoh.Publisher) -> None:
         consumed = 0
-        while not self.stop.wait(self.config.weights_seconds):
+        while not self.stop.is_set():
+            self.stepped.wait(self.config.weights_seconds)
+            self.stepped.clear()
             if self.update_queue.half_empty():
                 self.fleet.repay()
             credit = sum(self.fleet.consumed().values())
@@ -565,7 +604,7 @@ class ParameterServer(TrainingState):
             self._write_ready_file()
             self.log.info(
                 f"learner: run {self.keys.run} ({cfg.agent}, {len(self.tasks)} tasks, {cfg.mode}, lr "
-                f"{self.initial_lr:g}) listening on {', '.join(self.listen)}, version {self.version}, incarnation "
+                f"{cfg.lr:g}) listening on {', '.join(self.listen)}, version {self.version}, incarnation "
                 f"{self.incarnation}"
             )
             start_frames, start = self.frames, time.perf_counter()

@@ -264,6 +264,35 @@ def test_bfloat16_gradients_point_where_float32_gradients_do(agent, tiny_dir):
     assert updates["fp32"].losses.keys() == updates["bf16"].losses.keys()
 
 
+def test_an_averaged_loss_is_the_summed_loss_per_frame(tiny_dir):
+    """loss_reduction=mean divides the summed policy and value terms by the rollout's frames, and the
+    gradient with them (zhu has no other term), before any clipping."""
+    from common.env.vector import VectorNavigationEnv
+    from common.scenes.format import load_scene
+    from common.training.config import load_config
+    from common.training.rollout import RolloutCollector, compute_update, input_table
+
+    cpu = torch.device("cpu")
+    scenes = [load_scene(p) for p in sorted(tiny_dir.glob("*.h5"))]
+    tasks = [(0, g) for g in scenes[0].training_goals]
+    configs = {
+        r: load_config(None, {"history": 1, "precision": "fp32", "grad_clip": 1e9, "loss_reduction": r})
+        for r in ("sum", "mean")
+    }
+    torch.manual_seed(0)
+    net = build_network("zhu", scenes[0].feature_dim, 1, 1)
+    env = VectorNavigationEnv(scenes, [tasks[k % len(tasks)] for k in range(16)], history=1)
+    rollout = RolloutCollector(env, net, configs["sum"], cpu, 0, lambda episode: None).collect()
+    table = input_table(env.feature_table, "fp32", cpu)
+    summed, averaged = (compute_update(net, rollout, table, configs[r]) for r in ("sum", "mean"))
+    assert rollout.frames == 5 * 16
+    assert averaged.losses["loss"] == pytest.approx(summed.losses["loss"] / rollout.frames, rel=1e-4)
+    for total, mean in zip(summed.grads, averaged.grads):
+        torch.testing.assert_close(mean, total / rollout.frames, rtol=1e-4, atol=1e-9)
+    with pytest.raises(ValueError, match="loss_reduction must be sum or mean"):
+        load_config(None, {"loss_reduction": "max"})
+
+
 @pytest.mark.parametrize("agent", ["usf", "vusfa"])
 @pytest.mark.parametrize("time_limit_terminal", [True, False])
 def test_the_successor_targets_read_the_state_after_each_step(agent, time_limit_terminal, tiny_dir):

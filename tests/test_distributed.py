@@ -28,9 +28,9 @@ from tests.service import alive, connect_observer, output, read_json, usfnav, wa
 
 FAST = ["--set", "history=1", "--set", "status_seconds=1", "--set", "actor_envs=8"]
 # The agents issue's CI learning threshold (every training goal within 3x of its shortest path over its
-# last 100 episodes, history 1), with two actors of 32 envs each, at each mode's default learning rate:
-# 0.001 in gradient mode (at 0.002 a policy lag of about 3 versions kept it from learning in 7 minutes),
-# 0.002 in rollout mode, here with one applier and two rollouts per learner gradient.
+# last 100 episodes, history 1), with two actors of 32 envs each, at the default learning rate (0.002).
+# Gradient mode sums the two actors' gradients of the same weights into one step; rollout mode runs here
+# with one applier and two rollouts per learner gradient.
 LEARNING = {
     "gradients": [],
     "rollouts": ["--set", "appliers=1", "--set", "learner_batch=2"],
@@ -73,7 +73,9 @@ def test_launch_learns_the_tiny_scene_through_the_distributed_path(mode, tiny_di
     assert summary["mode"] == mode and set(summary["actors"]) == {"actor-0", "actor-1"}
     assert summary["policy_lag"]["max"] <= 100 and summary["rejected"] == {}
     assert "policy lag min/mean/max" in output(launch) and "checkpoint" in output(launch)
-    assert f"{mode}, lr {0.001 if mode == 'gradients' else 0.002:g})" in output(launch)  # each mode's default
+    assert f"{mode}, lr 0.002)" in output(launch)
+    if mode == "gradients":  # each step sums both actors' gradients of the weights it is applied to
+        assert summary["policy_lag"]["mean"] < 0.5, summary["policy_lag"]
 
 
 def start_learner(processes, tiny_dir, run, endpoint, *extra):

@@ -13,10 +13,20 @@ from common.agents.registry import AGENT_NAMES, AGENTS
 from common.dashboard.plot import episode_rows
 from common.env.curriculum import FIRST_RADIUS, RADIUS_STEP
 from common.scenes.format import load_scene
-from common.training.config import load_config
+from common.training.config import load_config, parse_overrides
 from tests.service import USFNAV, usfnav
 
 FAST = ["--set", "history=1", "--set", "workers=2", "--set", "envs_per_worker=4", "--set", "status_seconds=0.5"]
+
+
+def test_set_overrides_take_the_type_of_their_key():
+    """`--set` values become the key's type, also for keys whose default is None."""
+    config = load_config(None, parse_overrides(["max_updates_in_flight=3", "value_coef=0.5", "lr=0.003"]))
+    assert (config.max_updates_in_flight, config.value_coef, config.lr) == (3, 0.5, 0.003)
+    assert type(config.max_updates_in_flight) is int
+    assert config.updates_in_flight("gradients") == config.updates_in_flight("rollouts") == 3
+    defaults = load_config()
+    assert (defaults.updates_in_flight("gradients"), defaults.updates_in_flight("rollouts")) == (1, 2)
 
 
 def test_train_writes_config_checkpoint_and_summary_then_resumes(tiny_dir, tmp_path):

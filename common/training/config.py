@@ -22,9 +22,7 @@ GRADIENTS, ROLLOUTS = ACTOR_MODES = ("gradients", "rollouts")
 # On standardized inputs 0.002 learned the mid-sized case soonest (docs/agents.md, "The study"); on the raw
 # stored features at history 4 it diverges, and the reference's 7.0016e-4 is deploy/configs/reference.toml's.
 DEFAULT_LR = 0.002
-# Actors pushing gradients compute them on weights 2 to 3 versions older than those the learner applies them
-# to; at 0.002 such a run lost its policy again, at 0.001 it kept learning (docs/agents.md, "Gradient mode").
-STALE_GRADIENTS_LR = 0.001
+LOSS_REDUCTIONS = ("sum", "mean")
 
 
 @dataclasses.dataclass
@@ -33,12 +31,16 @@ class TrainConfig:
     history: int = 4
     gamma: float = 0.99
     t_max: int = 5  # steps per rollout before a gradient
-    lr: float | None = None  # None: DEFAULT_LR, or STALE_GRADIENTS_LR on a learner of actors pushing gradients
+    lr: float = DEFAULT_LR
     lr_anneal_frames: int = 10_000_000  # lr decays linearly to 0 over this many frames
     rmsprop_alpha: float = 0.99
     rmsprop_eps: float = 0.1
     grad_clip: float = 40.0  # per tensor
     entropy: float = 0.01
+    # "sum": the policy and value terms summed over the rollout's frames, as the reference sums them; "mean":
+    # averaged per frame, which under RMSProp's eps of 0.1 is like a rate frames times smaller
+    # (docs/agents.md, "Loss averaged or summed")
+    loss_reduction: str = "sum"
     # each input dimension at mean 0, sd 1 over its scene's states: observation normalisation, on by default
     # as in Sample Factory (normalize_input) and RLlib (MeanStdFilter); the agents' algorithms are unchanged.
     # The generated scenes' features share most of their length, and on them no agent learned at history 4
@@ -80,11 +82,15 @@ class TrainConfig:
     actor_envs: int = 128
     max_policy_lag: int = 100  # updates computed from weights more than this many versions old are dropped
     weights_seconds: float = 0.05  # how often the learner publishes new weights (when they changed)
-    max_updates_in_flight: int = 2  # an actor waits while this many of its updates are not yet consumed by the learner
+    # an actor waits while this many of its updates are not yet applied (gradients) or taken (rollouts) by the
+    # learner. None: 1 for gradients, so each is computed on the weights holding the actor's last one and the
+    # learner sums the actors' gradients of the same weights into one step; 2 for rollouts, which V-trace
+    # corrects for the lag (docs/agents.md, "Gradient mode")
+    max_updates_in_flight: int | None = None
     appliers: int = 2  # learner threads that apply updates Hogwild-style
-    learner_batch: int = 4  # rollouts: rollouts the learner joins into one gradient
+    learner_batch: int = 4  # rollouts the learner joins into one gradient; actors whose gradients it sums into one step
     # bounded hand-off between Zenoh callbacks and the appliers; a full queue drops and counts. 128 actors can
-    # each have max_updates_in_flight (2) updates in it; queue_megabytes bounds its memory
+    # each have 2 updates in flight in it; queue_megabytes bounds its memory
     queue_size: int = 256
     queue_megabytes: int = 1024  # the same hand-off's bound in bytes, so large updates cannot exhaust memory
     # --- the dashboard (docs/dashboard.md): a rerun recording and metrics.jsonl in the run folder ---------
@@ -106,6 +112,10 @@ class TrainConfig:
             raise ValueError(
                 f"config: wire_precision must be one of {', '.join(WIRE_PRECISIONS)}, got {self.wire_precision!r}"
             )
+        if self.loss_reduction not in LOSS_REDUCTIONS:
+            raise ValueError(
+                f"config: loss_reduction must be {' or '.join(LOSS_REDUCTIONS)}, got {self.loss_reduction!r}"
+            )
         if self.mode not in ACTOR_MODES:
             raise ValueError(f"config: mode must be {' or '.join(ACTOR_MODES)}, got {self.mode!r}")
         for name in (
@@ -116,7 +126,6 @@ class TrainConfig:
             "frames",
             "max_episode_steps",
             "actor_envs",
-            "max_updates_in_flight",
             "appliers",
             "learner_batch",
             "queue_size",
@@ -124,6 +133,8 @@ class TrainConfig:
         ):
             if getattr(self, name) < 1:
                 raise ValueError(f"config: {name} must be at least 1, got {getattr(self, name)}")
+        if self.max_updates_in_flight is not None and self.max_updates_in_flight < 1:
+            raise ValueError(f"config: max_updates_in_flight must be at least 1, got {self.max_updates_in_flight}")
         if (
             self.image_every < 1
             or self.trace_envs < 0
@@ -151,12 +162,11 @@ class TrainConfig:
             hybrid_lambda=self.hybrid_lambda,
         )
 
-    def initial_lr(self, stale_gradients: bool) -> float:
-        """The learning rate annealing starts from: `lr`, or its default for where the gradients are computed
-        (`stale_gradients`: by actors, on weights older than those they are applied to)."""
-        if self.lr is not None:
-            return self.lr
-        return STALE_GRADIENTS_LR if stale_gradients else DEFAULT_LR
+    def updates_in_flight(self, mode: str) -> int:
+        """How many of its updates an actor pushing `mode` may have waiting at the learner."""
+        if self.max_updates_in_flight is not None:
+            return self.max_updates_in_flight
+        return 1 if mode == GRADIENTS else 2
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -185,7 +195,7 @@ def _coerce(key: str, text: str) -> Any:
         if text.lower() not in ("true", "false"):
             raise ValueError(f"--set {key}: expected true or false, got {text!r}")
         return text.lower() == "true"
-    if isinstance(default, int):
+    if isinstance(default, int) or FIELDS[key].type == "int | None":
         return int(float(text))
     if isinstance(default, float) or default is None:
         return float(text)

@@ -302,7 +302,13 @@ def rollout_loss(
         gamma=gamma,
         beta=beta,
     )
-    return agent.loss(out, targets, config.loss_weights)
+    terms = agent.loss(out, targets, config.loss_weights)
+    if config.loss_reduction == "mean":  # the summed terms per frame; the successor term is a mean already
+        frames = steps * envs
+        policy, value = terms.policy / frames, terms.value / frames
+        total = terms.total - terms.policy - terms.value + policy + value
+        terms = dataclasses.replace(terms, total=total, policy=policy, value=value)
+    return terms
 
 
 @dataclasses.dataclass(frozen=True)

@@ -66,7 +66,6 @@ class TrainingState:
     published after its last checkpoint)."""
 
     log = logging.getLogger("usfnav.train")  # status lines and the end of the run
-    stale_gradients = False  # whether the gradients it applies come from older weights than its own
 
     def __init__(
         self,
@@ -83,7 +82,6 @@ class TrainingState:
         self.device = pick_device(config.device)
         self.net, self.input_tables = build_agent(config, self.scenes, self.device)
         self.optimizer = SharedRMSProp(self.net.parameters(), config.rmsprop_alpha, config.rmsprop_eps)
-        self.initial_lr = config.initial_lr(self.stale_gradients)
         self.beta = 0.0  # the bottleneck's Lagrange multiplier: shared and saved, but never differentiated
         self.frames = 0
         self.updates = 0
@@ -114,7 +112,7 @@ class TrainingState:
         """One shared-RMSProp step at the annealed rate, the dual-ascent beta, the counters; no lock, so
         concurrent callers race on the parameters exactly as Hogwild allows. Returns the new version."""
         cfg = self.config
-        self.optimizer.step(update.grads, annealed_lr(self.initial_lr, self.frames, cfg.lr_anneal_frames))
+        self.optimizer.step(update.grads, annealed_lr(cfg.lr, self.frames, cfg.lr_anneal_frames))
         if update.kl is not None:
             self.beta = dual_ascent_beta(self.beta, update.kl, cfg.info_budget, cfg.beta_step)
         self.latest_losses = update.losses or self.latest_losses
