@@ -337,11 +337,11 @@ class Actor:
         stats_publisher = session.declare_publisher(keys.stats(self.name))
         last_stats, last_frames = time.perf_counter(), self.frames
         waiting_since = 0.0
+        most = self.config.updates_in_flight(self.mode)
         try:
             while not self.stop.is_set():
                 if not self.learner_present.is_set():
                     raise LearnerGone
-                most = self.config.updates_in_flight(self.mode)
                 self.take_new_weights(weights_sub, keys, wait=self.pushed - self.consumed >= most)
                 if self.pushed - self.consumed >= most:
                     # credit-based flow control: the learner is behind, so wait rather than grow the policy

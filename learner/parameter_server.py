@@ -27,6 +27,7 @@ from __future__ import annotations
 import collections
 import copy
 import dataclasses
+import functools
 import json
 import logging
 import math
@@ -364,7 +365,7 @@ class ParameterServer(TrainingState):
         summed = []
         for column in zip(*(u.grads for u in updates)):  # one parameter's gradients; None: it took no part
             present = [g for g in column if g is not None]
-            summed.append(sum(present) if present else None)
+            summed.append(functools.reduce(torch.add, present) if present else None)  # one alone: not copied
         kls = [u.kl for u in updates if u.kl is not None]
         frames = sum(u.frames for u in updates)
         self.apply_update(Update(summed, frames, sum(kls) / len(kls) if kls else None, updates[-1].losses))

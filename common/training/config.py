@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import tomllib
+import typing
 from pathlib import Path
 from typing import Any
 
@@ -187,6 +188,10 @@ class TrainConfig:
 
 
 FIELDS = {f.name: f for f in dataclasses.fields(TrainConfig)}
+# keys typed int or int | None: a --set value becomes an int for them
+INTEGER_KEYS = {
+    name for name, hint in typing.get_type_hints(TrainConfig).items() if hint is int or int in typing.get_args(hint)
+}
 
 
 def _coerce(key: str, text: str) -> Any:
@@ -195,7 +200,7 @@ def _coerce(key: str, text: str) -> Any:
         if text.lower() not in ("true", "false"):
             raise ValueError(f"--set {key}: expected true or false, got {text!r}")
         return text.lower() == "true"
-    if isinstance(default, int) or FIELDS[key].type == "int | None":
+    if key in INTEGER_KEYS:
         return int(float(text))
     if isinstance(default, float) or default is None:
         return float(text)
