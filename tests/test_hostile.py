@@ -443,7 +443,10 @@ def test_fuzz_thousands_of_mutated_messages_change_nothing_and_are_all_counted(t
         time.sleep(1.0)
         status = client.status()
         assert actor.poll() is None and "Traceback" not in output(actor)
-        assert not any("ahead of the learner" in r["reason"] for r in status.rejections)  # spoof never adopted
+        # spoof never adopted: the real actor's updates are never ahead of the learner (the kept rejections
+        # also hold the fuzz's own last ones, some of them ahead by construction, more so under load)
+        adopted = [r for r in status.rejections if r["sender"] == "real" and "ahead of the learner" in r["reason"]]
+        assert not adopted, adopted
         assert "ignored a control message" in output(actor) and "ignored a weights message" in output(actor)
         print(f"fuzz: {wsent} weights and control messages to the actor; it acted on ({status.actors['real']})")
         learner.send_signal(signal.SIGTERM)
