@@ -297,3 +297,15 @@ def test_report_runs_then_collects_several_checkpoints(checkpoint, tiny_dir, tmp
     again = usfnav(*args)
     assert again.returncode == 0 and again.stdout.count("collecting the") == 3 and "protocol runs" not in again.stdout
     assert (out / "report.md").read_text() == text
+
+
+def test_a_finetuning_bin_that_no_trial_reached_is_a_gap_without_a_warning(recwarn):
+    from common.evaluation.finetune import binned_mean_lengths
+
+    # two trials whose episodes all end in the first half of 1,000 frames: the second half has no episode
+    rows = [{"source": "a", "trial": t, "frames": f, "length": 10.0 + t} for t in (0, 1) for f in (100, 300)]
+    centres, mean, spread = binned_mean_lengths(rows, 1000, bins=4)
+    assert list(centres) == [125.0, 375.0, 625.0, 875.0]
+    assert mean[:2].tolist() == [10.5, 10.5] and spread[:2].tolist() == [0.5, 0.5]
+    assert np.isnan(mean[2:]).all() and np.isnan(spread[2:]).all()
+    assert not [w for w in recwarn if issubclass(w.category, RuntimeWarning)]

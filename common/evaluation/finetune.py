@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import csv
 import logging
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -156,7 +157,9 @@ def binned_mean_lengths(rows: list[dict], frames: int, bins: int = 20) -> tuple[
         for b in range(bins):
             if (positions == b).any():
                 per_trial[t_index, b] = lengths[positions == b].mean()
-    with np.errstate(all="ignore"):
+    # a bin that no trial reached (short fine-tuning, long episodes) is NaN on purpose: the plot leaves a gap
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
         return (edges[:-1] + edges[1:]) / 2, np.nanmean(per_trial, axis=0), np.nanstd(per_trial, axis=0)
 
 
