@@ -2,7 +2,8 @@
 # Reproduces docs/results.md.
 #   bash docs/results/reproduce.sh converged        (the four agents with the opt-in start curriculum, seed 0,
 #                                                     each until 1.5x on all 20 goals or 58 minutes, then the report;
-#                                                     about an hour with JOBS=2, then the report, about 40 minutes)
+#                                                     68 minutes with JOBS=2 on 2026-12-18, then the report:
+#                                                     16 minutes for three checkpoints on one core)
 # The earlier 500,000-frame budget without learning (docs/results/budget-500k/): zhu, usf, sfdp and vusfa
 # with deploy/configs/thesis-reproduction.toml and 3 seeds each, then every run evaluated.
 #   bash docs/results/reproduce.sh [train|evaluate|all]     (JOBS=2 runs at a time, one per core)
