@@ -188,21 +188,22 @@ class TrainConfig:
 
 
 FIELDS = {f.name: f for f in dataclasses.fields(TrainConfig)}
-# keys typed int or int | None: a --set value becomes an int for them
-INTEGER_KEYS = {
-    name for name, hint in typing.get_type_hints(TrainConfig).items() if hint is int or int in typing.get_args(hint)
+# what a --set text becomes, from the key's type hint (`int | None` is an int once set)
+VALUE_TYPES = {
+    name: next((a for a in typing.get_args(hint) if a is not type(None)), hint)
+    for name, hint in typing.get_type_hints(TrainConfig).items()
 }
 
 
 def _coerce(key: str, text: str) -> Any:
-    default = TrainConfig.__dataclass_fields__[key].default
-    if isinstance(default, bool):
+    kind = VALUE_TYPES[key]
+    if kind is bool:
         if text.lower() not in ("true", "false"):
             raise ValueError(f"--set {key}: expected true or false, got {text!r}")
         return text.lower() == "true"
-    if key in INTEGER_KEYS:
+    if kind is int:
         return int(float(text))
-    if isinstance(default, float) or default is None:
+    if kind is float:
         return float(text)
     return text
 
