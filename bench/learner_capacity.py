@@ -433,9 +433,9 @@ class Learner:
             *(item for setting in args.set for item in ("--set", setting)),  # the user's, last: they win
         )
         self.pid = self.process.pid
-        self.observer = connect_observer(self.endpoint, RUN, timeout=120)
+        self.observer = connect_observer(self.endpoint, RUN, expected=6)
         try:
-            wait_for(lambda: self.check() and self.observer.status(), 120, "the learner to answer status queries")
+            wait_for(lambda: self.check() and self.observer.status_reply(), 6, "the learner to answer status queries")
         except BaseException:
             self.observer.close()  # the caller never gets this object to close
             raise
@@ -451,7 +451,7 @@ class Learner:
     def status(self, timeout: float = 5.0, retries: int = 5) -> Status | None:
         for _ in range(retries):  # a reply can time out under load
             self.check()
-            found = self.observer.status(timeout=timeout)
+            found = self.observer.status_reply(timeout=timeout)
             if found is not None:
                 return found
         if retries > 1:
@@ -571,7 +571,7 @@ def measure_real_actor(mode: str, args: argparse.Namespace, folder: Path) -> dic
         def acted() -> int:
             return learner.status().actors.get(name, {}).get("frames", 0)
 
-        wait_for(lambda: acted() > 0, 180, "the real actor to report frames")
+        wait_for(lambda: acted() > 0, 9, "the real actor to report frames")
         learner.wait(args.warmup)
         first, t0 = acted(), time.monotonic()
         learner.wait(min(args.seconds, 10.0))

@@ -156,7 +156,7 @@ def sample_learner(
                     session.liveliness().declare_subscriber(keys.actors_alive, liveliness),
                 ]
             try:
-                status = observer.status(timeout=1.0)
+                status = observer.status_reply(timeout=1.0)
             except Exception:  # a reply that does not decode: keep sampling
                 status = None
             if status is not None:
@@ -588,8 +588,10 @@ class Soak:
         checkpoint_seconds: float = 2.0,
         kill_gap: tuple[float, float] = (1.0, 4.0),
         say=print,
+        patience: float = 1.0,
     ):
         self.scenes, self.folder = Path(scenes), Path(folder)
+        self.patience = patience
         self.checkpoint_seconds, self.kill_gap = checkpoint_seconds, kill_gap
         self.folder.mkdir(parents=True, exist_ok=True)
         self.deadline = time.monotonic() + minutes * 60
@@ -606,7 +608,9 @@ class Soak:
         return self.deadline - time.monotonic()
 
     def timeout(self, seconds: float) -> float:
-        return max(min(seconds, self.remaining()), 1.0)
+        """How long a wait for something that takes up to `seconds` here may last: `patience` times that (a
+        slower machine's safety net), within the soak's deadline."""
+        return max(min(seconds * self.patience, self.remaining()), 1.0)
 
     def close(self) -> None:
         self.stack.close()
@@ -804,8 +808,8 @@ class Soak:
     def learner_kill(self, run: Run) -> None:
         report, watch = self.report, run.watch
         try:
-            wait_until(
-                lambda: (ok := read_checkpoint(run.checkpoint))[0] and ok[1]["updates"] > 0,
+            last_saved = wait_until(
+                lambda: (ok := read_checkpoint(run.checkpoint))[0] and ok[1]["updates"] > 0 and ok[1],
                 self.timeout(30),
                 "a checkpoint with updates",
             )
@@ -826,6 +830,12 @@ class Soak:
         )
         if not ok:
             return
+        report.check(
+            "learner: the kill loses only the updates since the last checkpoint",
+            checkpoint["updates"] >= last_saved["updates"],
+            f"the checkpoint after the kill holds {checkpoint['updates']} updates, one before it "
+            f"{last_saved['updates']}",
+        )
         lost = before.updates - checkpoint["updates"]
         report.figure(
             "updates lost (learner kill)",
@@ -1177,10 +1187,12 @@ def soak(
     checkpoint_seconds: float = 2.0,
     kill_gap: tuple[float, float] = (1.0, 4.0),
     say: Callable[[str], None] = print,
+    patience: float = 1.0,
 ) -> Report:
     """Run the injections in `phases`; the report's checks and figures. Every process it started is gone
-    when it returns (or raises), the namespaces and the tmpfs too."""
-    runner = Soak(scenes, folder, minutes, seed, actors, checkpoint_seconds, kill_gap, say)
+    when it returns (or raises), the namespaces and the tmpfs too. `patience`: each wait may take that many
+    times its time on the development machine before it counts as a failure (the tests give a slow machine 5)."""
+    runner = Soak(scenes, folder, minutes, seed, actors, checkpoint_seconds, kill_gap, say, patience)
     return runner.run_all(set(phases), kills, stop_seconds, cut_seconds, disk_mb)
 
 

@@ -110,6 +110,8 @@ def cmd_demo(args) -> int:
         print("\n".join(describe(load_scene(path))))
     # the tiny scene learns quickly at a higher rate and without frame stacking (docs/agents.md)
     settings = {"agent": "zhu", "history": 1, "lr": 0.002, "minutes": args.minutes, "target_ratio": 1.5}
+    if args.frames:  # a frame budget instead of the time limit
+        settings.update(frames=args.frames, minutes=0.0)
     config = load_config(None, {**settings, "seed": args.seed, "status_seconds": 10})
     run = RunFolder(out / "run")
     spec = LearnerSpec(config, str(out / "scenes"), run.path, listen=())
@@ -447,6 +449,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=3.0,
         help="training time (it stops earlier once every goal is within 1.5x of its shortest path)",
     )
+    demo.add_argument("--frames", type=int, help="train for this many frames instead of --minutes")
     demo.add_argument("--actors", type=int, default=2, help="actor processes")
 
     train = _command(

@@ -68,15 +68,16 @@ class Processes:
                 os.killpg(process.pid, signal.SIGKILL)
             except ProcessLookupError:
                 pass
-            process.wait(timeout=30)
+            process.wait(timeout=safety(1))  # a killed process is reaped at once
 
 
 USFNAV = (sys.executable, "-m", "deploy.cli")  # the `usfnav` command, as this interpreter runs it
 
 
-def usfnav(*args: str, timeout: float = 600) -> subprocess.CompletedProcess:
-    """Run one `usfnav` command to its end, capturing its output."""
-    return subprocess.run([*USFNAV, *args], capture_output=True, text=True, timeout=timeout)
+def usfnav(*args: str, expected: float = 30) -> subprocess.CompletedProcess:
+    """Run one `usfnav` command to its end (about `expected` seconds, safety(expected) at most), capturing its
+    output."""
+    return subprocess.run([*USFNAV, *args], capture_output=True, text=True, timeout=safety(expected))
 
 
 def child_pids(pid: int) -> set[int]:
@@ -95,14 +96,28 @@ def output(process: subprocess.Popen) -> str:
     return Path(process.log_path).read_text()
 
 
-def wait_for(condition, timeout: float, what: str, interval: float = 0.25):
+# A test waits for a condition (a status reply, a file, a process exit), never for a clock: each wait names
+# what it takes on the development machine with the suite around it (`expected`, seconds), and its timeout is
+# a safety net SLOWEST times that. A CPU without bfloat16 units runs the networks 5 to 15 times slower, and
+# the learning tests share it; how fast a thing is belongs in bench/, not in a test (docs/testing.md).
+SLOWEST = 20
+
+
+def safety(expected: float) -> float:
+    """The safety timeout of a wait that takes about `expected` seconds on the development machine."""
+    return max(120.0, SLOWEST * expected)
+
+
+def wait_for(condition, expected: float, what: str, interval: float = 0.25):
+    """The first true value of `condition()`, asked every `interval` seconds for up to safety(expected)."""
+    timeout = safety(expected)
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         value = condition()
         if value:
             return value
         time.sleep(interval)
-    raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}")
+    raise AssertionError(f"timed out after {timeout:.0f} s (about {expected:g} s expected) waiting for {what}")
 
 
 class Observer:
@@ -112,24 +127,38 @@ class Observer:
         self.keys = Keys(run)
         self.session = zenoh.open(zenoh_config("client", connect=[endpoint], base=base))
 
-    def status(self, timeout: float = 3.0) -> Status | None:
-        for reply in self.session.get(self.keys.status, timeout=timeout):
+    def status_reply(self, timeout: float = 3.0) -> Status | None:
+        """One status query: the reply, or None where none came within `timeout` (a query's window)."""
+        for reply in self.session.get(self.keys.status, timeout=timeout):  # one query's window (3 s)
             if reply.ok is not None:
                 return decode_status(reply.ok.payload.to_bytes(), self.keys.run)
         return None
+
+    def wait_for_reply(self, key: str) -> bytes:
+        """The payload of the first good reply to a query of `key`, asked again until one comes."""
+
+        def ask() -> bytes | None:
+            replies = self.session.get(key, timeout=3)  # one query's window; a busy learner is asked again
+            return next((r.ok.payload.to_bytes() for r in replies if r.ok is not None), None)
+
+        return wait_for(ask, 1, f"a reply on {key}")
+
+    def status(self) -> Status:
+        """The learner's status, asked again until it answers: a learner busy on a slow CPU can miss a query."""
+        return wait_for(self.status_reply, 1, "the learner's status")
 
     def close(self) -> None:
         self.session.close()
 
 
-def connect_observer(endpoint: str, run: str, timeout: float = 60.0, base: str | Path | None = None) -> Observer:
+def connect_observer(endpoint: str, run: str, expected: float = 3.0, base: str | Path | None = None) -> Observer:
     def attempt():
         try:
             return Observer(endpoint, run, base)
         except zenoh.ZError:
             return None
 
-    return wait_for(attempt, timeout, f"a learner at {endpoint}")
+    return wait_for(attempt, expected, f"a learner at {endpoint}")
 
 
 # what a ProtocolClient claims by default: the envs and t_max of the runs it joins
@@ -151,15 +180,15 @@ class ProtocolClient:
 
     def weights(self):
         def fetch():
-            for reply in self.session.get(self.keys.weights_query, timeout=3):
+            for reply in self.session.get(self.keys.weights_query, timeout=3):  # one query's window
                 if reply.ok is not None:
                     return decode_weights(reply.ok.payload.to_bytes(), self.run, self.spec)
             return None
 
-        return wait_for(fetch, 30, "the learner's weights")
+        return wait_for(fetch, 1, "the learner's weights")
 
     def status(self):
-        return wait_for(self.observer.status, 30, "the learner's status")
+        return self.observer.status()
 
     def put(self, key: str, payload: bytes) -> None:
         self.session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
@@ -169,14 +198,14 @@ class ProtocolClient:
         into every update and stats this client builds."""
         proof = prove(identity, self.run, name) if identity else None
         payload = encode_hello(self.run, Hello(name, "gradients", envs, "test", os.getpid(), proof))
-        replies = list(self.session.get(self.keys.hello, payload=payload, timeout=5))
+        replies = list(self.session.get(self.keys.hello, payload=payload, timeout=safety(0.1)))  # answered at once
         for reply in replies:
             if reply.ok is not None:
                 self.tokens[name] = decode_welcome(reply.ok.payload.to_bytes(), self.run).token
         return replies
 
     def hello_raw(self, payload: bytes) -> list:
-        return list(self.session.get(self.keys.hello, payload=payload, timeout=5))
+        return list(self.session.get(self.keys.hello, payload=payload, timeout=safety(0.1)))  # answered at once
 
     def gradient(self, actor: str, value: float = 0.01, frames: int = ENVS * T_MAX, **fields) -> bytes:
         w = self.weights()
@@ -251,7 +280,7 @@ class TwoHosts:
 
 
 def ip(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run(["ip", *args], capture_output=True, text=True, timeout=20)
+    return subprocess.run(["ip", *args], capture_output=True, text=True, timeout=safety(0.1))  # ip takes ms
 
 
 @contextlib.contextmanager

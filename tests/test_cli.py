@@ -100,7 +100,7 @@ def test_features_command_rewrites_and_names_the_extractor(tiny_path, tmp_path):
 
 
 def test_main_job_trains_with_a_local_learner_and_actors(tmp_path):
-    result = usfnav("demo", "--out", str(tmp_path), "--minutes", "0.3")
+    result = usfnav("demo", "--out", str(tmp_path), "--frames", "20000", expected=40)  # builds the scene, then trains
     assert result.returncode == 0, result.stderr
     assert "tiny_living_room" in result.stdout and "learner: actor actor-1 joined" in result.stdout
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())

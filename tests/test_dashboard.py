@@ -6,7 +6,7 @@ from __future__ import annotations
 import collections
 import json
 import signal
-import time
+import threading
 import urllib.request
 from pathlib import Path
 
@@ -20,7 +20,7 @@ from common.dashboard.recorder import Recorder
 from common.dashboard.scene_map import FREE, OBSTACLE, OUTSIDE, SceneMap
 from common.dashboard.telemetry import actor_recorder
 from common.scenes.format import load_scene
-from tests.service import output, wait_for
+from tests.service import output, safety, wait_for
 
 # one launch (the module's fixture) serves every test
 pytestmark = pytest.mark.xdist_group("dashboard")
@@ -85,14 +85,21 @@ def launched_run(tiny_dir, tmp_path_factory):
         launch = processes.start(
             "launch", "launch", "--scenes", str(tiny_dir), "--out", str(folder / "run"), "--frames", "25000", *LAUNCH
         )
-        assert launch.wait(timeout=300) == 0, output(launch)[-3000:]
+        # the web viewer that launch opens answers while the run goes on
+        address = wait_for(lambda: viewer_address(output(launch)), 10, "launch to open the web viewer")
+        page = wait_for(lambda: _get(address) or launch.poll() is not None, 1, "the web viewer to answer")
+        assert launch.wait(timeout=safety(30)) == 0, output(launch)[-3000:]  # 25,000 frames: about 30 s
     finally:
         processes.close()
-    return folder / "run", output(launch)
+    return folder / "run", output(launch), page
+
+
+def viewer_address(log: str) -> str | None:
+    return log.split("dashboard: web viewer at ")[1].split()[0] if "dashboard: web viewer at " in log else None
 
 
 def test_recording_of_a_launch_holds_trajectories_curves_and_fleet(launched_run, tiny_path):
-    run, log = launched_run
+    run, log, _ = launched_run
     scene = load_scene(tiny_path)
     to_map = SceneMap(scene).to_map
     reader = RrdReader(str(run / "dashboard.rrd"))
@@ -158,15 +165,16 @@ def test_recording_of_a_launch_holds_trajectories_curves_and_fleet(launched_run,
 
 
 def test_launch_dashboard_serves_the_web_viewer_and_closes_it_at_the_end(launched_run):
-    _, log = launched_run
-    address = log.split("dashboard: web viewer at ")[1].split()[0]
+    _, log, page = launched_run
+    address = viewer_address(log)
     assert address.startswith("http://127.0.0.1:") and "?url=rerun%2Bhttp" in address
+    assert page is not True and b"rerun" in page.lower(), "the web viewer did not answer while the run went on"
     assert _get(address) is None, "launch must close the web viewer it opened"
     assert "reopen it with usfnav dashboard " in log
 
 
 def test_plot_draws_the_runs_curves(launched_run, tmp_path):
-    run, _ = launched_run
+    run, _, _ = launched_run
     png = plot_run(run, tmp_path / "curves.png", window=5)
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 20_000
 
@@ -182,7 +190,7 @@ def test_plot_and_dashboard_name_what_is_missing(tmp_path):
 def test_dashboard_serves_a_finished_run_on_loopback(launched_run, tmp_path):
     from tests.service import Processes, alive, child_pids
 
-    run, _ = launched_run
+    run, _, _ = launched_run
     processes = Processes(tmp_path)
     try:
         # Ctrl-C, and a service manager's SIGTERM: either ends the rerun viewer process it started too
@@ -193,16 +201,16 @@ def test_dashboard_serves_a_finished_run_on_loopback(launched_run, tmp_path):
                 lambda viewer=viewer: (
                     "web viewer at" in output(viewer) and output(viewer).split("web viewer at ")[1].split()[0]
                 ),
-                30,
+                3,
                 "the viewer's address",
             )
             assert address.startswith(f"http://127.0.0.1:{port}/")
-            page = wait_for(lambda address=address: _get(address), 30, "the web viewer to answer")
+            page = wait_for(lambda address=address: _get(address), 3, "the web viewer to answer")
             assert b"rerun" in page.lower()
             rerun_viewers = child_pids(viewer.pid)
             assert rerun_viewers
             viewer.send_signal(stop)
-            assert viewer.wait(timeout=20) == 0
+            assert viewer.wait(timeout=safety(1)) == 0  # ends its viewer child, then itself
             assert not [pid for pid in rerun_viewers if alive(pid)], stop.name
     finally:
         processes.close()
@@ -210,30 +218,49 @@ def test_dashboard_serves_a_finished_run_on_loopback(launched_run, tmp_path):
 
 def _get(url: str) -> bytes | None:
     try:
-        with urllib.request.urlopen(url, timeout=2) as response:
+        with urllib.request.urlopen(url, timeout=2) as response:  # one request's window; callers ask again
             return response.read()
     except OSError:
         return None
 
 
+class ThreadsOfCalls:
+    """A rerun stream that notes which thread made each of its calls."""
+
+    def __init__(self, stream):
+        self.stream, self.threads = stream, collections.Counter()
+
+    def __getattr__(self, name):
+        method = getattr(self.stream, name)
+
+        def noted(*args, **kwargs):
+            self.threads[threading.current_thread().name] += 1
+            return method(*args, **kwargs)
+
+        return noted
+
+
 def test_logging_never_waits_for_an_unreachable_server():
+    """A sink that cannot connect makes each rerun call slow (about 300 us, against 40): the training loop must
+    never make one. Every call on the stream comes from the recorder's own thread, and closing gives up on the
+    unreachable server instead of hanging."""
     import rerun as rr
 
     dead = grpc_url("127.0.0.1", port_or_free("127.0.0.1", 0))
     assert actor_recorder(dead, "r", ["tcp/127.0.0.1:1"]) is None
     stream = rr.RecordingStream("usfnav", recording_id="unreachable")
     stream.set_sinks(rr.GrpcSink(dead))
-    recorder = Recorder(stream)
-    start = time.perf_counter()
+    noted = ThreadsOfCalls(stream)
+    recorder = Recorder(noted)
     for i in range(5000):  # archetypes built lazily, in the logging thread, as the telemetry does
         recorder.log("/x", lambda i=i: rr.Scalars(float(i)), {"frames": i})
-    enqueue = time.perf_counter() - start
-    start = time.perf_counter()
-    recorder.close(seconds=1.0)
-    closing = time.perf_counter() - start
-    # 5000 direct calls to a sink that cannot connect take about 1.5 s (300 us each, measured)
-    assert enqueue < 0.5, enqueue
-    assert closing < 10.0, closing
+    closing = threading.Thread(target=recorder.close, kwargs={"seconds": 1.0}, name="closing")
+    closing.start()
+    closing.join(timeout=safety(1))  # close gives the queue 1 s, then drops what the server never took
+    assert not closing.is_alive(), "closing waited for a server that is not there"
+    # the training loop's thread made none; close made its flush and disconnect, once the queue was done
+    assert set(noted.threads) == {"recorder", "closing"} and noted.threads["recorder"] >= 5000, noted.threads
+    assert noted.threads["closing"] == 2, noted.threads
 
 
 def test_scene_map_finds_obstacles_and_walls(public_dump):

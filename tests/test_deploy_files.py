@@ -22,6 +22,7 @@ import zenoh
 from common.wire.identity import certificate_name
 from common.wire.session import read_zenoh_config
 from deploy.pki import actor_zenoh_config, init_pki, learner_zenoh_config
+from tests.service import safety
 
 ROOT = Path(__file__).resolve().parent.parent
 K8S = ROOT / "deploy" / "k8s"
@@ -76,7 +77,7 @@ def check_compose(path: Path) -> subprocess.CompletedProcess:
         [sys.executable, "-m", "check_jsonschema", "--builtin-schema", "vendor.compose-spec", str(path)],
         capture_output=True,
         text=True,
-        timeout=60,
+        timeout=safety(3),  # a schema check: a few seconds
     )
 
 

@@ -11,6 +11,7 @@ import pytest
 import torch
 import zenoh
 
+from bench.learning_budgets import CHECKS
 from common.addresses import free_endpoint
 from common.agents.registry import build_network
 from common.scenes.format import load_scene
@@ -24,52 +25,23 @@ from common.wire.messages import (
     encode_hello,
     pack,
 )
-from tests.service import alive, connect_observer, output, read_json, usfnav, wait_for
+from tests.service import alive, connect_observer, output, read_json, safety, usfnav, wait_for
 
 FAST = ["--set", "history=1", "--set", "status_seconds=1", "--set", "actor_envs=8"]
-# The agents issue's CI learning threshold (every training goal within 3x of its shortest path over its
-# last 100 episodes, history 1), with two actors of 32 envs each, at the default learning rate (0.002).
-# Gradient mode sums the two actors' gradients of the same weights into one step; rollout mode runs here
-# with one applier and two rollouts per learner gradient.
-LEARNING = {
-    "gradients": [],
-    "rollouts": ["--set", "appliers=1", "--set", "learner_batch=2"],
-}
 
 
+# each mode's run and frame budget: bench/learning_budgets.py, measured in docs/benchmarks.md
 @pytest.mark.learning
 @pytest.mark.parametrize("mode", ["gradients", "rollouts"])
 def test_launch_learns_the_tiny_scene_through_the_distributed_path(mode, tiny_dir, tmp_path, processes):
-    run = tmp_path / "run"
-    launch = processes.start(
-        "launch",
-        "launch",
-        "--scenes",
-        str(tiny_dir),
-        "--out",
-        str(run),
-        "--actors",
-        "2",
-        "--mode",
-        mode,
-        "--minutes",
-        "7",
-        "--envs",
-        "32",
-        "--set",
-        "history=1",
-        "--set",
-        "target_ratio=3",
-        "--set",
-        "status_seconds=10",
-        *LEARNING[mode],
-    )
-    assert launch.wait(timeout=600) == 0, output(launch)[-3000:]
+    check, run = CHECKS[f"launch-{mode}"], tmp_path / "run"
+    launch = processes.start("launch", *check.command(tiny_dir, run, seed=0))
+    assert launch.wait(timeout=safety(120)) == 0, output(launch)[-3000:]  # about 1 to 2 min alone, 2 to 4 in CI
     summary = json.loads((run / "summary.json").read_text())
     print(output(launch)[-1500:])
-    assert summary["reached_target"], summary["tasks"]
+    assert summary["reached_target"], (summary["frames"], summary["tasks"])
     for task in summary["tasks"]:
-        assert task["episodes"] >= 100 and task["mean_length_last_100"] <= 3.0 * task["mean_shortest_last_100"]
+        assert task["episodes"] >= 100 and task["mean_length_last_100"] <= check.ratio * task["mean_shortest_last_100"]
     assert summary["mode"] == mode and set(summary["actors"]) == {"actor-0", "actor-1"}
     assert summary["policy_lag"]["max"] <= 100 and summary["rejected"] == {}
     assert "policy lag min/mean/max" in output(launch) and "checkpoint" in output(launch)
@@ -97,27 +69,29 @@ def start_learner(processes, tiny_dir, run, endpoint, *extra):
 
 def test_actor_killed_with_sigkill_then_a_restarted_actor_rejoins(tiny_dir, tmp_path, processes):
     endpoint = free_endpoint()
-    learner = start_learner(processes, tiny_dir, tmp_path / "run", endpoint, "--minutes", "5")
+    learner = start_learner(processes, tiny_dir, tmp_path / "run", endpoint)
     observer = connect_observer(endpoint, "faults")
     try:
         doomed = processes.start("a0", "actor", "--connect", endpoint, "--name", "a0")
         processes.start("a1", "actor", "--connect", endpoint, "--name", "a1")
         wait_for(
             lambda: (s := observer.status()) and all(s.actors.get(a, {}).get("frames", 0) > 0 for a in ("a0", "a1")),
-            90,
+            10,
             "both actors to report frames",
         )
         doomed.send_signal(signal.SIGKILL)
-        doomed.wait(timeout=10)
-        wait_for(lambda: not observer.status().actors["a0"]["alive"], 20, "the learner to see a0 leave")
+        doomed.wait(timeout=safety(1))  # SIGKILL: reaped at once
+        wait_for(
+            lambda: not observer.status().actors["a0"]["alive"], 11, "the learner to see a0 leave"
+        )  # the lease: 10 s
         before = observer.status().updates
-        wait_for(lambda: observer.status().updates > before + 20, 60, "training to go on with one actor")
+        wait_for(lambda: observer.status().updates > before + 20, 3, "training to go on with one actor")
         assert learner.poll() is None
         processes.start("a0-again", "actor", "--connect", endpoint, "--name", "a0")
         frames = observer.status().actors["a0"]["frames"]
         wait_for(
             lambda: (s := observer.status()).actors["a0"]["alive"] and s.actors["a0"]["frames"] != frames,
-            90,
+            10,
             "the restarted actor to rejoin and act",
         )
         assert "actor a0 left" in output(learner) and output(learner).count("actor a0 joined") == 2
@@ -127,28 +101,28 @@ def test_actor_killed_with_sigkill_then_a_restarted_actor_rejoins(tiny_dir, tmp_
 
 def test_learner_killed_with_sigkill_then_resumed_while_actors_keep_running(tiny_dir, tmp_path, processes):
     endpoint, run = free_endpoint(), tmp_path / "run"
-    first = start_learner(processes, tiny_dir, run, endpoint, "--minutes", "5", "--set", "checkpoint_seconds=1")
+    first = start_learner(processes, tiny_dir, run, endpoint, "--set", "checkpoint_seconds=1")
     actors = [processes.start(f"a{i}", "actor", "--connect", endpoint, "--name", f"a{i}") for i in range(2)]
     observer = connect_observer(endpoint, "faults")
     try:
-        wait_for(lambda: (s := observer.status()) and s.updates > 30, 90, "some updates")
+        wait_for(lambda: (s := observer.status()) and s.updates > 30, 10, "some updates")
         saved = wait_for(
             lambda: (
                 (p := run / "checkpoint.pt").is_file()
                 and torch.load(p, weights_only=True)["updates"] > 0
                 and torch.load(p, weights_only=True)
             ),
-            30,
+            2,
             "a checkpoint",
         )
         before = observer.status()
         first.send_signal(signal.SIGKILL)
-        first.wait(timeout=10)
+        first.wait(timeout=safety(1))  # SIGKILL: reaped at once
         at_kill = torch.load(run / "checkpoint.pt", weights_only=True)["updates"]
         assert at_kill >= saved["updates"]
 
-        second = start_learner(processes, tiny_dir, run, endpoint, "--minutes", "5", "--resume")
-        wait_for(lambda: (s := observer.status()) and s.incarnation != before.incarnation, 90, "the resumed learner")
+        second = start_learner(processes, tiny_dir, run, endpoint, "--resume")
+        wait_for(lambda: (s := observer.status()) and s.incarnation != before.incarnation, 10, "the resumed learner")
         resumed = observer.status()
         # above every version the killed learner can have published, not back at its checkpoint's
         assert resumed.version > max(before.version, at_kill)
@@ -158,7 +132,7 @@ def test_learner_killed_with_sigkill_then_resumed_while_actors_keep_running(tiny
                 and s.updates > resumed.updates + 30
                 and all(s.actors.get(a, {}).get("alive") for a in ("a0", "a1"))
             ),
-            90,
+            15,
             "both original actors to train the resumed learner",
         )
         assert all(actor.poll() is None for actor in actors)  # never restarted
@@ -166,7 +140,7 @@ def test_learner_killed_with_sigkill_then_resumed_while_actors_keep_running(tiny
         later = observer.status()
         assert later.version > resumed.version >= at_kill
         second.send_signal(signal.SIGTERM)
-        assert second.wait(timeout=60) == 0
+        assert second.wait(timeout=safety(3)) == 0  # SIGTERM: a checkpoint and the summary
         summary = json.loads((run / "summary.json").read_text())
         assert summary["updates"] >= later.updates
     finally:
@@ -175,9 +149,7 @@ def test_learner_killed_with_sigkill_then_resumed_while_actors_keep_running(tiny
 
 def test_bad_messages_are_rejected_counted_and_never_applied(tiny_dir, tmp_path, processes):
     endpoint = free_endpoint()
-    learner = start_learner(
-        processes, tiny_dir, tmp_path / "run", endpoint, "--minutes", "5", "--set", "max_policy_lag=0"
-    )
+    learner = start_learner(processes, tiny_dir, tmp_path / "run", endpoint, "--set", "max_policy_lag=0")
     observer = connect_observer(endpoint, "faults")
     try:
         weights_payload = wait_for(
@@ -186,13 +158,13 @@ def test_bad_messages_are_rejected_counted_and_never_applied(tiny_dir, tmp_path,
                 and next(
                     (
                         r.ok.payload.to_bytes()
-                        for r in observer.session.get(observer.keys.weights_query, timeout=3)
+                        for r in observer.session.get(observer.keys.weights_query, timeout=3)  # one query's window
                         if r.ok is not None
                     ),
                     None,
                 )
             ),
-            30,
+            3,
             "weights",
         )
         scenes = [load_scene(p) for p in sorted(tiny_dir.glob("*.h5"))]
@@ -250,7 +222,9 @@ def test_bad_messages_are_rejected_counted_and_never_applied(tiny_dir, tmp_path,
             for payload in payloads:
                 send(key, payload)
         hello_rejected = [
-            r.err for r in observer.session.get(observer.keys.hello, payload=b"\xc1", timeout=3) if r.err is not None
+            r.err
+            for r in observer.session.get(observer.keys.hello, payload=b"\xc1", timeout=safety(0.1))  # replied at once
+            if r.err is not None
         ]
         expected = {
             "gradients": 5,
@@ -259,7 +233,7 @@ def test_bad_messages_are_rejected_counted_and_never_applied(tiny_dir, tmp_path,
             "hello": 1,
         }  # each of the five kinds of damage, on every key
         status = wait_for(
-            lambda: (s := observer.status()) and s.rejected == expected and s, 30, f"rejections {expected}"
+            lambda: (s := observer.status()) and s.rejected == expected and s, 3, f"rejections {expected}"
         )
         assert hello_rejected and status.updates == 0 and status.version == weights.version
         reasons = " ".join(r["reason"] for r in status.rejections)
@@ -268,7 +242,7 @@ def test_bad_messages_are_rejected_counted_and_never_applied(tiny_dir, tmp_path,
         after = decode_weights(
             next(
                 r.ok.payload.to_bytes()
-                for r in observer.session.get(observer.keys.weights_query, timeout=3)
+                for r in observer.session.get(observer.keys.weights_query, timeout=safety(0.1))  # replied at once
                 if r.ok is not None
             ),
             "faults",
@@ -280,15 +254,16 @@ def test_bad_messages_are_rejected_counted_and_never_applied(tiny_dir, tmp_path,
         send(observer.keys.gradients("evil"), good)
         wait_for(
             lambda: "never registered" in " ".join(r["reason"] for r in observer.status().rejections),
-            20,
+            1,
             "an unregistered sender to be refused",
         )
         hello = encode_hello("faults", Hello("evil", "gradients", 2, "test", os.getpid()))
-        welcomes = [r.ok for r in observer.session.get(observer.keys.hello, payload=hello, timeout=5) if r.ok]
+        replies = observer.session.get(observer.keys.hello, payload=hello, timeout=safety(0.1))  # replied at once
+        welcomes = [r.ok for r in replies if r.ok]
         token[0] = decode_welcome(welcomes[0].payload.to_bytes(), "faults").token
         good = gradient({n: torch.full_like(p, 0.01) for n, p in net.named_parameters()})
         send(observer.keys.gradients("evil"), good)  # registered, with its welcome's token: applied
-        wait_for(lambda: observer.status().updates == 1, 20, "the good gradient to be applied")
+        wait_for(lambda: observer.status().updates == 1, 1, "the good gradient to be applied")
         # the same gradient is now one version behind, beyond max_policy_lag=0; one from a previous learner too
         send(observer.keys.gradients("evil"), good)
         send(
@@ -297,7 +272,7 @@ def test_bad_messages_are_rejected_counted_and_never_applied(tiny_dir, tmp_path,
         )
         status = wait_for(
             lambda: (s := observer.status()).dropped == {"stale": 1, "previous learner": 1} and s,
-            20,
+            1,
             "the stale updates to be dropped",
         )
         assert status.updates == 1 and status.frames_dropped == 10 and status.policy_lag["max"] == 1
@@ -309,15 +284,13 @@ def test_bad_messages_are_rejected_counted_and_never_applied(tiny_dir, tmp_path,
 @pytest.mark.parametrize("stop", ["ctrl-c", "sigterm"])
 def test_ctrl_c_or_sigterm_stops_launch_cleanly_and_reaps_every_child(stop, tiny_dir, tmp_path, processes):
     run = tmp_path / "run"
-    launch = processes.start(
-        "launch", "launch", "--scenes", str(tiny_dir), "--out", str(run), "--actors", "2", "--minutes", "5", *FAST
-    )
-    ready = wait_for(lambda: read_json(run / "learner.json"), 60, "the learner")
+    launch = processes.start("launch", "launch", "--scenes", str(tiny_dir), "--out", str(run), "--actors", "2", *FAST)
+    ready = wait_for(lambda: read_json(run / "learner.json"), 5, "the learner")
     observer = connect_observer(ready["endpoints"][0], ready["run"])
     try:
         status = wait_for(
             lambda: (s := observer.status()) and len(s.actors) == 2 and s.updates > 5 and s,
-            90,
+            15,
             "two actors training",
         )
     finally:
@@ -327,7 +300,7 @@ def test_ctrl_c_or_sigterm_stops_launch_cleanly_and_reaps_every_child(stop, tiny
         os.killpg(launch.pid, signal.SIGINT)
     else:
         launch.send_signal(signal.SIGTERM)
-    assert launch.wait(timeout=90) == 0, output(launch)[-2000:]
+    assert launch.wait(timeout=safety(5)) == 0, output(launch)[-2000:]  # a checkpoint, the summary, the children
     assert not any(alive(pid) for pid in pids)
     summary = json.loads((run / "summary.json").read_text())
     assert summary["updates"] >= status.updates and (run / "checkpoint.pt").is_file()
@@ -338,9 +311,9 @@ def test_actor_waits_for_a_learner_that_is_not_there_yet(tiny_dir, tmp_path, pro
     endpoint = free_endpoint()
     # this actor also sends its rollouts by value (feature vectors), the path for envs the learner cannot look up
     actor = processes.start("a0", "actor", "--connect", endpoint, "--name", "early", "--mode", "rollouts", "--by-value")
-    wait_for(lambda: "no learner at" in output(actor), 30, "the actor to report it is waiting")
+    wait_for(lambda: "no learner at" in output(actor), 5, "the actor to report it is waiting")
     start_learner(processes, tiny_dir, tmp_path / "run", endpoint, "--frames", "3000")
-    wait_for(lambda: actor.poll() is not None, 120, "the actor to train and exit with the run")
+    wait_for(lambda: actor.poll() is not None, 20, "the actor to train and exit with the run")
     assert (
         actor.returncode == 0
         and "the learner ended the run" in output(actor)
@@ -365,7 +338,7 @@ def test_bad_command_lines_fail_with_one_line(tiny_dir, tmp_path):
         ),
     ]
     for args, message in cases:
-        result = usfnav(*args, timeout=60)
+        result = usfnav(*args, expected=3)
         assert result.returncode == 2 and message in result.stderr and "Traceback" not in result.stderr, (
             args,
             result.stderr,

@@ -201,7 +201,8 @@ def test_start_curriculum_starts_near_the_goal_and_widens_to_every_start_as_the_
         return flags
 
     # turning on the spot never gets there: the starts stay within the first radius, every episode marked
-    assert all(run(lambda: np.ones(4, dtype=np.int64), 500))
+    turning = run(lambda: np.ones(4, dtype=np.int64), 500)
+    assert len(turning) >= 4 * 9 and all(turning)  # cut at 50 steps: at least 9 episodes per env
     assert max(distance[starts]) <= FIRST_RADIUS and env.curriculum.completed_rows() == 0
     # the expert copes: the radius grows until the starts are the scene's own, and episodes are no longer marked
     starts.clear()

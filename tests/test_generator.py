@@ -11,7 +11,7 @@ import pytest
 from common.scenes.build import PRESETS, build_preset
 from common.scenes.format import bfs_distances, load_scene
 from common.scenes.layout import HEADING, generate_layout, state_graph
-from tests.service import USFNAV
+from tests.service import USFNAV, safety
 
 THESIS_STATES = {"bathroom": 180, "bedroom": 408, "kitchen": 676, "living_room": 468}
 
@@ -99,7 +99,7 @@ def test_build_command_line(tmp_path):
         ],
         capture_output=True,
         text=True,
-        timeout=300,
+        timeout=safety(15),  # renders the tiny preset: about 15 s
     )
     assert result.returncode == 0, result.stderr
     assert "built preset 'tiny'" in result.stdout

@@ -23,7 +23,7 @@ from common.wire.messages import (
     pack,
 )
 from learner.parameter_server import HandOff
-from tests.service import ENVS, T_MAX, Processes, ProtocolClient, alive, output, usfnav, wait_for
+from tests.service import ENVS, T_MAX, Processes, ProtocolClient, alive, output, safety, usfnav, wait_for
 
 pytestmark = pytest.mark.xdist_group("hostile")  # the regression tests share one learner (the module's fixture)
 RUN = "hostile"
@@ -62,7 +62,7 @@ def rss_mib(pid: int) -> float:
 def saved(run: Path, newer_than: float) -> dict:
     """The run's checkpoint, once one is written after `newer_than`."""
     path = run / "checkpoint.pt"
-    wait_for(lambda: path.is_file() and path.stat().st_mtime > newer_than, 30, "a fresh checkpoint")
+    wait_for(lambda: path.is_file() and path.stat().st_mtime > newer_than, 2, "a fresh checkpoint")
     time.sleep(0.2)  # the rename is atomic; this only avoids reading one that is replaced as we open it
     return torch.load(path, weights_only=True)
 
@@ -80,7 +80,7 @@ def service(tiny_dir, tmp_path_factory):
     processes = Processes(folder)
     endpoint = free_endpoint()
     try:
-        learner = start_learner(processes, tiny_dir, folder / "run", endpoint, "--minutes", "10")
+        learner = start_learner(processes, tiny_dir, folder / "run", endpoint)
         client = ProtocolClient(endpoint, tiny_dir, RUN)
         assert any(r.ok is not None for r in client.hello("mallory"))
         yield learner, client, folder / "run"
@@ -92,7 +92,7 @@ def service(tiny_dir, tmp_path_factory):
 def rejected_after(client: ProtocolClient, before: int, more: int) -> object:
     return wait_for(
         lambda: (s := client.status()) and sum(s.rejected.values()) >= before + more and s,
-        30,
+        1,
         f"{more} more rejections",
     )
 
@@ -117,9 +117,9 @@ def test_a_gradient_that_names_fewer_losses_is_applied_and_the_status_line_copes
     learner, client, _ = service
     updates = client.status().updates
     client.put(client.keys.gradients("mallory"), client.gradient("mallory", losses={"loss": 0.1}))
-    wait_for(lambda: client.status().updates == updates + 1, 30, "the gradient to be applied")
+    wait_for(lambda: client.status().updates == updates + 1, 1, "the gradient to be applied")
     lines = len(output(learner).splitlines())
-    wait_for(lambda: len(output(learner).splitlines()) > lines + 1, 10, "the next status line")
+    wait_for(lambda: len(output(learner).splitlines()) > lines + 1, 2, "the next status line")
     assert learner.poll() is None and "Traceback" not in output(learner)
 
 
@@ -136,7 +136,7 @@ def test_extreme_values_are_refused_or_clipped_and_the_model_stays_finite(servic
     assert "rewards outside" in reasons and "NaN or infinity" in reasons
     updates = status.updates
     client.put(client.keys.gradients("mallory"), client.gradient("mallory", value=1e12))  # finite: clipped
-    wait_for(lambda: client.status().updates == updates + 1, 30, "the clipped gradient to be applied")
+    wait_for(lambda: client.status().updates == updates + 1, 1, "the clipped gradient to be applied")
     state = saved(run, time.time())
     assert all(torch.isfinite(t).all() for t in state["model"].values())
     assert all(torch.isfinite(t).all() and t.max() < 1e6 for t in state["optimizer"]["square_avg"])
@@ -185,11 +185,11 @@ def test_junk_names_and_huge_fields_leave_the_bookkeeping_bounded(service):
         client.put(client.keys.gradients("mallory"), pack("x" * 8_000_000, RUN))
     for i in range(1200):  # more than the learner keeps records of
         client.session.get(client.keys.hello, payload=encode_hello(RUN, Hello(f"drive-by-{i}", "", 0, "h", 1)))
-    wait_for(lambda: len(client.status().actors) >= 1000, 60, "the hellos")
+    wait_for(lambda: len(client.status().actors) >= 1000, 5, "the hellos")
     weights = client.weights()
     assert set(weights.consumed) <= set(client.status().actors)  # per-key counters only for registered actors
-    reply = next(r for r in client.session.get(client.keys.status, timeout=5) if r.ok is not None)
-    assert len(reply.ok.payload.to_bytes()) < 2 * 1024 * 1024
+    reply = client.observer.wait_for_reply(client.keys.status)
+    assert len(reply) < 2 * 1024 * 1024
     assert len(client.status().actors) <= 1024
     assert len(output(learner)) - log_before < 200_000  # the 80 MB of log lines are gone
     assert learner.poll() is None
@@ -222,7 +222,7 @@ def test_the_hand_off_queue_is_bounded_in_bytes_as_well_as_in_messages():
     handoff = HandOff(max_items=64, max_bytes=100 * 1024 * 1024)
     assert handoff.reserve(60 * 1024 * 1024) and handoff.put(("rollouts", "key", b""), 60 * 1024 * 1024)
     assert not handoff.reserve(60 * 1024 * 1024)  # two 60 MB updates: refused before any copy, at 1 of 64 messages
-    assert handoff.get(timeout=1) == ("rollouts", "key", b"")
+    assert handoff.get(timeout=0) == ("rollouts", "key", b"")  # 0: taken without waiting, as it is queued
     assert handoff.reserve(60 * 1024 * 1024)  # taken off the queue, its bytes are free again
 
 
@@ -242,7 +242,7 @@ def test_broken_checkpoints_are_refused_in_one_line(service, tiny_dir, tmp_path)
     pickled.mkdir()
     torch.save({"format": 1, "payload": os.getcwd}, pickled / "checkpoint.pt")  # a function: not plain data
     for folder in (*(tmp_path / n for n in cases), pickled):
-        done = usfnav("learner", "--scenes", str(tiny_dir), "--out", str(folder), "--resume", *FAST, timeout=120)
+        done = usfnav("learner", "--scenes", str(tiny_dir), "--out", str(folder), "--resume", *FAST, expected=5)
         lines = [line for line in (done.stdout + done.stderr).splitlines() if line.strip()]
         assert done.returncode != 0 and len(lines) == 1 and ("checkpoint" in lines[0] or "NaN" in lines[0]), lines
 
@@ -309,7 +309,7 @@ def test_fuzz_thousands_of_mutated_messages_change_nothing_and_are_all_counted(t
     processes = Processes(tmp_path)
     endpoint, run = free_endpoint(), tmp_path / "run"
     try:
-        learner = start_learner(processes, tiny_dir, run, endpoint, "--minutes", "10", "--set", "queue_size=4096")
+        learner = start_learner(processes, tiny_dir, run, endpoint, "--set", "queue_size=4096")
         client = ProtocolClient(endpoint, tiny_dir, RUN)
         assert any(r.ok is not None for r in client.hello("fuzz"))
         weights = client.weights()
@@ -356,7 +356,7 @@ def test_fuzz_thousands_of_mutated_messages_change_nothing_and_are_all_counted(t
         for i in range(4000):
             if i == 2000:
                 # alone the whole test takes about 16 s; beside the learning tests in CI it has taken 140 s
-                wait_for(lambda: sum(client.status().rejected.values()) >= 1900, 180, "the first half to be counted")
+                wait_for(lambda: sum(client.status().rejected.values()) >= 1900, 10, "the first half to be counted")
                 rss_half = rss_mib(learner.pid)
             kind = ("gradients", "rollouts", "stats", "hello")[i % 4]
             message, required, ranges = kinds[kind]
@@ -383,7 +383,7 @@ def test_fuzz_thousands_of_mutated_messages_change_nothing_and_are_all_counted(t
         total = sum(sent.values())
         status = wait_for(
             lambda: (s := client.status()) and sum(s.rejected.values()) + sum(s.dropped.values()) >= total and s,
-            300,
+            15,
             f"all {total} messages counted",
         )
         after = saved(run, time.time())
@@ -403,9 +403,9 @@ def test_fuzz_thousands_of_mutated_messages_change_nothing_and_are_all_counted(t
 
         # a real actor, then hostile weights and control messages on the run's broadcast keys
         actor = processes.start("actor", "actor", "--connect", endpoint, "--name", "real")
-        wait_for(lambda: client.status().actors.get("real", {}).get("frames", 0) > 0, 90, "the real actor to act")
+        wait_for(lambda: client.status().actors.get("real", {}).get("frames", 0) > 0, 10, "the real actor to act")
         real = decode_weights(
-            next(r.ok.payload.to_bytes() for r in client.session.get(client.keys.weights_query) if r.ok is not None),
+            client.observer.wait_for_reply(client.keys.weights_query),
             RUN,
             client.spec,
         )
@@ -439,7 +439,7 @@ def test_fuzz_thousands_of_mutated_messages_change_nothing_and_are_all_counted(t
                 client.put(client.keys.control, strangers_end if i % 12 == 5 else too_far)
             wsent += 1
         frames = client.status().actors["real"]["frames"]
-        wait_for(lambda: client.status().actors["real"]["frames"] > frames, 30, "the actor to go on acting")
+        wait_for(lambda: client.status().actors["real"]["frames"] > frames, 2, "the actor to go on acting")
         time.sleep(1.0)
         status = client.status()
         assert actor.poll() is None and "Traceback" not in output(actor)
@@ -450,8 +450,8 @@ def test_fuzz_thousands_of_mutated_messages_change_nothing_and_are_all_counted(t
         assert "ignored a control message" in output(actor) and "ignored a weights message" in output(actor)
         print(f"fuzz: {wsent} weights and control messages to the actor; it acted on ({status.actors['real']})")
         learner.send_signal(signal.SIGTERM)
-        assert learner.wait(timeout=60) == 0
-        wait_for(lambda: not alive(actor.pid), 30, "the actor to end with the run")
+        assert learner.wait(timeout=safety(3)) == 0  # SIGTERM: a checkpoint and the summary
+        wait_for(lambda: not alive(actor.pid), 3, "the actor to end with the run")
         client.close()
     finally:
         processes.close()

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.service import LEARNER_ADDRESS, NamespacesUnavailable, Processes, output, two_namespaces, wait_for
+from tests.service import LEARNER_ADDRESS, NamespacesUnavailable, Processes, output, safety, two_namespaces, wait_for
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -68,9 +68,9 @@ def test_learner_and_actors_in_separate_network_namespaces(two_hosts, tiny_dir, 
             )
             for i in range(2)
         ]
-        assert learner.wait(timeout=240) == 0, output(learner)[-3000:]
+        assert learner.wait(timeout=safety(20)) == 0, output(learner)[-3000:]  # 4,000 frames: about 20 s
         for actor in actors:
-            assert actor.wait(timeout=60) == 0, output(actor)[-2000:]
+            assert actor.wait(timeout=safety(2)) == 0, output(actor)[-2000:]  # ends as it hears the run end
         summary = json.loads((run / "summary.json").read_text())
         assert summary["frames"] >= 4000 and set(summary["actors"]) == {"remote-0", "remote-1"}
         received = int(
@@ -78,12 +78,12 @@ def test_learner_and_actors_in_separate_network_namespaces(two_hosts, tiny_dir, 
                 ["ip", "netns", "exec", learner_ns, "cat", f"/sys/class/net/{learner_link}/statistics/rx_bytes"],
                 capture_output=True,
                 text=True,
-                timeout=20,
+                timeout=safety(0.1),  # cat: at once
             ).stdout
         )
         assert received >= summary["bytes_received"]["gradients"] > 0  # the gradients crossed the veth link
         assert all(a["host"] == os.uname().nodename for a in summary["actors"].values())
-        wait_for(lambda: all("the learner ended the run" in output(a) for a in actors), 10, "actors to log the end")
+        wait_for(lambda: all("the learner ended the run" in output(a) for a in actors), 1, "actors to log the end")
         # the actors streamed their traced environments over the link to the learner's rerun server
         from rerun.chunk import RrdReader
 

@@ -15,11 +15,12 @@ import torch
 import zenoh
 from cryptography import x509
 
+from bench.learning_budgets import CHECKS
 from common.addresses import endpoint_port, free_endpoint, plaintext_beyond_loopback
 from common.wire.identity import prove
 from common.wire.messages import Hello, decode_weights, encode_hello, pack
 from common.wire.session import read_zenoh_config, zenoh_config
-from tests.service import ProtocolClient, output, usfnav, wait_for
+from tests.service import ProtocolClient, connect_observer, output, safety, usfnav, wait_for
 
 pytestmark = pytest.mark.xdist_group("secure")
 
@@ -92,9 +93,9 @@ def test_a_secure_learner_admits_only_actors_its_ca_signed_and_new_ones_while_it
     fast = ["--set", "history=1", "--set", "status_seconds=1", "--set", "dashboard=false"]
     learner = processes.start(
         "learner", "learner", "--scenes", str(tiny_dir), "--out", str(run), "--secure", str(pki), "--listen", tls,
-        "--minutes", "1.0", *fast,
+        *fast,
     )  # fmt: skip
-    wait_for(lambda: (run / "learner.json").is_file(), 60, "the learner to listen")
+    wait_for(lambda: (run / "learner.json").is_file(), 5, "the learner to listen")
     signed = processes.start("a0", "actor", "--secure", str(pki / "actors" / "a0"), "--connect", tls, "--envs", "4")
     # compose's replicas: two actors share one certificate, each named pool.HOST-PID
     replicas = [
@@ -109,13 +110,13 @@ def test_a_secure_learner_admits_only_actors_its_ca_signed_and_new_ones_while_it
             "intruder", "actor", "--secure", str(rogue / "actors" / "a0"), "--connect", tls, "--name", "intruder"
         ),
     ]
-    wait_for(lambda: "actor a0 joined" in output(learner), 90, "the CA-signed actor to join")
+    wait_for(lambda: "actor a0 joined" in output(learner), 10, "the CA-signed actor to join")
     # a valid certificate, but for another name: the hello's proof does not match, and the actor says why
     thief = processes.start(
         "thief", "actor", "--secure", str(pki / "actors" / "a0"), "--name", "a1", "--connect", tls, "--envs", "4"
     )
-    assert thief.wait(timeout=90) != 0 and "refused this actor: proof: the certificate names ['a0'], not a1" in (
-        output(thief)
+    assert thief.wait(timeout=safety(10)) != 0 and (  # refused at its hello, a few seconds after it starts
+        "refused this actor: proof: the certificate names ['a0'], not a1" in output(thief)
     )
     # a client with a valid certificate may still only do what an actor does: its control and weights
     # messages never reach the actors (the ACL), so a0 neither stops nor sees them
@@ -130,15 +131,26 @@ def test_a_secure_learner_admits_only_actors_its_ca_signed_and_new_ones_while_it
     assert signed.poll() is None and "ignored a" not in output(signed)
     assert usfnav("secure", "add-actor", str(pki), "late").returncode == 0  # while the learner runs
     processes.start("late", "actor", "--secure", str(pki / "actors" / "late"), "--connect", tls, "--envs", "4")
-    wait_for(lambda: "actor late joined" in output(learner), 90, "the actor added later to join")
-    time.sleep(3)
+    wait_for(lambda: "actor late joined" in output(learner), 10, "the actor added later to join")
+    # every admitted actor has acted before the run ends; the certificate of a0 may ask the learner's status
+    watcher = connect_observer(tls, "run", base=pki / "actors" / "a0" / "zenoh.json5")
+    try:
+        pooled = {f"pool.{socket.gethostname()}-{p.pid}" for p in replicas}
+        wait_for(
+            lambda: all(watcher.status().actors.get(a, {}).get("frames", 0) > 0 for a in {"a0", "late", *pooled}),
+            5,
+            "every admitted actor to act",
+        )
+    finally:
+        watcher.close()
+    learner.send_signal(signal.SIGINT)
     # refused at the TLS handshake, and each says so in one line rather than "no learner"
-    assert "a secure learner speaks tls/ only" in output(strangers[0])
-    assert "the learner refused this actor's certificate" in output(strangers[1])
-    assert learner.wait(timeout=120) == 0 and signed.wait(timeout=30) == 0
+    wait_for(lambda: "a secure learner speaks tls/ only" in output(strangers[0]), 5, "the plain actor's reason")
+    wait_for(lambda: "the learner refused this actor's certificate" in output(strangers[1]), 5, "the intruder's")
+    # SIGINT: a checkpoint and the summary; the actors then hear that the run ended
+    assert learner.wait(timeout=safety(3)) == 0 and signed.wait(timeout=safety(3)) == 0
     summary = json.loads((run / "summary.json").read_text())
     assert summary["actors"]["a0"]["frames"] > 0 and summary["actors"]["late"]["frames"] > 0
-    pooled = {f"pool.{socket.gethostname()}-{p.pid}" for p in replicas}
     assert set(summary["actors"]) == {"a0", "late", *pooled}  # neither stranger nor thief ever registered
     assert all(summary["actors"][name]["frames"] > 0 for name in pooled)
     assert signed.returncode == 0 and "ignored a" not in output(signed)  # it never saw the insider's messages
@@ -196,14 +208,14 @@ def test_every_refused_sender_leaves_the_secure_learners_parameters_bit_for_bit_
         refused_why = "proof: the certificate names ['a1'], not a0"
         assert [r.err.payload.to_bytes().decode() for r in refused] == [refused_why]
         status = wait_for(
-            lambda: (s := a0.status()) and sum(s.rejected.values()) >= rejected + 3 and s, 30, "the rejections"
+            lambda: (s := a0.status()) and sum(s.rejected.values()) >= rejected + 3 and s, 2, "the rejections"
         )
         reasons = [r["reason"] for r in status.rejections[-3:]]
         assert sum("not the token of actor a0's registration" in r for r in reasons) == 2 and refused_why in reasons
         time.sleep(1)
         assert hijacked == [] and control == []
         # what reached a0 on the weights key is the learner's own broadcast of its unchanged weights
-        assert all(decode_weights(w, run_name, a0.spec).incarnation == before.incarnation for w in weights)
+        assert weights and all(decode_weights(w, run_name, a0.spec).incarnation == before.incarnation for w in weights)
 
         after = a0.weights()
         assert status.updates == 0 and after.version == before.version
@@ -211,8 +223,8 @@ def test_every_refused_sender_leaves_the_secure_learners_parameters_bit_for_bit_
         # the same gradient from its registered sender is applied, so the check above could see a change; and
         # the spy never hears it (nor the token it carries)
         a0.put(a0.keys.gradients("a0"), a0.gradient("a0"))
-        wait_for(lambda: (s := a0.status()) and s.updates == 1, 30, "the genuine update")
-        changed = wait_for(lambda: (w := a0.weights()).version > before.version and w, 30, "the new weights")
+        wait_for(lambda: (s := a0.status()) and s.updates == 1, 1, "the genuine update")
+        changed = wait_for(lambda: (w := a0.weights()).version > before.version and w, 1, "the new weights")
         assert not all(torch.equal(before.state[k], changed.state[k]) for k in before.state)
         time.sleep(1)
         assert overheard == []
@@ -220,7 +232,7 @@ def test_every_refused_sender_leaves_the_secure_learners_parameters_bit_for_bit_
         for client in (a0, a1, spy):
             client.close()
     learner.send_signal(signal.SIGINT)
-    assert learner.wait(timeout=60) == 0
+    assert learner.wait(timeout=safety(3)) == 0  # a checkpoint and the summary
     assert leaked(output(learner) + run_texts(run), pki, rogue) == []
 
 
@@ -240,7 +252,7 @@ def test_an_actor_that_the_access_control_keeps_from_the_learner_says_so(tiny_di
         "--listen", tls, "--set", "history=1", "--set", "dashboard=false",
     )  # fmt: skip
     actor = processes.start("a0", "actor", "--secure", str(pki / "actors" / "a0"), "--connect", tls)
-    wait_for(lambda: "the learner's access control hides it from this certificate" in output(actor), 60, "the reason")
+    wait_for(lambda: "the learner's access control hides it from this certificate" in output(actor), 10, "the reason")
     assert actor.poll() is None  # it keeps trying: the learner may come back with another config
 
 
@@ -273,20 +285,16 @@ def test_plaintext_endpoints_beyond_loopback_are_the_ones_warned_about():
 
 @pytest.mark.learning
 def test_launch_secure_learns_the_tiny_scene_over_mutual_tls_with_a_throwaway_pki(tiny_dir, tmp_path):
-    """The distributed learning test of tests/test_distributed.py (gradient mode, the CI threshold of 3x the
-    shortest path), over TLS."""
-    run = tmp_path / "run"
-    done = usfnav(
-        "launch", "--scenes", str(tiny_dir), "--out", str(run), "--secure", "--actors", "2", "--mode", "gradients",
-        "--envs", "32", "--minutes", "7", "--set", "history=1", "--set", "target_ratio=3", "--set", "lr=0.001",
-        "--set", "status_seconds=10", "--set", "dashboard=false", timeout=600,
-    )  # fmt: skip
+    """The distributed learning test of tests/test_distributed.py (gradient mode, 3x the shortest path), over
+    TLS; its frame budget is bench/learning_budgets.py's, measured in docs/benchmarks.md."""
+    check, run = CHECKS["launch-secure"], tmp_path / "run"
+    done = usfnav(*check.command(tiny_dir, run, seed=0), expected=180)  # about 1 to 3 minutes in CI
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
     assert "launch: learner on tls/127.0.0.1:" in done.stdout + done.stderr
     summary = json.loads((run / "summary.json").read_text())
-    assert summary["reached_target"], summary["tasks"]
+    assert summary["reached_target"], (summary["frames"], summary["tasks"])
     for task in summary["tasks"]:
-        assert task["episodes"] >= 100 and task["mean_length_last_100"] <= 3.0 * task["mean_shortest_last_100"]
+        assert task["episodes"] >= 100 and task["mean_length_last_100"] <= check.ratio * task["mean_shortest_last_100"]
     assert set(summary["actors"]) == {"actor-0", "actor-1"} and summary["rejected"] == {}
     pki = run / "pki"
     assert {p.name for p in pki.iterdir()} == {"ca.pem", "ca-key.pem", "learner", "actors"}

@@ -9,12 +9,13 @@ import subprocess
 import pytest
 import torch
 
+from bench.learning_budgets import CHECKS
 from common.agents.registry import AGENT_NAMES, AGENTS
 from common.dashboard.plot import episode_rows
 from common.env.curriculum import FIRST_RADIUS, RADIUS_STEP
 from common.scenes.format import load_scene
 from common.training.config import load_config, parse_overrides
-from tests.service import USFNAV, usfnav
+from tests.service import USFNAV, safety, usfnav
 
 FAST = ["--set", "history=1", "--set", "workers=2", "--set", "envs_per_worker=4", "--set", "status_seconds=0.5"]
 
@@ -88,95 +89,86 @@ def test_goals_on_the_command_line_and_bad_input(tiny_dir, tmp_path):
     assert [t["goal"] for t in json.loads((tmp_path / "one" / "summary.json").read_text())["tasks"]] == [3]
 
 
-def pretrain(scene_dir, out, steps: int, *options: str, timeout: float = 600):
+def pretrain(scene_dir, out, steps: int, *options: str, expected: float = 20):
     """`usfnav pretrain` at history 1, the learning tests' history."""
     command = ["pretrain", "--scenes", str(scene_dir), "--out", str(out), "--history", "1", "--steps", str(steps)]
-    return usfnav(*command, *options, timeout=timeout)
+    return usfnav(*command, *options, expected=expected)
 
 
-# The settings every agent's 1.5x run in docs/agents.md ("Learning on the tiny preset") was measured with,
-# before standardized inputs became the default: history 1, one worker of 128 batched envs, the stored
-# features, lr 0.002 (vusfa 0.0015).
-MEASURED_BEFORE = {
-    agent: [
-        "history=1",
-        "envs_per_worker=128",
-        "standardize_inputs=false",
-        f"lr={0.0015 if agent == 'vusfa' else 0.002}",
-    ]
-    for agent in AGENT_NAMES
-}
-
-
-def train_side_by_side(
-    agents: list[str], tiny_dir, out, ratio: float, minutes: float, settings: dict[str, list[str]] | None = None
-) -> dict[str, dict]:
-    """`usfnav train` for each agent at once, one thread each, with its `settings` (none: the defaults), until
-    the mean length over the last 100 episodes of every training goal is within `ratio` of the shortest
-    path; returns each summary.json."""
+def train_side_by_side(runs: dict[str, list[str]], out, ratio: float, expected: float) -> dict[str, dict]:
+    """Each `usfnav train` command of `runs` (name -> arguments, a frame budget among them) at once, one thread
+    each; each must end with the mean length over the last 100 episodes of every training goal within `ratio`
+    of the shortest path. Returns each summary.json."""
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
-    runs = {agent: out / agent for agent in agents}
     processes: dict[str, subprocess.Popen] = {}
     try:
-        for agent, run in runs.items():
-            run.mkdir(parents=True)
-            overrides = [
-                *(settings or {}).get(agent, []),
-                f"target_ratio={ratio}",
-                "status_seconds=30",
-                "dashboard_port=0",
-            ]
-            if AGENTS[agent].pretrained:
-                pretrained = out / "pretrained.pt"
-                if not pretrained.exists():  # docs/agents.md: losses at 0.001 to 0.04 by 300 steps
-                    assert pretrain(tiny_dir, pretrained, 300, timeout=3600).returncode == 0
-                overrides.append(f"pretrained={pretrained}")
-            command = [
-                *USFNAV,
-                "train",
-                "--agent",
-                agent,
-                "--scenes",
-                str(tiny_dir),
-                "--minutes",
-                str(minutes),
-                "--out",
-                str(run),
-            ]
-            with open(run / "train.log", "w") as log:
-                processes[agent] = subprocess.Popen(
-                    command + [arg for item in overrides for arg in ("--set", item)],
-                    stdout=log,
-                    stderr=subprocess.STDOUT,
-                    env=env,
-                )
-        for agent, process in processes.items():
-            assert process.wait(timeout=minutes * 60 + 300) == 0, (runs[agent] / "train.log").read_text()[-3000:]
+        for name, args in runs.items():
+            (out / name).mkdir(parents=True)
+            with open(out / name / "train.log", "w") as log:
+                processes[name] = subprocess.Popen([*USFNAV, *args], stdout=log, stderr=subprocess.STDOUT, env=env)
+        for name, process in processes.items():
+            assert process.wait(timeout=safety(expected)) == 0, (out / name / "train.log").read_text()[-3000:]
     finally:
         for process in processes.values():
             if process.poll() is None:
                 process.kill()
                 process.wait()
-    summaries = {agent: json.loads((run / "summary.json").read_text()) for agent, run in runs.items()}
-    for agent, summary in summaries.items():
+    summaries = {name: json.loads((out / name / "run" / "summary.json").read_text()) for name in runs}
+    for name, summary in summaries.items():
         print(
-            agent,
+            name,
             f"{summary['frames']:,} frames in {summary['wall_seconds']:.0f} s;",
             ", ".join(f"{t['mean_length_last_100']:.1f}/{t['mean_shortest_last_100']:.1f}" for t in summary["tasks"]),
         )
         for task in summary["tasks"]:
-            assert task["episodes"] >= 100, (agent, task)
-            assert task["mean_length_last_100"] <= ratio * task["mean_shortest_last_100"], (agent, task)
-        assert summary["reached_target"], agent
+            assert task["episodes"] >= 100, (name, task)
+            assert task["mean_length_last_100"] <= ratio * task["mean_shortest_last_100"], (name, task)
+        assert summary["reached_target"], name
     return summaries
 
 
-# A random policy needs about 25x the shortest path on the tiny scene. With every default (history 4, one
-# worker of 256 envs, standardized inputs, lr 0.002) sfdp and vusfa each reach 1.5x alone in under 2
-# minutes (docs/agents.md); here they run side by side, one core each, beside the rest of the suite.
+# A random policy needs about 25x the shortest path on the tiny scene. sfdp and vusfa with every default but
+# history 1 reach 3x within their frame budgets (bench/learning_budgets.py; the seeds measured, their frames and
+# the margin are in docs/benchmarks.md). Each run is deterministic: one worker and a fixed seed end on the same
+# update on every machine that computes in the same number format. The 1.5x claims with every default (history
+# 4) are bench/time_to_learn.py's, in docs/agents.md.
 @pytest.mark.learning
-def test_sfdp_and_vusfa_reach_one_and_a_half_times_the_shortest_path_with_the_defaults(tiny_dir, tmp_path):
-    train_side_by_side(["sfdp", "vusfa"], tiny_dir, tmp_path, ratio=1.5, minutes=10)
+def test_sfdp_and_vusfa_reach_three_times_the_shortest_path_within_their_frame_budgets(tiny_dir, tmp_path):
+    checks = [CHECKS["train-sfdp"], CHECKS["train-vusfa"]]
+    runs = {check.name: check.command(tiny_dir, tmp_path / check.name / "run", seed=0) for check in checks}
+    summaries = train_side_by_side(runs, tmp_path, ratio=3.0, expected=300)  # about 2 to 5 minutes side by side
+    for check in checks:
+        assert summaries[check.name]["frames"] <= check.budget
+
+
+def test_a_one_worker_run_with_a_fixed_seed_repeats_update_for_update(tiny_dir, tmp_path):
+    """What makes the in-process learning test's frame budget mean the same on every machine: the seed fixes the
+    initial weights, the starts and the sampled actions, and the stopping rule is checked after each update."""
+    runs = []
+    for name in ("first", "again"):
+        run = tmp_path / name
+        done = usfnav(
+            "train", "--agent", "vusfa", "--scenes", str(tiny_dir), "--frames", "5000", "--out", str(run),
+            "--set", "history=1", "--set", "envs_per_worker=64", "--set", "status_seconds=60", "--set", "seed=3",
+        )  # fmt: skip
+        assert done.returncode == 0, done.stderr
+        runs.append((torch.load(run / "checkpoint.pt", weights_only=True), episode_rows(run)))
+    (first, first_episodes), (again, again_episodes) = runs
+    assert first["frames"] == again["frames"] == 5120 and first["updates"] == again["updates"] == 16
+    assert all(torch.equal(first["model"][k], again["model"][k]) for k in first["model"])
+    assert first["beta"] == again["beta"]
+    key = ("frames", "goal", "length", "reward")
+    episodes = [
+        [tuple(e[k] for k in key) for e in rows if e["kind"] == "episode"] for rows in (first_episodes, again_episodes)
+    ]
+    assert episodes[0] and episodes[0] == episodes[1]
+    other = usfnav(
+        "train", "--agent", "vusfa", "--scenes", str(tiny_dir), "--frames", "5000", "--out", str(tmp_path / "other"),
+        "--set", "history=1", "--set", "envs_per_worker=64", "--set", "status_seconds=60", "--set", "seed=4",
+    )  # fmt: skip
+    assert other.returncode == 0, other.stderr
+    different = torch.load(tmp_path / "other" / "checkpoint.pt", weights_only=True)
+    assert not all(torch.equal(first["model"][k], different["model"][k]) for k in first["model"])
 
 
 # usf-ma is the agent of Ma et al. that the thesis could not train (section 6.1.3, Fig. 6.7); here too its
@@ -184,12 +176,27 @@ def test_sfdp_and_vusfa_reach_one_and_a_half_times_the_shortest_path_with_the_de
 NOT_CONVERGING = pytest.mark.xfail(
     strict=True, raises=AssertionError, reason="thesis 6.1.3: A3C with A_psi alone does not converge"
 )
+# The settings every agent's 1.5x run in docs/agents.md ("Learning on the tiny preset") was measured with,
+# before standardized inputs became the default: history 1, one worker of 128 batched envs, the stored
+# features, lr 0.002 (vusfa 0.0015). The slowest of those runs took 641,440 frames (zhu-cnn); each agent gets
+# 3 million, about 4.7 times that (one run each, not a distribution over seeds: these stay out of CI).
+SLOW_BUDGET = 3_000_000
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("agent", [pytest.param(a, marks=NOT_CONVERGING) if a == "usf-ma" else a for a in AGENT_NAMES])
 def test_agent_reaches_one_and_a_half_times_the_shortest_path(agent, tiny_dir, tmp_path):
-    train_side_by_side([agent], tiny_dir, tmp_path, ratio=1.5, minutes=60, settings=MEASURED_BEFORE)
+    settings = [
+        "history=1", "envs_per_worker=128", "standardize_inputs=false", f"lr={0.0015 if agent == 'vusfa' else 0.002}",
+        "target_ratio=1.5", "status_seconds=30", "dashboard=false",
+    ]  # fmt: skip
+    if AGENTS[agent].pretrained:  # docs/agents.md: losses at 0.001 to 0.04 by 300 steps
+        pretrained = tmp_path / "pretrained.pt"
+        assert pretrain(tiny_dir, pretrained, 300, expected=600).returncode == 0
+        settings.append(f"pretrained={pretrained}")
+    args = ["train", "--agent", agent, "--scenes", str(tiny_dir), "--frames", str(SLOW_BUDGET)]
+    args += ["--out", str(tmp_path / agent / "run"), *(arg for item in settings for arg in ("--set", item))]
+    train_side_by_side({agent: args}, tmp_path, ratio=1.5, expected=1800)  # up to half an hour each
 
 
 def test_pretraining_feeds_usf_ma_and_usf_hybrid(tiny_dir, tmp_path):
@@ -274,21 +281,37 @@ def test_runs_saved_before_inputs_were_standardized_by_default_still_read_the_st
 
 def test_a_start_curriculum_is_logged_but_not_counted_toward_the_target(tiny_dir, tmp_path):
     run = tmp_path / "run"
+    # one worker, so that the run repeats: no goal gets past its curriculum in these frames (none did in 20,000)
+    settings = [*FAST, "--set", "workers=1", "--set", "start_curriculum=true", "--set", "max_episode_steps=200"]
     done = usfnav(
-        "train", "--agent", "zhu", "--scenes", str(tiny_dir), "--frames", "6000", "--out", str(run), *FAST,
-        "--set", "start_curriculum=true", "--set", "max_episode_steps=200",
-    )  # fmt: skip
+        "train", "--agent", "zhu", "--scenes", str(tiny_dir), "--frames", "6000", "--out", str(run), *settings
+    )
     assert done.returncode == 0, done.stderr
-    assert "goals past the curriculum" in done.stdout
+    assert "goals past the curriculum 0/5" in done.stdout
     episodes = [row for row in episode_rows(run) if row["kind"] == "episode"]
-    marked = [e for e in episodes if e["curriculum"]]
-    assert episodes[0]["curriculum"] and max(e["shortest"] for e in marked) <= FIRST_RADIUS + RADIUS_STEP
+    assert episodes and all(e["curriculum"] for e in episodes)
+    assert max(e["shortest"] for e in episodes) <= FIRST_RADIUS + RADIUS_STEP
     summary = json.loads((run / "summary.json").read_text())
-    for task in summary["tasks"]:  # only episodes from the run's own starts count
-        own = [e for e in episodes if e["goal"] == task["goal"] and not e["curriculum"]][-100:]
-        assert task["episodes"] == len(own)
-        if own:
-            assert task["mean_length_last_100"] == pytest.approx(sum(e["length"] for e in own) / len(own))
+    assert len(summary["tasks"]) == 5 and all(t["episodes"] == 0 for t in summary["tasks"])  # none counted
+    # as if the first goal's radius had widened past its farthest start: its episodes are the run's own from
+    # now on, and only they count; the other goals' stay marked
+    checkpoint = torch.load(run / "checkpoint.pt", weights_only=True)
+    first = checkpoint["curriculum"][0][1]
+    checkpoint["curriculum"][0][2] = 1000
+    torch.save(checkpoint, run / "checkpoint.pt")
+    logged = len(episode_rows(run))
+    resumed = usfnav(
+        "train", "--agent", "zhu", "--scenes", str(tiny_dir), "--frames", "12000", "--out", str(run), "--resume",
+        *settings,
+    )  # fmt: skip
+    assert resumed.returncode == 0, resumed.stderr
+    after = [row for row in episode_rows(run)[logged:] if row["kind"] == "episode"]
+    own = [e for e in after if not e["curriculum"]]
+    assert own and {e["goal"] for e in own} == {first} and any(e["curriculum"] for e in after)
+    tasks = {t["goal"]: t for t in json.loads((run / "summary.json").read_text())["tasks"]}
+    assert tasks[first]["episodes"] == len(own[-100:])
+    assert tasks[first]["mean_length_last_100"] == pytest.approx(sum(e["length"] for e in own[-100:]) / len(own[-100:]))
+    assert all(t["episodes"] == 0 for goal, t in tasks.items() if goal != first)
 
 
 def test_a_resumed_run_keeps_each_goals_start_curriculum_radius(tiny_dir, tmp_path):

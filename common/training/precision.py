@@ -14,11 +14,13 @@ float32 before anything is applied.
 from __future__ import annotations
 
 import contextlib
+import os
 
 import torch
 
 PRECISIONS = ("auto", "fp32", "bf16")
 WIRE_PRECISIONS = ("bf16", "fp32")
+PRECISION_VARIABLE = "USFNAV_PRECISION"  # overrides what precision=auto picks
 
 
 def for_the_wire(tensor: torch.Tensor, wire_precision: str) -> torch.Tensor:
@@ -38,10 +40,22 @@ def fast_bf16(device: torch.device) -> bool:
     return False
 
 
+def auto_precision(device: torch.device) -> str:
+    """What `auto` means on `device`: USFNAV_PRECISION where set (fp32 or bf16, for example to run the whole
+    test suite in float32 as a machine without bfloat16 units does, docs/testing.md), else bf16 where the
+    hardware computes it fast."""
+    forced = os.environ.get(PRECISION_VARIABLE, "").strip()
+    if forced:
+        if forced not in ("fp32", "bf16"):
+            raise ValueError(f"{PRECISION_VARIABLE} must be fp32 or bf16, got {forced!r}")
+        return forced
+    return "bf16" if fast_bf16(device) else "fp32"
+
+
 def uses_bf16(precision: str, device: torch.device) -> bool:
     if precision not in PRECISIONS:
         raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
-    return precision == "bf16" or (precision == "auto" and fast_bf16(device))
+    return precision == "bf16" or (precision == "auto" and auto_precision(device) == "bf16")
 
 
 def compute(precision: str, device: torch.device) -> contextlib.AbstractContextManager:

@@ -80,6 +80,8 @@ class TrainingState:
         self.tasks = list(tasks)
         self.folder = RunFolder(out)
         self.device = pick_device(config.device)
+        # the run's seed decides the initial weights too, so that a one-worker run repeats update for update
+        torch.manual_seed(config.seed)
         self.net, self.input_tables = build_agent(config, self.scenes, self.device)
         self.optimizer = SharedRMSProp(self.net.parameters(), config.rmsprop_alpha, config.rmsprop_eps)
         self.beta = 0.0  # the bottleneck's Lagrange multiplier: shared and saved, but never differentiated
@@ -110,7 +112,11 @@ class TrainingState:
 
     def apply_update(self, update: Update) -> int:
         """One shared-RMSProp step at the annealed rate, the dual-ascent beta, the counters; no lock, so
-        concurrent callers race on the parameters exactly as Hogwild allows. Returns the new version."""
+        concurrent callers race on the parameters exactly as Hogwild allows. Returns the new version.
+
+        The frame budget and the target are checked here, right after the update that counts the frames, not by
+        the monitor's clock: a run then ends on the same update on a fast machine and a slow one, and a
+        one-worker run with a fixed seed is deterministic."""
         cfg = self.config
         self.optimizer.step(update.grads, annealed_lr(cfg.lr, self.frames, cfg.lr_anneal_frames))
         if update.kl is not None:
@@ -119,7 +125,10 @@ class TrainingState:
         with self.counter_lock:
             self.frames += update.frames
             self.updates += 1
-            return self.version
+            version = self.version
+        if self.frames >= cfg.frames or self.episodes.freeze_if(self.reached_target):
+            self.stop.set()
+        return version
 
     @property
     def version(self) -> int:
@@ -286,14 +295,15 @@ class TrainingState:
         return " | ".join(parts)
 
     def monitor(self, start: float) -> None:
-        """Status lines, periodic checkpoints and the stopping rules, until `stop` is set."""
+        """Status lines, periodic checkpoints and the time limit, until `stop` is set (the frame budget and the
+        target are checked by `apply_update`)."""
         cfg = self.config
         deadline = start + cfg.minutes * 60 if cfg.minutes else math.inf
         last_status, last_frames, last_checkpoint = start, self.frames, start
         last_metrics, metrics_frames, metrics_updates = start, self.frames, self.updates
         while not self.stop.wait(0.2):
             now = time.perf_counter()
-            if now >= deadline or self.frames >= cfg.frames or self.episodes.freeze_if(self.reached_target):
+            if now >= deadline:
                 self.stop.set()
             if self.telemetry is not None and now - last_metrics >= cfg.metrics_seconds:
                 seconds = now - last_metrics
