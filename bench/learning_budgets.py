@@ -12,7 +12,7 @@ seed, the worst, and the budget against 1.5 times the worst (the margin the test
 lists the checks and docs/benchmarks.md the measured distributions ("The learning tests' frame budgets").
 
 The in-process checks are deterministic: one worker, a fixed seed, the stopping rule checked after each
-update. The same seed ends on the same frame on any machine of the same number format, so the runs under
+update, so a run repeats on the same machine. Another machine may round differently: the runs under
 USFNAV_PRECISION=fp32 (as a machine without bfloat16 units computes) are a second distribution of the same
 test. The distributed checks depend on the timing between processes and are not deterministic.
 """
@@ -62,21 +62,32 @@ _TRAIN = ("train", "--set", "history=1", *_QUIET)
 # same weights into one step; rollout mode has one applier and two rollouts per learner gradient
 _LAUNCH = ("launch", "--actors", "2", "--envs", "32", "--set", "history=1", *_QUIET)
 
+# Each budget is at least MARGIN times the most frames any measured seed needed, in float32 and in bfloat16
+# (docs/benchmarks.md, "The learning tests' frame budgets": 5 seeds each, the worst in-process run 249,600
+# frames, the worst distributed one 79,520).
+IN_PROCESS_BUDGET = 400_000
+DISTRIBUTED_BUDGET = 120_000
 CHECKS = {
     check.name: check
     for check in (
-        LearningCheck("train-sfdp", (*_TRAIN, "--agent", "sfdp"), 3.0, 600_000, deterministic=True),
-        LearningCheck("train-vusfa", (*_TRAIN, "--agent", "vusfa"), 3.0, 600_000, deterministic=True),
-        LearningCheck("launch-gradients", (*_LAUNCH, "--mode", "gradients"), 3.0, 600_000, deterministic=False),
+        LearningCheck("train-sfdp", (*_TRAIN, "--agent", "sfdp"), 3.0, IN_PROCESS_BUDGET, deterministic=True),
+        LearningCheck("train-vusfa", (*_TRAIN, "--agent", "vusfa"), 3.0, IN_PROCESS_BUDGET, deterministic=True),
+        LearningCheck(
+            "launch-gradients", (*_LAUNCH, "--mode", "gradients"), 3.0, DISTRIBUTED_BUDGET, deterministic=False
+        ),
         LearningCheck(
             "launch-rollouts",
             (*_LAUNCH, "--mode", "rollouts", "--set", "appliers=1", "--set", "learner_batch=2"),
             3.0,
-            600_000,
+            DISTRIBUTED_BUDGET,
             deterministic=False,
         ),
         LearningCheck(
-            "launch-secure", (*_LAUNCH, "--secure", "--mode", "gradients"), 3.0, 600_000, deterministic=False
+            "launch-secure",
+            (*_LAUNCH, "--secure", "--mode", "gradients"),
+            3.0,
+            DISTRIBUTED_BUDGET,
+            deterministic=False,
         ),
     )
 }

@@ -77,7 +77,8 @@ USFNAV = (sys.executable, "-m", "deploy.cli")  # the `usfnav` command, as this i
 def usfnav(*args: str, expected: float = 30) -> subprocess.CompletedProcess:
     """Run one `usfnav` command to its end (about `expected` seconds, safety(expected) at most), capturing its
     output."""
-    return subprocess.run([*USFNAV, *args], capture_output=True, text=True, timeout=safety(expected))
+    timeout = safety(expected)  # `expected`: what the caller says the command takes
+    return subprocess.run([*USFNAV, *args], capture_output=True, text=True, timeout=timeout)
 
 
 def child_pids(pid: int) -> set[int]:

@@ -148,7 +148,7 @@ def test_a_secure_learner_admits_only_actors_its_ca_signed_and_new_ones_while_it
     wait_for(lambda: "a secure learner speaks tls/ only" in output(strangers[0]), 5, "the plain actor's reason")
     wait_for(lambda: "the learner refused this actor's certificate" in output(strangers[1]), 5, "the intruder's")
     # SIGINT: a checkpoint and the summary; the actors then hear that the run ended
-    assert learner.wait(timeout=safety(3)) == 0 and signed.wait(timeout=safety(3)) == 0
+    assert learner.wait(timeout=safety(3)) == 0 and signed.wait(timeout=safety(3)) == 0  # about 3 s each
     summary = json.loads((run / "summary.json").read_text())
     assert summary["actors"]["a0"]["frames"] > 0 and summary["actors"]["late"]["frames"] > 0
     assert set(summary["actors"]) == {"a0", "late", *pooled}  # neither stranger nor thief ever registered

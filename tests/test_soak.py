@@ -27,8 +27,15 @@ def failures(report, prefix: str) -> str:
 def loopback(tiny_dir, tmp_path_factory):
     """One loopback run, 2 actors: 3 actor kills, then the learner's kill and --resume."""
     folder = tmp_path_factory.mktemp("soak-loopback")
-    # about 70 s on the development machine; the deadline is a safety net
-    return soak(tiny_dir, folder, {"kills", "learner"}, minutes=20, kills=3, kill_gap=(0.5, 1.5), patience=PATIENCE)
+    return soak(
+        tiny_dir,
+        folder,
+        {"kills", "learner"},
+        minutes=20,  # a safety deadline: the phases take about 70 s on the development machine
+        kills=3,
+        kill_gap=(0.5, 1.5),
+        patience=PATIENCE,
+    )
 
 
 def test_killed_actors_rejoin_and_no_process_is_left_behind(loopback):
@@ -57,8 +64,8 @@ def test_resumed_learner_never_repeats_a_version(loopback):
 
 
 def test_a_full_disk_during_checkpoints_neither_stops_training_nor_spoils_the_last_checkpoint(tiny_dir, tmp_path):
-    # about 40 s on the development machine; the deadline is a safety net
-    report = soak(tiny_dir, tmp_path, {"disk"}, minutes=15, checkpoint_seconds=1, patience=PATIENCE)
+    # minutes: a safety deadline; the phase takes about 40 s on the development machine
+    report = soak(tiny_dir, tmp_path, {"disk"}, minutes=15, checkpoint_seconds=1, patience=PATIENCE)  # about 40 s
     mount = report.find("disk: tmpfs mount")
     if mount is not None and not mount.ok:
         pytest.skip(f"cannot mount a tmpfs here: {mount.detail}")
@@ -74,8 +81,8 @@ def test_a_full_disk_during_checkpoints_neither_stops_training_nor_spoils_the_la
 
 
 def test_actors_train_again_after_a_10_s_link_cut(tiny_dir, tmp_path):
-    # about 40 s on the development machine; the deadline is a safety net
-    report = soak(tiny_dir, tmp_path, {"link"}, minutes=15, cut_seconds=10, patience=PATIENCE)
+    # minutes: a safety deadline; the phase takes about 40 s on the development machine
+    report = soak(tiny_dir, tmp_path, {"link"}, minutes=15, cut_seconds=10, patience=PATIENCE)  # about 40 s
     namespaces = report.find("link: network namespaces")
     if namespaces is not None and not namespaces.ok:
         pytest.skip(f"ip netns is not available here: {namespaces.detail}")

@@ -126,7 +126,7 @@ class TrainingState:
             self.frames += update.frames
             self.updates += 1
             version = self.version
-        if self.frames >= cfg.frames or self.episodes.freeze_if(self.reached_target):
+        if self.frames >= cfg.frames or (cfg.target_ratio > 0 and self.episodes.freeze_if(self.reached_target)):
             self.stop.set()
         return version
 
