@@ -279,6 +279,21 @@ def test_runs_saved_before_inputs_were_standardized_by_default_still_read_the_st
     assert load_config(config_toml).standardize_inputs  # a config file a user writes gets today's default
 
 
+def resumed_past_the_curriculum(run, tiny_dir, settings: list[str], frames: int, goals: set[int]) -> list[dict]:
+    """`run` resumed to `frames` as if the start curriculum of `goals` had widened past their farthest starts
+    before it stopped; the episodes logged after the resume."""
+    checkpoint = torch.load(run / "checkpoint.pt", weights_only=True)
+    checkpoint["curriculum"] = [[s, g, 1000 if g in goals else r] for s, g, r in checkpoint["curriculum"]]
+    torch.save(checkpoint, run / "checkpoint.pt")
+    logged = len(episode_rows(run))
+    resumed = usfnav(
+        "train", "--agent", "zhu", "--scenes", str(tiny_dir), "--frames", str(frames), "--out", str(run), "--resume",
+        *settings,
+    )  # fmt: skip
+    assert resumed.returncode == 0, resumed.stderr
+    return [row for row in episode_rows(run)[logged:] if row["kind"] == "episode"]
+
+
 def test_a_start_curriculum_is_logged_but_not_counted_toward_the_target(tiny_dir, tmp_path):
     run = tmp_path / "run"
     # one worker, so that the run repeats: no goal gets past its curriculum in these frames (none did in 20,000)
@@ -293,19 +308,10 @@ def test_a_start_curriculum_is_logged_but_not_counted_toward_the_target(tiny_dir
     assert max(e["shortest"] for e in episodes) <= FIRST_RADIUS + RADIUS_STEP
     summary = json.loads((run / "summary.json").read_text())
     assert len(summary["tasks"]) == 5 and all(t["episodes"] == 0 for t in summary["tasks"])  # none counted
-    # as if the first goal's radius had widened past its farthest start: its episodes are the run's own from
-    # now on, and only they count; the other goals' stay marked
-    checkpoint = torch.load(run / "checkpoint.pt", weights_only=True)
-    first = checkpoint["curriculum"][0][1]
-    checkpoint["curriculum"][0][2] = 1000
-    torch.save(checkpoint, run / "checkpoint.pt")
-    logged = len(episode_rows(run))
-    resumed = usfnav(
-        "train", "--agent", "zhu", "--scenes", str(tiny_dir), "--frames", "12000", "--out", str(run), "--resume",
-        *settings,
-    )  # fmt: skip
-    assert resumed.returncode == 0, resumed.stderr
-    after = [row for row in episode_rows(run)[logged:] if row["kind"] == "episode"]
+    # once the first goal's radius is past its farthest start, its episodes are the run's own, and only they
+    # count; the other goals' stay marked
+    first = summary["tasks"][0]["goal"]
+    after = resumed_past_the_curriculum(run, tiny_dir, settings, 12000, goals={first})
     own = [e for e in after if not e["curriculum"]]
     assert own and {e["goal"] for e in own} == {first} and any(e["curriculum"] for e in after)
     tasks = {t["goal"]: t for t in json.loads((run / "summary.json").read_text())["tasks"]}
@@ -325,15 +331,6 @@ def test_a_resumed_run_keeps_each_goals_start_curriculum_radius(tiny_dir, tmp_pa
     saved = {(scene, goal): radius for scene, goal, radius in checkpoint["curriculum"]}
     assert sorted(saved) == sorted((s, g) for s, g in checkpoint["tasks"])
     assert all(radius >= FIRST_RADIUS for radius in saved.values())
-    # as if the run had widened every goal's radius past its farthest start before it stopped
-    checkpoint["curriculum"] = [[scene, goal, 1000] for scene, goal in saved]
-    torch.save(checkpoint, run / "checkpoint.pt")
-    logged = len(episode_rows(run))
-    resumed = usfnav(
-        "train", "--agent", "zhu", "--scenes", str(tiny_dir), "--frames", "5000", "--out", str(run), "--resume",
-        *settings,
-    )  # fmt: skip
-    assert resumed.returncode == 0, resumed.stderr
-    after = [row for row in episode_rows(run)[logged:] if row["kind"] == "episode"]
+    after = resumed_past_the_curriculum(run, tiny_dir, settings, 5000, goals={goal for _, goal in saved})
     assert after and not any(e["curriculum"] for e in after)  # not back at radius 2: the run's own starts
     assert {radius for _, _, radius in torch.load(run / "checkpoint.pt", weights_only=True)["curriculum"]} == {1000}
