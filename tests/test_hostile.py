@@ -356,7 +356,7 @@ def test_fuzz_thousands_of_mutated_messages_change_nothing_and_are_all_counted(t
         for i in range(4000):
             if i == 2000:
                 # alone the whole test takes about 16 s; beside the learning tests in CI it has taken 140 s
-                wait_for(lambda: sum(client.status().rejected.values()) >= 1900, 10, "the first half to be counted")
+                wait_for(lambda: sum(client.status().rejected.values()) >= 1900, 30, "the first half to be counted")
                 rss_half = rss_mib(learner.pid)
             kind = ("gradients", "rollouts", "stats", "hello")[i % 4]
             message, required, ranges = kinds[kind]
@@ -383,7 +383,7 @@ def test_fuzz_thousands_of_mutated_messages_change_nothing_and_are_all_counted(t
         total = sum(sent.values())
         status = wait_for(
             lambda: (s := client.status()) and sum(s.rejected.values()) + sum(s.dropped.values()) >= total and s,
-            15,
+            30,
             f"all {total} messages counted",
         )
         after = saved(run, time.time())
