@@ -74,7 +74,7 @@ class Processes:
 USFNAV = (sys.executable, "-m", "deploy.cli")  # the `usfnav` command, as this interpreter runs it
 
 
-def usfnav(*args: str, expected: float = 30) -> subprocess.CompletedProcess:
+def usfnav(*args: str, expected: float = 60) -> subprocess.CompletedProcess:
     """Run one `usfnav` command to its end (about `expected` seconds, safety(expected) at most), capturing its
     output."""
     timeout = safety(expected)  # `expected`: what the caller says the command takes

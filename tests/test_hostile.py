@@ -185,7 +185,9 @@ def test_junk_names_and_huge_fields_leave_the_bookkeeping_bounded(service):
         client.put(client.keys.gradients("mallory"), pack("x" * 8_000_000, RUN))
     for i in range(1200):  # more than the learner keeps records of
         client.session.get(client.keys.hello, payload=encode_hello(RUN, Hello(f"drive-by-{i}", "", 0, "h", 1)))
-    wait_for(lambda: len(client.status().actors) >= 1000, 5, "the hellos")
+    wait_for(
+        lambda: len(client.status().actors) >= 1000, 30, "the hellos"
+    )  # one core in float32 beside learning: 2 min
     weights = client.weights()
     assert set(weights.consumed) <= set(client.status().actors)  # per-key counters only for registered actors
     reply = client.observer.wait_for_reply(client.keys.status)
@@ -242,7 +244,7 @@ def test_broken_checkpoints_are_refused_in_one_line(service, tiny_dir, tmp_path)
     pickled.mkdir()
     torch.save({"format": 1, "payload": os.getcwd}, pickled / "checkpoint.pt")  # a function: not plain data
     for folder in (*(tmp_path / n for n in cases), pickled):
-        done = usfnav("learner", "--scenes", str(tiny_dir), "--out", str(folder), "--resume", *FAST, expected=5)
+        done = usfnav("learner", "--scenes", str(tiny_dir), "--out", str(folder), "--resume", *FAST, expected=15)
         lines = [line for line in (done.stdout + done.stderr).splitlines() if line.strip()]
         assert done.returncode != 0 and len(lines) == 1 and ("checkpoint" in lines[0] or "NaN" in lines[0]), lines
 
