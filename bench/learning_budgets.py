@@ -31,6 +31,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from common.training.precision import PRECISION_VARIABLE  # noqa: E402
+from tests.service import USFNAV  # noqa: E402
 
 MARGIN = 1.5  # a test's budget is at least this many times the worst measured seed's frames
 
@@ -43,7 +44,6 @@ class LearningCheck:
     args: tuple[str, ...]  # the usfnav command and its options, without --scenes, --out, --frames and the seed
     ratio: float
     budget: int  # frames
-    deterministic: bool
 
     def command(self, scenes: Path | str, out: Path | str, seed: int, frames: int | None = None) -> list[str]:
         """The usfnav arguments of this run with `seed`, stopping at `frames` (default: the budget)."""
@@ -70,31 +70,23 @@ DISTRIBUTED_BUDGET = 120_000
 CHECKS = {
     check.name: check
     for check in (
-        LearningCheck("train-sfdp", (*_TRAIN, "--agent", "sfdp"), 3.0, IN_PROCESS_BUDGET, deterministic=True),
-        LearningCheck("train-vusfa", (*_TRAIN, "--agent", "vusfa"), 3.0, IN_PROCESS_BUDGET, deterministic=True),
-        LearningCheck(
-            "launch-gradients", (*_LAUNCH, "--mode", "gradients"), 3.0, DISTRIBUTED_BUDGET, deterministic=False
-        ),
+        LearningCheck("train-sfdp", (*_TRAIN, "--agent", "sfdp"), 3.0, IN_PROCESS_BUDGET),
+        LearningCheck("train-vusfa", (*_TRAIN, "--agent", "vusfa"), 3.0, IN_PROCESS_BUDGET),
+        LearningCheck("launch-gradients", (*_LAUNCH, "--mode", "gradients"), 3.0, DISTRIBUTED_BUDGET),
         LearningCheck(
             "launch-rollouts",
             (*_LAUNCH, "--mode", "rollouts", "--set", "appliers=1", "--set", "learner_batch=2"),
             3.0,
             DISTRIBUTED_BUDGET,
-            deterministic=False,
         ),
         LearningCheck(
             "launch-secure",
             (*_LAUNCH, "--secure", "--mode", "gradients"),
             3.0,
             DISTRIBUTED_BUDGET,
-            deterministic=False,
         ),
     )
 }
-
-
-def usfnav_command(args: list[str]) -> list[str]:
-    return [sys.executable, "-m", "deploy.cli", *args]
 
 
 def measure(check: LearningCheck, scenes: str, seed: int, ceiling: float, out: Path) -> dict:
@@ -105,7 +97,7 @@ def measure(check: LearningCheck, scenes: str, seed: int, ceiling: float, out: P
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
     with open(log, "w") as stream:
         done = subprocess.run(
-            usfnav_command(check.command(scenes, run, seed, int(check.budget * ceiling))),
+            [*USFNAV, *check.command(scenes, run, seed, int(check.budget * ceiling))],
             stdout=stream,
             stderr=subprocess.STDOUT,
             env=env,

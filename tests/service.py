@@ -180,13 +180,7 @@ class ProtocolClient:
         self.tokens: dict[str, str] = {}
 
     def weights(self):
-        def fetch():
-            for reply in self.session.get(self.keys.weights_query, timeout=3):  # one query's window
-                if reply.ok is not None:
-                    return decode_weights(reply.ok.payload.to_bytes(), self.run, self.spec)
-            return None
-
-        return wait_for(fetch, 1, "the learner's weights")
+        return decode_weights(self.observer.wait_for_reply(self.keys.weights_query), self.run, self.spec)
 
     def status(self):
         return self.observer.status()

@@ -152,21 +152,7 @@ def test_bad_messages_are_rejected_counted_and_never_applied(tiny_dir, tmp_path,
     learner = start_learner(processes, tiny_dir, tmp_path / "run", endpoint, "--set", "max_policy_lag=0")
     observer = connect_observer(endpoint, "faults")
     try:
-        weights_payload = wait_for(
-            lambda: (
-                observer.session
-                and next(
-                    (
-                        r.ok.payload.to_bytes()
-                        for r in observer.session.get(observer.keys.weights_query, timeout=3)  # one query's window
-                        if r.ok is not None
-                    ),
-                    None,
-                )
-            ),
-            3,
-            "weights",
-        )
+        weights_payload = observer.wait_for_reply(observer.keys.weights_query)
         scenes = [load_scene(p) for p in sorted(tiny_dir.glob("*.h5"))]
         net = build_network("zhu", scenes[0].feature_dim, 1, len(scenes))
         spec = ModelSpec(net)
@@ -239,15 +225,7 @@ def test_bad_messages_are_rejected_counted_and_never_applied(tiny_dir, tmp_path,
         reasons = " ".join(r["reason"] for r in status.rejections)
         for reason in ("malformed", "oversized", "shape", "NaN", "incomplete"):
             assert reason in reasons, reason
-        after = decode_weights(
-            next(
-                r.ok.payload.to_bytes()
-                for r in observer.session.get(observer.keys.weights_query, timeout=safety(0.1))  # replied at once
-                if r.ok is not None
-            ),
-            "faults",
-            spec,
-        )
+        after = decode_weights(observer.wait_for_reply(observer.keys.weights_query), "faults", spec)
         assert all(torch.equal(after.state[k], v) for k, v in weights.state.items())  # bit for bit
         assert learner.poll() is None and "rejected a gradients message from an unregistered sender" in output(learner)
 
