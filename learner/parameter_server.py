@@ -409,13 +409,15 @@ class ParameterServer(TrainingState):
         return encode_weights(self.keys.run, weights)
 
     def _publisher(self, publisher: zenoh.Publisher) -> None:
-        consumed = 0
+        consumed: dict[str, int] = {}
         while not self.stop.is_set():
             self.stepped.wait(self.config.weights_seconds)
             self.stepped.clear()
             if self.update_queue.half_empty():
                 self.fleet.repay()
-            credit = sum(self.fleet.consumed().values())
+            # by actor, not the total: a registration resets one actor's credit and an eviction forgets it, and
+            # neither may leave a blob that tells the actor (or a newcomer of the same name) an old count
+            credit = self.fleet.consumed()
             if self.version != self.weights_version or credit != consumed:  # new weights, or credit to return
                 consumed = credit
                 self.weights_blob = self.encode_weights()

@@ -183,16 +183,21 @@ def test_junk_names_and_huge_fields_leave_the_bookkeeping_bounded(service):
         assert replies and all(r.err is not None for r in replies), name
     for _ in range(10):
         client.put(client.keys.gradients("mallory"), pack("x" * 8_000_000, RUN))
-    for i in range(1200):  # more than the learner keeps records of
-        client.session.get(client.keys.hello, payload=encode_hello(RUN, Hello(f"drive-by-{i}", "", 0, "h", 1)))
-    wait_for(
-        lambda: len(client.status().actors) >= 1000, 30, "the hellos"
-    )  # one core in float32 beside learning: 2 min
-    weights = client.weights()
-    assert set(weights.consumed) <= set(client.status().actors)  # per-key counters only for registered actors
+    # more than the learner keeps records of, all sent before any reply is read; each welcome is read, so none
+    # is lost to a learner too busy to keep up (one core in float32 beside learning: 2 min for all)
+    queries = [
+        client.session.get(
+            client.keys.hello, payload=encode_hello(RUN, Hello(f"drive-by-{i}", "", 0, "h", 1)), timeout=safety(30)
+        )  # 1,200 queries answered in turn: 30 s
+        for i in range(1200)
+    ]
+    welcomed = sum(any(reply.ok is not None for reply in replies) for replies in queries)
+    assert welcomed == 1200
+    assert 1000 <= len(client.status().actors) <= 1024
+    # per-key counters only for registered actors, once the publisher has re-encoded (every 0.05 s)
+    wait_for(lambda: set(client.weights().consumed) <= set(client.status().actors), 1, "weights without the evicted")
     reply = client.observer.wait_for_reply(client.keys.status)
     assert len(reply) < 2 * 1024 * 1024
-    assert len(client.status().actors) <= 1024
     assert len(output(learner)) - log_before < 200_000  # the 80 MB of log lines are gone
     assert learner.poll() is None
 
