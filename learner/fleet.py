@@ -265,8 +265,10 @@ class Fleet:
                 record.consumed, record.owed = record.consumed + record.owed, 0
 
     def consumed(self) -> dict[str, int]:
+        """The credit to return, by actor; an actor left out has none (a hello or an eviction of an actor without
+        credit changes nothing here, so a flood of hellos never makes the learner re-send its weights)."""
         with self.lock:
-            return {name: r.consumed for name, r in self.actors.items()}
+            return {name: r.consumed for name, r in self.actors.items() if r.consumed}
 
     def drop(self, reason: str, frames: int = 0) -> None:
         with self.lock:

@@ -183,12 +183,13 @@ def test_junk_names_and_huge_fields_leave_the_bookkeeping_bounded(service):
         assert replies and all(r.err is not None for r in replies), name
     for _ in range(10):
         client.put(client.keys.gradients("mallory"), pack("x" * 8_000_000, RUN))
-    # more than the learner keeps records of, all sent before any reply is read; each welcome is read, so none
-    # is lost to a learner too busy to keep up (one core in float32 beside learning: 2 min for all)
+    # more than the learner keeps records of, all sent before any reply is read: a query that waits too long for
+    # the learner ends without a reply, so each hello must stay cheap however many came before (each once
+    # re-sent a dashboard layout with a panel per name: 45% of these went unanswered on a busy core)
     queries = [
         client.session.get(
-            client.keys.hello, payload=encode_hello(RUN, Hello(f"drive-by-{i}", "", 0, "h", 1)), timeout=safety(30)
-        )  # 1,200 queries answered in turn: 30 s
+            client.keys.hello, payload=encode_hello(RUN, Hello(f"drive-by-{i}", "", 0, "h", 1)), timeout=safety(5)
+        )  # 1,200 queries answered in turn: 5 s on a busy core
         for i in range(1200)
     ]
     welcomed = sum(any(reply.ok is not None for reply in replies) for replies in queries)

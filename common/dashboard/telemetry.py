@@ -28,6 +28,9 @@ from common.run_folder import RunFolder, write_json_atomically
 from common.scenes.format import Scene
 
 LOG = logging.getLogger("usfnav.dashboard")
+# trajectory panels in the layout: more make the viewer unreadable, and each hello re-sends the whole layout, so
+# a flood of hellos under new names would cost the learner time and memory without bound
+MAX_VIEWS = 32
 
 
 class RunTelemetry:
@@ -114,8 +117,9 @@ class RunTelemetry:
         return dashboard_blueprint(self.scenes, self.views, self.bottleneck)
 
     def add_views(self, views: Sequence[str]) -> None:
-        """New traced environments: show their panels (the blueprint is sent again)."""
-        new = [v for v in views if v not in self.views]
+        """New traced environments: show their panels (the blueprint is sent again), up to MAX_VIEWS. The rest are
+        still recorded, under their entity paths; only the layout leaves them out."""
+        new = [v for v in views if v not in self.views][: MAX_VIEWS - len(self.views)]
         if new:
             self.views.extend(new)
             blueprint = self.blueprint()

@@ -319,7 +319,7 @@ class Weights:
     version: int
     beta: float
     published: float  # the learner's wall clock when it encoded them, for the weight latency
-    consumed: dict[str, int]  # per actor: its updates the learner has taken off its queue (flow control)
+    consumed: dict[str, int]  # per actor: its updates taken off the queue (flow control); absent: none
     state: dict[str, torch.Tensor]
 
 
