@@ -35,7 +35,6 @@ from common.env.vector import VectorNavigationEnv
 from common.logs import configure_logging, one_line, reason, shown
 from common.scenes.format import Scene, load_scene, scene_paths
 from common.training.config import GRADIENTS, ROLLOUTS, ActorSpec
-from common.training.precision import for_the_wire
 from common.training.rollout import RolloutCollector, compute_update
 from common.training.state import build_agent, pick_device
 from common.wire.identity import prove
@@ -368,16 +367,12 @@ class Actor:
         """What this actor pushes for one rollout: its gradients, or the rollout itself."""
         if self.mode == GRADIENTS:
             update = compute_update(self.net, rollout, self.collector.table, self.config, self.beta)
-            named = {
-                name: for_the_wire(g, self.config.wire_precision)
-                for (name, _), g in zip(self.net.named_parameters(), update.grads)
-                if g is not None
-            }
+            named = {name: g for (name, _), g in zip(self.net.named_parameters(), update.grads) if g is not None}
             token = self.welcome.token
             gradient = Gradient(
                 self.name, self.incarnation, self.version, update.frames, update.kl, update.losses, named, token
             )
-            return encode_gradient(keys.run, gradient)
+            return encode_gradient(keys.run, gradient, self.config.wire_precision)
         if self.spec.by_value:
             rollout = rollout.by_value(self.env.feature_table)
         return encode_rollout(keys.run, RolloutMessage(self.name, self.incarnation, rollout, self.welcome.token))

@@ -1,7 +1,7 @@
 """Learner capacity: how many actors one learner can feed, measured against synthetic actors.
 
     python bench/learner_capacity.py [--actors 1,4,16,64] [--modes gradients,rollouts] [--seconds 20]
-        [--warmup 3] [--no-credit] [--helpers 2] [--envs N] [--set KEY=VALUE ...] [--no-real-actor]
+        [--warmup 3] [--no-credit] [--helpers 2] [--envs N] [--set KEY=VALUE ...] [--no-real-actor] [--no-train]
         [--scenes scenes/tiny] [--logs DIR]
 
 For each mode and each actor count it starts one real learner (`usfnav learner` on a free loopback port,
@@ -32,6 +32,10 @@ It prints one markdown row per (mode, actors), measured over `--seconds` after `
 Below the table: drop and rejection reasons, the credit that never came back once the learner's queue had
 drained (it should be none), the machine's load average at each point's end, and the size of one update.
 
+First, `usfnav train` alone runs on the same scenes with its defaults and the dashboard off (skip it with
+`--no-train`): the notes give each point's frames/s as a multiple of its frames/s, the figure that says
+whether a fleet outruns one machine.
+
 Then, per mode, one real `usfnav actor` with the same envs runs against a fresh learner (skip it with
 `--no-real-actor`): the table's frames/s divided by its frames/s is the number of such actors one learner
 can feed. On one machine the helpers, and that actor, share the cores with the learner: the learner would
@@ -49,6 +53,7 @@ import argparse
 import dataclasses
 import datetime
 import json
+import math
 import os
 import platform
 import queue
@@ -77,7 +82,7 @@ from common.addresses import free_endpoint  # noqa: E402
 from common.env.vector import VectorNavigationEnv  # noqa: E402
 from common.scenes.format import load_scene  # noqa: E402
 from common.training.config import ACTOR_MODES, GRADIENTS, ROLLOUTS, load_config, parse_overrides  # noqa: E402
-from common.training.precision import for_the_wire  # noqa: E402
+from common.training.precision import WIRE_DTYPES  # noqa: E402
 from common.training.rollout import RolloutCollector, compute_update  # noqa: E402
 from common.training.state import build_agent  # noqa: E402
 from common.wire.keys import Keys  # noqa: E402
@@ -97,7 +102,7 @@ from common.wire.messages import (  # noqa: E402
     encode_rollout,
     encode_stats,
     field,
-    unpack,
+    unpack_header,
 )
 from common.wire.session import zenoh_config  # noqa: E402
 from tests.service import Processes, connect_observer, usfnav, wait_for  # noqa: E402
@@ -174,15 +179,13 @@ def build_update(
     rollout = collector.collect(weights.version)
     if mode == GRADIENTS:
         update = compute_update(net, rollout, collector.table, config, weights.beta)
-        grads = {
-            name: for_the_wire(g, config.wire_precision)
-            for (name, _), g in zip(net.named_parameters(), update.grads)
-            if g is not None
-        }
+        # in the wire's format once: a send then costs one copy, and the load generator stays cheap beside the learner
+        wire = WIRE_DTYPES[config.wire_precision]
+        grads = {name: g.to(wire) for (name, _), g in zip(net.named_parameters(), update.grads) if g is not None}
 
         def encode(actor: str, token: str, incarnation: str, version: int) -> bytes:
             gradient = Gradient(actor, incarnation, version, update.frames, update.kl, update.losses, grads, token)
-            return encode_gradient(keys.run, gradient)
+            return encode_gradient(keys.run, gradient, config.wire_precision)
 
         return encode, update.frames
 
@@ -198,7 +201,7 @@ def weights_header(payload: bytes, keys: Keys) -> tuple[str, int, float, dict]:
     """(incarnation, version, published, consumed) of a weights broadcast. The first weights were decoded
     in full (`decode_weights`); later ones are only read for these fields, because widening millions of
     bfloat16 values 20 times a second would make the load generator, not the learner, the bottleneck."""
-    message = unpack(payload, "weights", keys.run, len(payload))
+    message, _ = unpack_header(payload, "weights", keys.run, len(payload))
     return (
         field(message, "incarnation", str),
         count(message, "version"),
@@ -582,6 +585,51 @@ def measure_real_actor(mode: str, args: argparse.Namespace, folder: Path) -> dic
         processes.close()
 
 
+def measure_train(args: argparse.Namespace, folder: Path) -> dict:
+    """What one machine does alone: `usfnav train` with its defaults on the same scenes (and the same --set, with
+    the dashboard off as the learner has it), its frames/s over the measured window read from its
+    metrics.jsonl, after the same warm-up."""
+    processes = Processes(folder)
+    try:
+        agent = load_config(None, parse_overrides(args.set)).agent
+        overrides = [f"--set={item}" for item in ("dashboard=false", "metrics_seconds=0.5", *args.set)]
+        minutes = (args.warmup + args.seconds + 60) / 60  # its start (the scenes, the network) comes first
+        run = folder / "train"
+        train = processes.start(
+            "train",
+            "train",
+            "--agent",
+            agent,
+            "--scenes",
+            str(args.scenes),
+            "--out",
+            str(run),
+            "--minutes",
+            f"{minutes:g}",
+            *overrides,
+        )
+
+        def latest() -> tuple[float, int] | None:
+            if train.poll() is not None:
+                raise RuntimeError(f"usfnav train ended early; see {folder / 'train.log'}")
+            try:
+                lines = (run / "metrics.jsonl").read_text().splitlines()
+            except OSError:
+                return None
+            rows = [json.loads(line) for line in lines if line.endswith("}")]
+            rows = [(r["wall"], r["frames"]) for r in rows if r.get("kind") == "learner"]
+            return rows[-1] if rows and rows[-1][1] > 0 else None
+
+        wait_for(latest, 60, "usfnav train to learn")
+        time.sleep(args.warmup)
+        start = latest()
+        time.sleep(args.seconds)
+        end = latest()
+        return {"frames_per_second": (end[1] - start[1]) / (end[0] - start[0])}
+    finally:
+        processes.close()
+
+
 # --- the report -------------------------------------------------------------------------------------------
 HEADER = (
     "| mode | actors | sent/s | applied/s | learner steps/s | frames/s | queue max | dropped | rejected "
@@ -625,7 +673,20 @@ def machine() -> str:
     )
 
 
-def print_report(results: list[dict], real: dict[str, float]) -> None:
+def memory_bandwidth() -> float:
+    """GB/s that a torch copy of 512 MiB moves on all of this machine's threads (read and write counted), the
+    bound on any pass over gradients: the learner's capacity is set against it."""
+    source, target = torch.ones(2**27), torch.empty(2**27)
+    target.copy_(source)
+    best = math.inf
+    for _ in range(5):
+        start = time.perf_counter()
+        target.copy_(source)
+        best = min(best, time.perf_counter() - start)
+    return 2 * source.numel() * 4 / best / 1e9
+
+
+def print_report(results: list[dict], real: dict[str, float], train: float | None) -> None:
     print()
     if not results:
         print("(no point finished)")
@@ -655,6 +716,11 @@ def print_report(results: list[dict], real: dict[str, float]) -> None:
             notes.append(
                 f"- one {mode} update: {r['frames_per_update']} frames, {r['bytes_per_update']:,} bytes on the wire"
             )
+    if train:
+        notes.append(
+            f"- `usfnav train` alone (its defaults, dashboard off) trained {train:,.0f} frames/s here; the learner's "
+            "frames/s over it, in table order: " + ", ".join(f"{r['frames_per_second'] / train:.1f}x" for r in results)
+        )
     for mode, fps in real.items():
         best = max((r["frames_per_second"] for r in results if r["mode"] == mode and r["credit"]), default=None)
         line = f"- one real `usfnav actor` ({mode}, same envs) acted {fps:,.0f} frames/s beside a learner here"
@@ -734,6 +800,12 @@ def build_parser() -> argparse.ArgumentParser:
         "learner, whose frames/s turn the table's frames/s into a number of actors",
     )
     parser.add_argument(
+        "--no-train",
+        action="store_true",
+        help="skip the reference point of `usfnav train` alone on the same scenes (its defaults, dashboard off), "
+        "whose frames/s the learner's are compared with",
+    )
+    parser.add_argument(
         "--scenes",
         type=Path,
         default=ROOT / "scenes" / "tiny",
@@ -776,6 +848,10 @@ def main() -> int:
     print(f"- load average at the start (1, 5, 15 min): {', '.join(f'{x:.2f}' for x in os.getloadavg())}")
     print(f"- command: {shlex.join(['python', *sys.argv])}")
     print(
+        f"- memory bandwidth: {memory_bandwidth():.1f} GB/s (a torch copy of 512 MiB, "
+        f"{torch.get_num_threads()} threads)"
+    )
+    print(
         f"- learner: {config.agent}, history {config.history}, {config.appliers} appliers, queue_size "
         f"{config.queue_size}, updates in flight {config.updates_in_flight(GRADIENTS)} (gradients) and "
         f"{config.updates_in_flight(ROLLOUTS)} (rollouts), weights every "
@@ -790,7 +866,8 @@ def main() -> int:
     results: list[dict] = []
     real: dict[str, float] = {}
     points = [(mode, n) for mode in modes for n in actor_counts]
-    steps = len(points) + (0 if args.no_real_actor else len(modes))
+    steps = len(points) + (0 if args.no_real_actor else len(modes)) + (0 if args.no_train else 1)
+    train: float | None = None
     began = time.monotonic()
 
     def run_point(name: str, measure_it: Callable[..., dict], *arguments: object) -> dict:
@@ -810,6 +887,11 @@ def main() -> int:
 
     try:
         step = 0
+        if not args.no_train:
+            step += 1
+            print(f"[{step}/{steps}] usfnav train alone, for reference: starting", flush=True)
+            train = run_point("train", measure_train, args)["frames_per_second"]
+            print(f"[{step}/{steps}] usfnav train: {train:,.0f} frames/s", flush=True)
         for mode in modes:
             for n in actor_counts:
                 step += 1
@@ -825,9 +907,9 @@ def main() -> int:
                 print(f"[{step}/{steps}] one real actor: {real[mode]:,.0f} frames/s", flush=True)
     except KeyboardInterrupt:
         print("interrupted: every process this bench started was killed; the points measured so far:")
-        print_report(results, real)
+        print_report(results, real, train)
         return 130
-    print_report(results, real)
+    print_report(results, real, train)
     print(f"\n{steps} points in {time.monotonic() - began:.0f} s")
     return 0
 

@@ -27,7 +27,6 @@ from __future__ import annotations
 import collections
 import copy
 import dataclasses
-import functools
 import json
 import logging
 import math
@@ -53,7 +52,6 @@ from common.logs import configure_logging, reason, shown
 from common.run_folder import write_json_atomically
 from common.scenes.format import load_scene, scene_paths
 from common.training.config import GRADIENTS, ROLLOUTS, LearnerSpec, training_tasks
-from common.training.precision import for_the_wire
 from common.training.rollout import Rollout, Update, input_table
 from common.training.state import TrainingState
 from common.wire.identity import load_ca, verify
@@ -82,6 +80,7 @@ from common.wire.messages import (
 )
 from common.wire.session import zenoh_config
 from learner.fleet import UNREGISTERED, Fleet
+from learner.gradient_sum import GradientSum
 
 STATS_QUEUE_BYTES = 64 * 1024 * 1024
 EXPIRY_CHECK_SECONDS = 10.0
@@ -170,7 +169,6 @@ class ParameterServer(TrainingState):
         self.identity_ca = load_ca(spec.identity_ca) if spec.identity_ca else None
         self.incarnation = secrets.token_hex(6)  # a restarted learner is a new incarnation: older updates are stale
         self.model = ModelSpec(self.net)
-        self.parameter_names = [name for name, _ in self.net.named_parameters()]
         table_env = VectorNavigationEnv(
             self.scenes, self.tasks[:1], history=self.config.history, input_tables=self.input_tables
         )
@@ -307,23 +305,25 @@ class ParameterServer(TrainingState):
     # --- appliers ----------------------------------------------------------------------------------
     def _applier(self, index: int) -> None:
         local = None
+        gradient_sum = GradientSum(dict(self.net.named_parameters()), self.config.grad_clip)
         while not self.stop.is_set():
             with self.gathering:  # one applier gathers at a time, so two never split one step's gradients
                 batch = self._gather()
-            gradients, rollouts = [], []
+            gradient_keys, rollouts = [], []
             for kind, key, payload in batch:
                 if kind == GRADIENTS:
-                    gradients.append((key, self.guarded(kind, key, self._admit_gradient, key, payload)))
+                    gradient_keys.append(key)
+                    self.guarded(kind, key, self._admit_gradient, key, payload, gradient_sum)
                 else:
                     self.fleet.take(Keys.last_chunk(key))
                     admitted = self.guarded(kind, key, self._admit_rollout, key, payload)
                     if admitted is not None:
                         rollouts.append((key, admitted))
-            if gradients:
-                admitted = [update for _, update in gradients if update is not None]
-                if admitted:
-                    self.guarded(GRADIENTS, gradients[0][0], self._apply_gradients, admitted)
-                for key, _ in gradients:
+            if gradient_keys:
+                if gradient_sum.count:
+                    self.guarded(GRADIENTS, gradient_keys[0], self._apply_gradients, gradient_sum.update())
+                    gradient_sum.clear()
+                for key in gradient_keys:
                     # credit only once the step is taken: the weights that return it hold this gradient, so
                     # an actor with one update in flight never computes a gradient that misses its last one
                     self.fleet.take(Keys.last_chunk(key))
@@ -350,26 +350,18 @@ class ParameterServer(TrainingState):
                 break
         return batch
 
-    def _admit_gradient(self, key: str, payload: bytes) -> Update | None:
+    def _admit_gradient(self, key: str, payload: bytes, gradient_sum: GradientSum) -> None:
+        """Into this step's sum, if it is well formed, from its registered sender, fresh enough and finite."""
         gradient = decode_gradient(payload, self.keys.run, self.model)
         self._check_sender(gradient.actor, key)
-        if not self.fleet.admit(gradient, self.incarnation, self.version):
-            return None
-        grads = [gradient.grads.get(name) for name in self.parameter_names]
-        grads = [g.to(self.device) if g is not None else None for g in grads]
-        return checked_update(Update(grads, gradient.frames, gradient.kl, gradient.losses), self.config.grad_clip)
+        if self.fleet.admit(gradient, self.incarnation, self.version):
+            gradient_sum.add(gradient.grads, gradient.frames, gradient.kl, gradient.losses)
 
-    def _apply_gradients(self, updates: list[Update]) -> None:
+    def _apply_gradients(self, update: Update) -> None:
         """One step on the sum of gradients computed on the same weights: a gradient of all their frames,
         as one worker stepping all their envs would take it, and none of them stale to the others."""
-        summed = []
-        for column in zip(*(u.grads for u in updates)):  # one parameter's gradients; None: it took no part
-            present = [g for g in column if g is not None]
-            summed.append(functools.reduce(torch.add, present) if present else None)  # one alone: not copied
-        kls = [u.kl for u in updates if u.kl is not None]
-        frames = sum(u.frames for u in updates)
-        self.apply_update(Update(summed, frames, sum(kls) / len(kls) if kls else None, updates[-1].losses))
-        self.fleet.count_applied(frames, verified=False)
+        self.apply_update(update)
+        self.fleet.count_applied(update.frames, verified=False)
 
     def _admit_rollout(self, key: str, payload: bytes) -> Rollout | None:
         message = decode_rollout(
@@ -403,10 +395,9 @@ class ParameterServer(TrainingState):
     def encode_weights(self) -> bytes:
         consumed = self.fleet.consumed()  # before the state is read: the state holds every update it credits
         version = self.version
-        state = {k: for_the_wire(v, self.config.wire_precision) for k, v in self.net.state_dict().items()}
         self.weights_version = version
-        weights = Weights(self.incarnation, version, float(self.beta), time.time(), consumed, state)
-        return encode_weights(self.keys.run, weights)
+        weights = Weights(self.incarnation, version, float(self.beta), time.time(), consumed, self.net.state_dict())
+        return encode_weights(self.keys.run, weights, self.config.wire_precision)
 
     def _publisher(self, publisher: zenoh.Publisher) -> None:
         consumed: dict[str, int] = {}

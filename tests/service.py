@@ -18,6 +18,7 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
+import msgpack
 import numpy as np
 import torch
 import zenoh
@@ -27,6 +28,7 @@ from common.scenes.format import load_scene
 from common.wire.identity import prove
 from common.wire.keys import Keys
 from common.wire.messages import (
+    FRAME,
     Gradient,
     Hello,
     ModelSpec,
@@ -166,6 +168,17 @@ def connect_observer(endpoint: str, run: str, expected: float = 3.0, base: str |
 ENVS, T_MAX = 8, 5
 
 
+def split_frame(payload: bytes) -> tuple[dict, bytes]:
+    """A framed message's header map and its tensors' bytes, to damage one of them and frame them again."""
+    (length,) = FRAME.unpack_from(payload)
+    return msgpack.unpackb(payload[FRAME.size : FRAME.size + length]), payload[FRAME.size + length :]
+
+
+def frame(header: dict | bytes, data: bytes) -> bytes:
+    packed = header if isinstance(header, bytes) else msgpack.packb(header)
+    return FRAME.pack(len(packed)) + packed + data
+
+
 class ProtocolClient:
     """A Zenoh client of the run that speaks the protocol as a hostile or buggy actor would. `base`: the Zenoh
     config to connect with (an identity folder's zenoh.json5 in the secure profile)."""
@@ -209,7 +222,7 @@ class ProtocolClient:
         base.update(token=self.tokens.get(actor, ""))
         base.update(losses={"loss": 0.1, "entropy": 1.0, "policy_loss": 0.0, "value_loss": 0.0, "sf_loss": 0.0})
         base.update(fields)
-        return encode_gradient(self.run, Gradient(grads=grads, **base))
+        return encode_gradient(self.run, Gradient(grads=grads, **base), "bf16")
 
     def rollout_fields(self, actor: str, steps: int = T_MAX, envs: int = ENVS) -> dict:
         w = self.weights()

@@ -161,7 +161,9 @@ def test_bad_messages_are_rejected_counted_and_never_applied(tiny_dir, tmp_path,
         token = [""]  # the welcome's, once "evil" registers
 
         def gradient(grads, version=weights.version, incarnation=weights.incarnation):
-            return encode_gradient("faults", Gradient("evil", incarnation, version, 10, None, {}, grads, token[0]))
+            return encode_gradient(
+                "faults", Gradient("evil", incarnation, version, 10, None, {}, grads, token[0]), "bf16"
+            )
 
         def send(key: str, payload: bytes) -> None:
             observer.session.put(

@@ -4,6 +4,7 @@ thousands of mutated messages of every type. docs/reliability.md lists the defec
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import signal
 import time
@@ -20,10 +21,23 @@ from common.wire.messages import (
     Hello,
     decode_weights,
     encode_hello,
+    encode_weights,
     pack,
 )
 from learner.parameter_server import HandOff
-from tests.service import ENVS, T_MAX, Processes, ProtocolClient, alive, output, safety, usfnav, wait_for
+from tests.service import (
+    ENVS,
+    T_MAX,
+    Processes,
+    ProtocolClient,
+    alive,
+    frame,
+    output,
+    safety,
+    split_frame,
+    usfnav,
+    wait_for,
+)
 
 pytestmark = pytest.mark.xdist_group("hostile")  # the regression tests share one learner (the module's fixture)
 RUN = "hostile"
@@ -218,10 +232,10 @@ def test_an_oversized_update_is_refused_before_it_is_queued(service):
 def test_a_version_that_is_a_bool_or_a_float_is_refused(service):
     _, client, _ = service
     before = sum(client.status().rejected.values())
-    good = msgpack.unpackb(client.gradient("mallory"))
+    good, data = split_frame(client.gradient("mallory"))
     # 3.0 == 3 and True == 1 in Python: a check by value alone let both through (true passed under version 1)
     for version in (float(PROTOCOL_VERSION), True):
-        client.put(client.keys.gradients("mallory"), msgpack.packb({**good, "v": version}))
+        client.put(client.keys.gradients("mallory"), frame({**good, "v": version}, data))
     status = rejected_after(client, before, 2)
     assert all("protocol version" in r["reason"] for r in status.rejections[-2:])
 
@@ -292,8 +306,6 @@ class Mutator:
             data = bytearray(spec["data"])
             at = int(self.rng.integers(len(data) // 4)) * 4
             data[at : at + 4] = np.array([self.choice([np.nan, np.inf, -np.inf])], "<f4").tobytes()
-            if spec["dtype"] == "bf16":
-                data[at : at + 4] = b"\xc0\x7f\xc0\x7f"  # two bfloat16 NaNs
             m[name] = {**spec, "data": bytes(data)}
         elif op == "shape":
             name = self.choice(arrays)
@@ -324,8 +336,7 @@ def test_fuzz_thousands_of_mutated_messages_change_nothing_and_are_all_counted(t
         before = saved(run, 0)
         rss_before = rss_mib(learner.pid)
         mutate = Mutator(seed=16)
-        gradient = msgpack.unpackb(client.gradient("fuzz"))
-        gradient_tensors = gradient["grads"]
+        gradient, gradient_data = split_frame(client.gradient("fuzz"))
         rollout = msgpack.unpackb(pack("rollout", RUN, **client.rollout_fields("fuzz")))
         stats = msgpack.unpackb(pack("stats", RUN, **client.stats_fields("fuzz", [[0, 0, 9, 3, 1.0, 1.0, False]])))
         hello = msgpack.unpackb(encode_hello(RUN, Hello("fuzz-new", "gradients", 4, "h", 1)))
@@ -333,7 +344,7 @@ def test_fuzz_thousands_of_mutated_messages_change_nothing_and_are_all_counted(t
         kinds = {
             "gradients": (
                 gradient,
-                ["actor", "incarnation", "version", "frames", "losses", "grads"],
+                ["actor", "incarnation", "version", "frames", "losses", "tensors", "dtype"],
                 {"version": [ahead, -1], "frames": [0, 10_000_000, ENVS * T_MAX + 1], "losses": [{"loss": 1e400}]},
             ),
             "rollouts": (
@@ -368,19 +379,24 @@ def test_fuzz_thousands_of_mutated_messages_change_nothing_and_are_all_counted(t
                 rss_half = rss_mib(learner.pid)
             kind = ("gradients", "rollouts", "stats", "hello")[i % 4]
             message, required, ranges = kinds[kind]
-            if kind == "gradients" and i % 8 == 0:  # a tensor the model lacks, or with another shape
-                name = mutate.choice(sorted(gradient_tensors))
-                spec = gradient_tensors[name]
-                bad = {"no.such.tensor": spec} if i % 16 == 0 else {name: {**spec, "shape": [len(spec["data"])]}}
-                payload = msgpack.packb({**message, "grads": {**gradient_tensors, **bad}})
+            if kind == "gradients" and i % 8 == 0:  # a tensor the model lacks, one named twice, or one left out
+                names = list(gradient["tensors"])
+                at = int(mutate.rng.integers(len(names)))
+                damaged = (
+                    names[:at] + ["no.such.tensor"] + names[at + 1 :],
+                    names[:at] + [names[at], names[at]] + names[at + 1 :],
+                    names[:at] + names[at + 1 :],
+                )[i // 8 % 3]
+                payload = frame({**message, "tensors": damaged}, gradient_data)
+            elif kind == "gradients" and i % 8 == 4:  # a well-formed header over damaged values
+                data = bytearray(gradient_data)
+                at = int(mutate.rng.integers(len(data) // 2)) * 2
+                data[at : at + 2] = mutate.choice([b"\xc0\x7f", b"\x80\x7f", b"\x80\xff"])  # NaN, +inf, -inf
+                payload = frame(message, bytes(data) if i % 16 == 4 else gradient_data[:-2])
+            elif kind == "gradients":  # the header mutated as other messages are, the values as they were
+                payload = frame(mutate(message, required, [], ranges), gradient_data)
             else:
-                # a gradient's arrays are inside its tensor map: mutated below, never at the top level
-                payload = mutate(message, required, [] if kind == "gradients" else arrays_of(message), ranges)
-                if kind == "gradients" and mutate.rng.random() < 0.3:  # the mutations inside the tensor map
-                    inner = dict(gradient_tensors)
-                    name = mutate.choice(sorted(inner))
-                    inner[name] = {**inner[name], "data": inner[name]["data"][:-2]}
-                    payload = msgpack.packb({**message, "grads": inner})
+                payload = mutate(message, required, arrays_of(message), ranges)
             sent_bytes += len(payload)
             if kind == "hello":
                 replies = client.hello_raw(payload)
@@ -417,18 +433,8 @@ def test_fuzz_thousands_of_mutated_messages_change_nothing_and_are_all_counted(t
             RUN,
             client.spec,
         )
-        spoofed = msgpack.unpackb(
-            pack(
-                "weights",
-                RUN,
-                incarnation=real.incarnation,
-                version=real.version + 10**9,
-                beta=0.0,
-                published=time.time(),
-                consumed={},
-                state={k: v.to(torch.bfloat16) for k, v in real.state.items()},
-            )
-        )
+        ahead = dataclasses.replace(real, version=real.version + 10**9, published=time.time())
+        spoofed, spoofed_data = split_frame(encode_weights(RUN, ahead, "bf16"))
         finished = msgpack.unpackb(pack("finished", RUN, incarnation=real.incarnation, version=1))
         # well-formed ends of the run, but from another learner, or further ahead than this one can have got
         strangers_end = pack("finished", RUN, incarnation="0" * 12, version=1)
@@ -438,9 +444,10 @@ def test_fuzz_thousands_of_mutated_messages_change_nothing_and_are_all_counted(t
         wsent = 2
         for i in range(598):
             if i % 3 == 0:
-                client.put(client.keys.weights, msgpack.packb(spoofed))  # valid but implausibly far ahead
+                client.put(client.keys.weights, frame(spoofed, spoofed_data))  # valid but implausibly far ahead
             elif i % 3 == 1:
-                client.put(client.keys.weights, mutate(spoofed, ["incarnation", "version", "state", "beta"], [], {}))
+                mutated = mutate(spoofed, ["incarnation", "version", "tensors", "beta"], [], {})
+                client.put(client.keys.weights, frame(mutated, spoofed_data))
             elif i % 6 == 2:
                 client.put(client.keys.control, mutate(finished, ["version"], [], {"version": [-1, "x"]}))
             else:

@@ -11,10 +11,10 @@ from common.agents.losses import discounted_returns, vtrace_targets
 from common.agents.registry import build_network
 from common.env.episodes import Episode
 from common.training.config import load_config
-from common.training.precision import for_the_wire
 from common.training.rollout import Rollout
 from common.wire.keys import Keys
 from common.wire.messages import (
+    FRAME,
     DashboardRef,
     Finished,
     Gradient,
@@ -45,6 +45,8 @@ from common.wire.messages import (
     encode_welcome,
     pack,
 )
+from learner.gradient_sum import GradientSum
+from tests.service import frame, split_frame
 
 RUN = "test-run"
 
@@ -89,59 +91,94 @@ def rollout(steps=5, envs=3, history=2) -> Rollout:
 def test_gradient_round_trip_and_rejections():
     net = small_net()
     spec = ModelSpec(net)
-    decoded = decode_gradient(pack("gradient", RUN, **gradient_message(net)), RUN, spec)
+    good = encode_gradient(RUN, Gradient(**gradient_message(net)), "bf16")
+    decoded = decode_gradient(good, RUN, spec)
     assert decoded.version == 3 and decoded.frames == 80
     for name, p in net.named_parameters():
-        assert torch.equal(decoded.grads[name], torch.full_like(p, 0.5))
+        assert torch.equal(decoded.grads[name].float(), torch.full_like(p, 0.5))
+    header, data = split_frame(good)
 
     name, param = next(iter(net.named_parameters()))
-    nan = gradient_message(net)
-    nan["grads"][name] = torch.full_like(param, float("nan"))
     cases = {
-        "not msgpack": b"\xc1\xff\x00garbage",
-        "incomplete": pack("gradient", RUN, **gradient_message(net))[:-100],
-        "oversized": pack(
-            "gradient", RUN, **gradient_message(net), padding=b"x" * (spec.parameter_bytes + 2 * 1024 * 1024)
-        ),
-        "shape": pack("gradient", RUN, **gradient_message(net, grads={name: torch.zeros(3, 3)})),
-        "NaN": pack("gradient", RUN, **nan),
-        "dtype": pack("gradient", RUN, **gradient_message(net, grads={name: param.detach().double()})),
-        "unknown tensors": pack("gradient", RUN, **gradient_message(net, grads={"nope.weight": torch.zeros(2)})),
-        "run": pack("gradient", "another-run", **gradient_message(net)),
-        "a 'rollout' message": pack("rollout", RUN, **gradient_message(net)),
-        "field 'version'": pack("gradient", RUN, **gradient_message(net, version=-1)),
+        "shorter than a frame": good[:3],
+        "a header of": FRAME.pack(len(good)) + good[FRAME.size :],
+        "not msgpack": frame(b"\xc1\xff\x00garbage", data),
+        "bytes of tensors": good[:-2],  # truncated
+        "oversized": good + b"x" * (spec.parameter_bytes + 2 * 1024 * 1024),
+        "names the model does not have": frame({**header, "tensors": ["nope.weight"]}, data),
+        "not in the model's order": frame({**header, "tensors": header["tensors"][::-1]}, data),
+        "field 'dtype'": frame({**header, "dtype": "fp8"}, data),
+        "a gradient of no tensors": frame({**header, "tensors": []}, b""),
+        "run": frame({**header, "run": "another-run"}, data),
+        "a 'rollout' message": frame({**header, "type": "rollout"}, data),
+        "field 'version'": encode_gradient(RUN, Gradient(**gradient_message(net, version=-1)), "bf16"),
+        "protocol version 99": frame({**header, "v": 99}, data),
     }
     for expected, payload in cases.items():
-        with pytest.raises(ProtocolError, match=expected):
+        with pytest.raises(ProtocolError, match=expected) as refused:
             decode_gradient(payload, RUN, spec)
-    future = msgpack.packb({"v": 99, "type": "gradient", "run": RUN})
-    with pytest.raises(ProtocolError, match="protocol version 99"):
-        decode_gradient(future, RUN, spec)
+        assert "\n" not in str(refused.value)  # one line, for the learner's log
+    wrong_shape = encode_gradient(RUN, Gradient(**gradient_message(net, grads={name: torch.zeros(3, 3)})), "fp32")
+    with pytest.raises(ProtocolError, match="bytes of tensors"):
+        decode_gradient(wrong_shape, RUN, spec)
 
 
-def test_bfloat16_tensors_travel_in_half_the_bytes_and_arrive_as_float32():
+def test_framed_tensors_are_read_in_place_in_half_the_bytes_in_bfloat16():
     net = small_net()
     spec = ModelSpec(net)
     grads = {n: torch.randn_like(p) for n, p in net.named_parameters()}
-    full = encode_gradient(RUN, Gradient("a0", "i0", 3, 80, None, {}, grads))
-    half = encode_gradient(
-        RUN, Gradient("a0", "i0", 3, 80, None, {}, {n: for_the_wire(g, "bf16") for n, g in grads.items()})
-    )
+    full = encode_gradient(RUN, Gradient("a0", "i0", 3, 80, None, {}, grads), "fp32")
+    half = encode_gradient(RUN, Gradient("a0", "i0", 3, 80, None, {}, grads), "bf16")
     assert len(half) < 0.55 * len(full)
-    decoded = decode_gradient(half, RUN, spec)
+    exact, rounded = decode_gradient(full, RUN, spec), decode_gradient(half, RUN, spec)
+    blob = np.frombuffer(half, np.uint8)
     for name, g in grads.items():
-        assert decoded.grads[name].dtype == torch.float32
-        assert torch.equal(decoded.grads[name], g.to(torch.bfloat16).float())
-        assert torch.allclose(decoded.grads[name], g, rtol=2**-8, atol=0)
+        assert torch.equal(exact.grads[name], g)
+        assert rounded.grads[name].dtype == torch.bfloat16 and torch.equal(rounded.grads[name], g.to(torch.bfloat16))
+        # a view of the received bytes, not a copy
+        offset = rounded.grads[name].data_ptr() - blob.ctypes.data
+        assert 0 < offset < len(half)
 
-    name, param = next(iter(net.named_parameters()))
-    nan = torch.full_like(param, float("nan"), dtype=torch.bfloat16)
-    with pytest.raises(ProtocolError, match="NaN"):
-        decode_gradient(pack("gradient", RUN, **gradient_message(net, grads={name: nan})), RUN, spec)
-    short = msgpack.unpackb(half)
-    short["grads"][name]["data"] = short["grads"][name]["data"][:-2]
-    with pytest.raises(ProtocolError, match="data bytes"):
-        decode_gradient(msgpack.packb(short), RUN, spec)
+
+def test_a_gradient_with_nan_or_infinity_is_refused_and_the_sum_is_unchanged_bit_for_bit():
+    net = small_net()
+    spec = ModelSpec(net)
+    gradient_sum = GradientSum(dict(net.named_parameters()), max_norm=40.0)
+    ones = {n: torch.full_like(p, 0.5) for n, p in net.named_parameters()}
+    gradient_sum.add(ones, 80, None, {"loss": 1.0})
+    before = gradient_sum.sum.clone()
+    name = next(iter(ones))
+    for bad in (float("nan"), float("inf"), 1e38):  # 1e38: finite, but its norm overflows float32
+        values = {**ones, name: torch.full_like(ones[name], bad)}
+        encoded = encode_gradient(RUN, Gradient(**gradient_message(net, grads=values)), "bf16")
+        decoded = decode_gradient(encoded, RUN, spec)
+        with pytest.raises(ProtocolError, match="NaN or infinity"):
+            gradient_sum.add(decoded.grads, 80, None, {"loss": 1.0})
+        assert torch.equal(gradient_sum.sum, before) and gradient_sum.count == 1
+    with pytest.raises(ProtocolError, match="loss is nan"):
+        gradient_sum.add(ones, 80, None, {"loss": float("nan")})
+    assert torch.equal(gradient_sum.sum, before)
+
+
+def test_the_sum_of_gradients_is_each_clipped_per_tensor_then_added():
+    net = small_net()
+    spec = ModelSpec(net)
+    names = [n for n, _ in net.named_parameters()]
+    gradient_sum = GradientSum(dict(net.named_parameters()), max_norm=1.0)
+    first = {n: torch.randn_like(p) for n, p in net.named_parameters()}
+    partial = {n: torch.randn_like(p) * 1e-3 for n, p in list(net.named_parameters())[:2]}  # the rest took no part
+    for grads, kl in ((first, 0.25), (partial, 0.75)):
+        decoded = decode_gradient(encode_gradient(RUN, Gradient("a0", "i0", 3, 80, kl, {}, grads), "fp32"), RUN, spec)
+        gradient_sum.add(decoded.grads, 80, kl, {"loss": 1.0})
+    update = gradient_sum.update()
+    assert update.frames == 160 and update.kl == 0.5 and gradient_sum.count == 2
+    for name, summed in zip(names, update.grads):
+        clipped = first[name] * min(1.0, 1.0 / first[name].norm().item())
+        expected = clipped + partial[name] * min(1.0, 1.0 / partial[name].norm().item()) if name in partial else clipped
+        assert torch.allclose(summed, expected, rtol=1e-6, atol=1e-7), name
+    gradient_sum.clear()
+    assert gradient_sum.count == 0 and not gradient_sum.sum.any()
+    assert all(g is None for g in gradient_sum.update().grads)
 
 
 def test_rollout_by_reference_and_by_value():
@@ -184,19 +221,16 @@ def test_weights_stats_and_hello_are_checked():
     net = small_net()
     spec = ModelSpec(net)
     state = net.state_dict()
-    weights = decode_weights(
-        pack("weights", RUN, incarnation="i0", version=5, beta=0.0, published=1.0, consumed={"a0": 2}, state=state),
-        RUN,
-        spec,
-    )
+    weights = decode_weights(encode_weights(RUN, Weights("i0", 5, 0.0, 1.0, {"a0": 2}, state), "fp32"), RUN, spec)
     assert weights.consumed == {"a0": 2} and all(torch.equal(weights.state[k], v) for k, v in state.items())
     partial = dict(list(state.items())[:2])
     with pytest.raises(ProtocolError, match="of the model's"):
-        decode_weights(
-            pack("weights", RUN, incarnation="i0", version=5, beta=0.0, published=1.0, consumed={}, state=partial),
-            RUN,
-            spec,
-        )
+        decode_weights(encode_weights(RUN, Weights("i0", 5, 0.0, 1.0, {}, partial), "bf16"), RUN, spec)
+    name = next(iter(state))
+    for bad in (float("nan"), float("-inf")):
+        poisoned = {**state, name: torch.full_like(state[name], bad)}
+        with pytest.raises(ProtocolError, match="NaN or infinity"):
+            decode_weights(encode_weights(RUN, Weights("i0", 5, 0.0, 1.0, {}, poisoned), "bf16"), RUN, spec)
 
     stats = pack(
         "stats",
@@ -240,7 +274,7 @@ def test_every_message_decodes_to_what_was_encoded():
     assert decode_welcome(encode_welcome(RUN, welcome), RUN) == welcome
     assert decode_welcome(encode_welcome(RUN, Welcome(**{**vars(welcome), "dashboard": None})), RUN).dashboard is None
     state = {k: v.clone() for k, v in net.state_dict().items()}
-    weights = decode_weights(encode_weights(RUN, Weights("i0", 5, 0.25, 12.5, {"a0": 2}, state)), RUN, spec)
+    weights = decode_weights(encode_weights(RUN, Weights("i0", 5, 0.25, 12.5, {"a0": 2}, state), "fp32"), RUN, spec)
     assert (weights.incarnation, weights.version, weights.beta, weights.published, weights.consumed) == (
         "i0",
         5,
@@ -250,7 +284,8 @@ def test_every_message_decodes_to_what_was_encoded():
     )
     assert all(torch.equal(weights.state[k], v) for k, v in state.items())
     grads = {n: torch.full_like(p, 0.5) for n, p in net.named_parameters()}
-    gradient = decode_gradient(encode_gradient(RUN, Gradient("a0", "i0", 3, 80, 0.1, {"loss": 1.5}, grads)), RUN, spec)
+    encoded = encode_gradient(RUN, Gradient("a0", "i0", 3, 80, 0.1, {"loss": 1.5}, grads), "fp32")
+    gradient = decode_gradient(encoded, RUN, spec)
     assert (gradient.actor, gradient.version, gradient.frames, gradient.kl, gradient.losses) == (
         "a0",
         3,

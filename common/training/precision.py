@@ -19,16 +19,9 @@ import os
 import torch
 
 PRECISIONS = ("auto", "fp32", "bf16")
-WIRE_PRECISIONS = ("bf16", "fp32")
+WIRE_DTYPES = {"bf16": torch.bfloat16, "fp32": torch.float32}  # by `wire_precision`
+WIRE_PRECISIONS = tuple(WIRE_DTYPES)
 PRECISION_VARIABLE = "USFNAV_PRECISION"  # overrides what precision=auto picks
-
-
-def for_the_wire(tensor: torch.Tensor, wire_precision: str) -> torch.Tensor:
-    """A float tensor as it is sent (a detached CPU copy in the wire's format); other tensors as they are."""
-    tensor = tensor.detach()
-    if tensor.is_floating_point():
-        tensor = tensor.to(torch.bfloat16 if wire_precision == "bf16" else torch.float32)
-    return tensor.cpu()
 
 
 def fast_bf16(device: torch.device) -> bool:

@@ -2,10 +2,12 @@
 
 Every message is a map with ``v`` (the protocol version), ``type`` and ``run``. Each type has a frozen
 dataclass and an encode/decode pair here; senders call the encoder, receivers the decoder. Arrays travel as
-``{"dtype": "<f4", "shape": [...], "data": <raw bytes>}``; bfloat16 tensors as dtype ``"bf16"`` (numpy has
-no such type), which the receiver widens to float32. Decoding is strict: a size limit per type,
-known fields of the right kinds, dtype and shape checked against the model or the scenes, finite
-values, a known run and version. Anything else raises `ProtocolError` with the reason, which the
+``{"dtype": "<f4", "shape": [...], "data": <raw bytes>}``. Gradients and weights, millions of values, are
+*framed* instead: a 4-byte header length, the msgpack header map, then their tensors end to end in the
+model's order (bfloat16 or float32), which the receiver reads in place with `torch.frombuffer`, without a
+copy. Decoding is strict: a size limit per type, known fields of the right kinds, dtype and shape checked
+against the model or the scenes, finite values (a gradient's where the learner takes its norms, before it
+touches anything), a known run and version. Anything else raises `ProtocolError` with the reason, which the
 learner counts and logs; nothing half-checked is ever applied. docs/protocol.md describes every message.
 """
 
@@ -13,6 +15,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import struct
+import warnings
 from collections.abc import Mapping
 from typing import Any
 
@@ -24,13 +28,14 @@ from common.env.episodes import Episode
 from common.logs import one_line, shown
 from common.scenes.format import NUM_ACTIONS
 from common.training.config import ACTOR_MODES, TrainConfig, load_config
+from common.training.precision import WIRE_DTYPES
 from common.training.rollout import Rollout
 from common.wire.keys import NAME
 
 # 2: float tensors may be bfloat16 ("bf16"). 3: a hello may leave mode and envs to the run and may carry a
 # proof of identity; the welcome's token rides in every update and stats; a gradient's losses and kl are
-# bounded; the status tells verified frames from claimed ones.
-PROTOCOL_VERSION = 5
+# bounded; the status tells verified frames from claimed ones. 6: gradients and weights are framed.
+PROTOCOL_VERSION = 6
 MAX_HELLO_BYTES = 64 * 1024
 MAX_WELCOME_BYTES = 16 * 1024 * 1024
 MAX_CONTROL_BYTES = 64 * 1024
@@ -53,17 +58,7 @@ class ProtocolError(ValueError):
 
 
 # --- encoding --------------------------------------------------------------------------------------
-BF16 = "bf16"
-ITEM_SIZES = {BF16: 2}
-
-
 def _encode_default(obj: Any) -> Any:
-    if isinstance(obj, torch.Tensor):
-        obj = obj.detach().cpu()
-        if obj.dtype == torch.bfloat16:
-            data = obj.contiguous().view(torch.int16).numpy().astype("<i2", copy=False)
-            return {"dtype": BF16, "shape": list(obj.shape), "data": data.data if data.size else b""}
-        obj = obj.numpy()
     if isinstance(obj, np.ndarray):
         array = np.ascontiguousarray(obj)
         return {"dtype": array.dtype.str, "shape": list(array.shape), "data": array.data if array.size else b""}
@@ -130,22 +125,6 @@ def array(
     return values
 
 
-def float_tensor(message: Mapping, name: str, shape: tuple[int, ...]) -> torch.Tensor:
-    """A finite float32 or bfloat16 array as a new float32 tensor."""
-    dtype, found, data = checked_array(message, name, ("<f4", BF16), shape)
-    if not data:
-        return torch.zeros(found)
-    if dtype == BF16:  # a bfloat16 is the upper half of the float32 it rounds
-        widened = np.frombuffer(data, dtype="<u2").astype("<u4")
-        widened <<= 16  # in place: a gradient is millions of values, on the learner's hot path
-        tensor = torch.from_numpy(widened.view("<f4"))
-    else:
-        tensor = torch.from_numpy(np.frombuffer(data, dtype=np.float32).copy())
-    if not torch.isfinite(tensor).all():
-        raise ProtocolError(f"field {name!r}: holds NaN or infinity")
-    return tensor.reshape(found)
-
-
 def checked_array(
     message: Mapping, name: str, dtypes: tuple[str, ...], shape: tuple[int | None, ...] | None
 ) -> tuple[str, list[int], bytes]:
@@ -166,7 +145,7 @@ def checked_array(
         raise ProtocolError(
             f"field {name!r}: shape {tuple(found)}, expected {tuple('*' if s is None else s for s in shape)}"
         )
-    item_size = ITEM_SIZES.get(dtype) or np.dtype(dtype).itemsize
+    item_size = np.dtype(dtype).itemsize
     if not isinstance(data, bytes) or len(data) != math.prod(found) * item_size:
         raise ProtocolError(
             f"field {name!r}: {len(data) if isinstance(data, bytes) else type(data).__name__} data bytes for shape "
@@ -175,26 +154,80 @@ def checked_array(
     return dtype, found, data
 
 
-# --- tensors checked against the model --------------------------------------------------------------
+# --- framed messages: a header, then tensors end to end -----------------------------------------------
+FRAME = struct.Struct("<I")  # the header's length in bytes
+MAX_HEADER_BYTES = 1024 * 1024
+# a frame's tensors are read-only views of the received bytes, never written: torch's one warning about a buffer
+# it cannot mark read-only says nothing to a user
+warnings.filterwarnings("ignore", message="The given buffer is not writable", category=UserWarning)
+
+
+def pack_framed(kind: str, run: str, tensors: Mapping[str, torch.Tensor], wire: str, **fields: Any) -> bytes:
+    """A framed message: `fields` and the names of `tensors` in the header, their values end to end after it
+    in the wire's format (`wire_precision`), in the order given, which must be the model's."""
+    blob = torch.empty(sum(t.numel() for t in tensors.values()), dtype=WIRE_DTYPES[wire])
+    offset = 0
+    for tensor in tensors.values():
+        blob[offset : offset + tensor.numel()].copy_(tensor.detach().reshape(-1))
+        offset += tensor.numel()
+    header = pack(kind, run, dtype=wire, tensors=list(tensors), **fields)
+    return b"".join((FRAME.pack(len(header)), header, blob.view(torch.uint8).numpy().data))
+
+
+def unpack_header(payload: bytes, kind: str, run: str, max_bytes: int) -> tuple[dict, memoryview]:
+    """A framed message's header, once it checks out as `unpack` checks a message, and the bytes after it."""
+    if len(payload) > max_bytes:
+        raise ProtocolError(f"oversized: {len(payload):,} bytes, the limit for {kind} is {max_bytes:,}")
+    if len(payload) < FRAME.size:
+        raise ProtocolError(f"malformed: {len(payload)} bytes, shorter than a frame's header length")
+    (header_bytes,) = FRAME.unpack_from(payload)
+    if header_bytes > min(MAX_HEADER_BYTES, len(payload) - FRAME.size):
+        raise ProtocolError(f"malformed: a header of {header_bytes:,} bytes in a frame of {len(payload):,}")
+    view = memoryview(payload)
+    message = unpack(view[FRAME.size : FRAME.size + header_bytes], kind, run, MAX_HEADER_BYTES)
+    return message, view[FRAME.size + header_bytes :]
+
+
+def unpack_framed(
+    payload: bytes, kind: str, run: str, max_bytes: int, shapes: Mapping[str, tuple]
+) -> tuple[dict, dict[str, torch.Tensor]]:
+    """A framed message's header, and its tensors by name as read-only views of `payload` in the wire's format,
+    once the header checks out, every name is one of `shapes` and in its order, and the bytes are exactly theirs."""
+    message, data = unpack_header(payload, kind, run, max_bytes)
+    wire = message.get("dtype")
+    if not isinstance(wire, str) or wire not in WIRE_DTYPES:
+        raise ProtocolError(f"field 'dtype': {shown(wire)}, expected one of {', '.join(WIRE_DTYPES)}")
+    names = field(message, "tensors", list)
+    order = {name: i for i, name in enumerate(shapes)}
+    if not all(isinstance(n, str) and n in order for n in names):
+        raise ProtocolError(f"field 'tensors': names the model does not have, such as {shown(names[:1])}")
+    if any(order[a] >= order[b] for a, b in zip(names, names[1:])):
+        raise ProtocolError("field 'tensors': not in the model's order, or named twice")
+    dtype = WIRE_DTYPES[wire]
+    sizes = [math.prod(shapes[n]) for n in names]
+    if len(data) != sum(sizes) * dtype.itemsize:
+        raise ProtocolError(
+            f"malformed: {len(data):,} bytes of tensors, {sum(sizes) * dtype.itemsize:,} for the {len(names)} it names"
+        )
+    values = torch.frombuffer(data, dtype=dtype) if len(data) else torch.zeros(0, dtype=dtype)
+    tensors, offset = {}, 0
+    for name, size in zip(names, sizes):
+        tensors[name] = values[offset : offset + size].view(shapes[name])
+        offset += size
+    return message, tensors
+
+
 class ModelSpec:
-    """Names, shapes and dtypes of a model's tensors: what gradients and weights are checked against."""
+    """Names, shapes and dtypes of a model's tensors, in its order: what gradients and weights are checked
+    against."""
 
     def __init__(self, net: torch.nn.Module):
         self.parameters = {name: tuple(p.shape) for name, p in net.named_parameters()}
         self.state = {name: tuple(t.shape) for name, t in net.state_dict().items()}
         self.parameter_bytes = sum(4 * math.prod(s) for s in self.parameters.values())
         self.state_bytes = sum(4 * math.prod(s) for s in self.state.values())
-        self.max_gradient_bytes = self.parameter_bytes + 1024 * 1024  # float32 values and the other fields
-        self.max_weights_bytes = self.state_bytes + 1024 * 1024
-
-    def tensors(self, message: Mapping, name: str, shapes: dict[str, tuple]) -> dict[str, torch.Tensor]:
-        table = message.get(name)
-        if not isinstance(table, dict) or not table:
-            raise ProtocolError(f"field {name!r}: expected a non-empty map of tensors")
-        unknown = set(table) - set(shapes)
-        if unknown:
-            raise ProtocolError(f"field {name!r}: {len(unknown)} unknown tensors, such as {shown(next(iter(unknown)))}")
-        return {key: float_tensor(table, key, shapes[key]) for key in table}
+        self.max_gradient_bytes = self.parameter_bytes + MAX_HEADER_BYTES + FRAME.size  # float32 values at most
+        self.max_weights_bytes = self.state_bytes + MAX_HEADER_BYTES + FRAME.size
 
 
 # --- hello and welcome: an actor registers ---------------------------------------------------------
@@ -323,15 +356,20 @@ class Weights:
     state: dict[str, torch.Tensor]
 
 
-def encode_weights(run: str, weights: Weights) -> bytes:
-    return pack("weights", run, **{f.name: getattr(weights, f.name) for f in dataclasses.fields(weights)})
+def encode_weights(run: str, weights: Weights, wire: str) -> bytes:
+    fields = {f.name: getattr(weights, f.name) for f in dataclasses.fields(weights) if f.name != "state"}
+    return pack_framed("weights", run, weights.state, wire, **fields)
 
 
 def decode_weights(payload: bytes, run: str, spec: ModelSpec) -> Weights:
-    message = unpack(payload, "weights", run, spec.max_weights_bytes)
-    state = spec.tensors(message, "state", spec.state)
-    if set(state) != set(spec.state):
-        raise ProtocolError(f"field 'state': {len(state)} of the model's {len(spec.state)} tensors")
+    """Weights whose `state` are read-only views of `payload` in the wire's format (load them with
+    `load_state_dict`, which copies them)."""
+    message, state = unpack_framed(payload, "weights", run, spec.max_weights_bytes, spec.state)
+    if len(state) != len(spec.state):
+        raise ProtocolError(f"field 'tensors': {len(state)} of the model's {len(spec.state)} tensors")
+    norms = torch.stack([torch.linalg.vector_norm(t, dtype=torch.float32) for t in state.values()])
+    if not torch.isfinite(norms).all():
+        raise ProtocolError("the weights hold NaN or infinity, or values whose norm overflows float32")
     beta = field(message, "beta", float)
     if beta < 0:
         raise ProtocolError(f"field 'beta': negative ({beta})")
@@ -355,16 +393,22 @@ class Gradient:
     frames: int
     kl: float | None  # the bottleneck's KL, for the learner's dual ascent on beta
     losses: dict[str, float]
-    grads: dict[str, torch.Tensor]  # by parameter name; parameters that took no part are left out
+    grads: dict[str, torch.Tensor]  # by parameter name, in the model's order; those that took no part left out
     token: str = ""  # the sender's registration (the welcome's)
 
 
-def encode_gradient(run: str, gradient: Gradient) -> bytes:
-    return pack("gradient", run, **{f.name: getattr(gradient, f.name) for f in dataclasses.fields(gradient)})
+def encode_gradient(run: str, gradient: Gradient, wire: str) -> bytes:
+    fields = {f.name: getattr(gradient, f.name) for f in dataclasses.fields(gradient) if f.name != "grads"}
+    return pack_framed("gradient", run, gradient.grads, wire, **fields)
 
 
 def decode_gradient(payload: bytes, run: str, spec: ModelSpec) -> Gradient:
-    message = unpack(payload, "gradient", run, spec.max_gradient_bytes)
+    """A gradient whose `grads` are read-only views of `payload` in the wire's format. Their values are not
+    checked here: the learner takes every tensor's norm before the gradient touches its sum, and that norm is
+    the finiteness check (`learner.gradient_sum`)."""
+    message, grads = unpack_framed(payload, "gradient", run, spec.max_gradient_bytes, spec.parameters)
+    if not grads:
+        raise ProtocolError("field 'tensors': a gradient of no tensors")
     kl = message.get("kl")
     if kl is not None:
         kl = field(message, "kl", float)
@@ -377,7 +421,7 @@ def decode_gradient(payload: bytes, run: str, spec: ModelSpec) -> Gradient:
         frames=count(message, "frames", 1, 10_000_000),
         kl=kl,
         losses=losses(field(message, "losses", dict)),
-        grads=spec.tensors(message, "grads", spec.parameters),
+        grads=grads,
         token=token(message),
     )
 
