@@ -64,9 +64,9 @@ _LAUNCH = ("launch", "--actors", "2", "--envs", "32", "--set", "history=1", *_QU
 
 # Each budget is at least MARGIN times the most frames any measured seed needed, in float32 and in bfloat16
 # (docs/benchmarks.md, "The learning tests' frame budgets": 5 seeds each, the worst in-process run 249,600
-# frames, the worst distributed one 79,520).
+# frames, the worst distributed one 114,880, in rollout mode on one busy core).
 IN_PROCESS_BUDGET = 400_000
-DISTRIBUTED_BUDGET = 120_000
+DISTRIBUTED_BUDGET = 180_000
 CHECKS = {
     check.name: check
     for check in (
