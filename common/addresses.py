@@ -9,6 +9,8 @@ import ipaddress
 import socket
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+# where `usfnav relay` listens for its host's actors: the next port, so a learner and a relay can share a host
+RELAY_ENDPOINT = "tcp/127.0.0.1:7448"
 
 
 def check_endpoint(endpoint: str) -> str:

@@ -10,7 +10,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-from common.addresses import DEFAULT_ENDPOINT
+from common.addresses import DEFAULT_ENDPOINT, RELAY_ENDPOINT
 from common.agents.registry import AGENT_NAMES
 from common.evaluation.zero_shot import ZeroShotOptions
 from common.logs import configure_logging
@@ -228,13 +228,30 @@ def cmd_actor(args) -> int:
     return 0
 
 
+SECURE_RELAY_ENDPOINT = "tls/127.0.0.1:7448"
+
+
+def cmd_relay(args) -> int:
+    """A Zenoh router for one actor host: its actors connect to it, and it links them to the learner."""
+    from deploy.relay import RelaySpec, run_relay
+
+    zenoh_config, listen = args.zenoh_config, tuple(args.listen or ())
+    if args.secure:
+        zenoh_config = _secure_config(args, Path(args.secure))
+        listen = listen or (SECURE_RELAY_ENDPOINT,)
+        _tls_only("--listen", listen)
+        _tls_only("--connect", tuple(args.connect))
+    spec = RelaySpec(tuple(args.connect), listen or (RELAY_ENDPOINT,), zenoh_config, secure=bool(args.secure))
+    return run_relay(spec)
+
+
 def cmd_secure_init(args) -> int:
     """A CA, the learner's certificate and one per actor, for mutual TLS (deploy/pki.py)."""
     from deploy.pki import init_pki
 
     folders = init_pki(args.dir, _names(args.learner_host), _names(args.actors or ""), args.days)
     learner, *actors = folders
-    print(f"wrote the CA to {args.dir} (ca-key.pem stays there: only add-actor needs it)")
+    print(f"wrote the CA to {args.dir} (ca-key.pem stays there: only add-actor and add-relay need it)")
     print(f"  {learner}: the learner's; usfnav learner --secure {args.dir} (or this folder, copied to its machine)")
     for folder in actors:
         print(f"  {folder}: copy it to the actor's machine; usfnav actor --secure {folder} --connect tls/HOST:PORT")
@@ -247,6 +264,18 @@ def cmd_secure_add_actor(args) -> int:
 
     folder = add_actor(args.dir, args.name, args.days)
     print(f"wrote {folder}: copy it to the actor's machine; run usfnav actor --secure {folder} --connect tls/...")
+    return 0
+
+
+def cmd_secure_add_relay(args) -> int:
+    """A relay's certificate, signed by the CA in DIR, naming every address its actors dial (usfnav relay)."""
+    from deploy.pki import add_relay
+
+    folder = add_relay(args.dir, args.name, _names(args.host), args.days)
+    print(
+        f"wrote {folder}: copy it to the actor host; run usfnav relay --secure {folder} --connect tls/LEARNER:7447, "
+        f"and that host's actors with --connect tls/{_names(args.host)[0]}:7448"
+    )
     return 0
 
 
@@ -526,6 +555,46 @@ def build_parser() -> argparse.ArgumentParser:
         "NAME.HOST-PID, which that certificate also proves",
     )
 
+    relay = _command(
+        sub,
+        "relay",
+        help="a Zenoh router for one actor host: the learner then sends each weights broadcast once per host",
+        description="Relay between the actors of this host and the learner. Without a relay each actor process "
+        "holds its own link to the learner, which sends every weights broadcast once per actor process; with one "
+        "relay per host the learner sends it once per host, and the relay passes it to its actors. Start one relay "
+        "on each actor host, connected to the learner, and point that host's actors at it instead of the learner: "
+        f"usfnav actor --connect {RELAY_ENDPOINT}. Updates, hellos, queries, stats and liveliness go through it "
+        "both ways; it is Zenoh's own routing between two routers, the same for every run. It reconnects by "
+        "itself when the learner restarts and logs each time the link comes up or goes down. SIGTERM or Ctrl-C "
+        "stop it (exit 0). See deploy/README.md.",
+        func=cmd_relay,
+    )
+    relay.add_argument(
+        "--connect",
+        action="append",
+        required=True,
+        metavar="ENDPOINT",
+        help="the learner's endpoint, e.g. tcp/10.0.0.1:7447 (repeatable)",
+    )
+    relay.add_argument(
+        "--listen",
+        action="append",
+        metavar="ENDPOINT",
+        help=f"where this host's actors connect (repeatable; default {RELAY_ENDPOINT}, {SECURE_RELAY_ENDPOINT} "
+        "with --secure)",
+    )
+    relay.add_argument(
+        "--zenoh-config",
+        help="a Zenoh json5 config to start from, as the learner's (deploy/zenoh/multi-host.json5 across hosts); "
+        "shared memory stays on for this host's actors",
+    )
+    relay.add_argument(
+        "--secure",
+        metavar="FOLDER",
+        help="mutual TLS with the identity in FOLDER (DIR/relays/NAME of usfnav secure add-relay): listens on and "
+        "connects over tls/ only, and lets its actors do only what the learner lets actors do",
+    )
+
     secure = _command(
         sub,
         "secure",
@@ -560,6 +629,26 @@ def build_parser() -> argparse.ArgumentParser:
     add.add_argument("dir", metavar="DIR", help="the folder of usfnav secure init")
     add.add_argument("name", metavar="NAME", help="the actor's name (1 to 64 of A-Z a-z 0-9 . _ -)")
     add.add_argument("--days", type=int, default=365, help="how long the certificate is valid")
+    add_relay = _command(
+        secure_sub,
+        "add-relay",
+        help="a relay's certificate (usfnav relay --secure), signed by DIR's CA",
+        description=cmd_secure_add_relay.__doc__ + " A relay sees its actors' traffic in the clear (TLS ends "
+        "there), and its certificate is trusted like the learner's for the hosts it names: issue one only to a "
+        "machine you trust as much as the learner's.",
+        func=cmd_secure_add_relay,
+    )
+    add_relay.add_argument("dir", metavar="DIR", help="the folder of usfnav secure init")
+    add_relay.add_argument(
+        "name", metavar="NAME", help="the relay's name, unlike any actor's (1 to 64 of A-Z a-z 0-9 _ -)"
+    )
+    add_relay.add_argument(
+        "--host",
+        default="127.0.0.1,localhost",
+        metavar="HOST[,HOST...]",
+        help="every IP or DNS name this host's actors dial to reach the relay (the certificate names them)",
+    )
+    add_relay.add_argument("--days", type=int, default=365, help="how long the certificate is valid")
 
     launch = _command(
         sub,

@@ -1,17 +1,19 @@
 """A private certificate authority for a secure multi-machine run: mutual TLS between the learner and its
-actors (`usfnav secure init` and `usfnav secure add-actor`).
+actors, and their relays (`usfnav secure init`, `usfnav secure add-actor` and `usfnav secure add-relay`).
 
 The layout, so that each machine gets only its own folder:
 
-    DIR/ca.pem, DIR/ca-key.pem            the CA (its key never leaves DIR; only add-actor needs it)
+    DIR/ca.pem, DIR/ca-key.pem            the CA (its key never leaves DIR; only add-actor and add-relay need it)
     DIR/learner/{ca.pem,cert.pem,key.pem,zenoh.json5}
     DIR/actors/NAME/{ca.pem,cert.pem,key.pem,zenoh.json5}
+    DIR/relays/NAME/{ca.pem,cert.pem,key.pem,zenoh.json5}   usfnav secure add-relay: one per actor host
 
 Keys are ECDSA P-256 in PKCS#8, written 0600 and never printed. A certificate's common name is the
-learner's or the actor's name: Zenoh's access control knows a TLS client by it. The learner's certificate
-names every learner host (IP or DNS), so actors keep Zenoh's name verification on. The json5 files hold
-file names relative to their folder; `common/wire/session.py` resolves them there, so a folder can be copied
-to its machine on its own. The keys are made with `cryptography`, not by hand.
+learner's, the actor's or the relay's name: Zenoh's access control knows a TLS client by it. The learner's
+certificate names every learner host (IP or DNS), and a relay's every address its actors dial, so actors and
+relays keep Zenoh's name verification on. The json5 files hold file names relative to their folder;
+`common/wire/session.py` resolves them there, so a folder can be copied to its machine on its own. The keys
+are made with `cryptography`, not by hand.
 """
 
 from __future__ import annotations
@@ -117,6 +119,23 @@ ACTOR_RULES = [
     ("actor-watches-learner-in", "ingress", "declare_liveliness_subscriber", [ANY_RUN.learner_alive]),
     ("learner-token-out", "egress", "liveliness_token", [ANY_RUN.learner_alive]),
     ("learner-subscribers-out", "egress", "declare_subscriber", UPDATES),
+    # a relay (usfnav relay) is a router: it routes its actors' queries to the queryables it has heard of, so
+    # it must hear of the learner's. A client sends every query to its router anyway, so to an actor this
+    # declaration tells nothing it could use
+    ("learner-queryables-out", "egress", "declare_queryable", QUERIES),
+]
+# What the learner may do, seen from a relay: everything in usfnav's key space. It is the link whose certificate
+# is the learner's (CN LEARNER_NAME, which no actor or relay may take), checked against the CA by mutual TLS.
+LEARNER_MESSAGES = [
+    "put",
+    "delete",
+    "declare_subscriber",
+    "query",
+    "declare_queryable",
+    "reply",
+    "liveliness_token",
+    "declare_liveliness_subscriber",
+    "liveliness_query",
 ]
 
 
@@ -125,7 +144,15 @@ ACTOR_RULES = [
 # too), a learner pausing for a checkpoint must keep its actors (the lease), and tens of MB of gradient must fit
 MULTI_HOST_TRANSPORT = {
     "shared_memory": {"enabled": False},
-    "link": {"tx": {"lease": 20000, "keep_alive": 4}, "rx": {"max_message_size": 268435456}},
+    "link": {
+        "tx": {
+            "lease": 20000,
+            "keep_alive": 4,
+            # as deploy/zenoh/multi-host.json5: a weights broadcast must not be dropped for taking 100 ms at 1 Gbit/s
+            "queue": {"congestion_control": {"drop": {"max_wait_before_drop_fragments": 1_000_000}}},
+        },
+        "rx": {"max_message_size": 268435456},
+    },
 }
 
 
@@ -138,10 +165,7 @@ def learner_zenoh_config() -> dict:
     """The learner's Zenoh settings: TLS only, only clients whose certificate the CA signed, and for them
     only what an actor does (default deny): an actor cannot publish weights or control."""
     tls = {"root_ca_certificate": CA_FILE, "listen_certificate": CERT_FILE, "listen_private_key": KEY_FILE}
-    rules = [
-        {"id": rule, "permission": "allow", "flows": [flow], "messages": [message], "key_exprs": keys}
-        for rule, flow, message, keys in ACTOR_RULES
-    ]
+    rules = _actor_rules()
     access_control = {
         "enabled": True,
         "default_permission": "deny",
@@ -150,6 +174,50 @@ def learner_zenoh_config() -> dict:
         # later needs no new rule, and so no learner restart (Zenoh cannot reload its ACL)
         "subjects": [{"id": "ca-signed", "link_protocols": ["tls"]}],
         "policies": [{"id": "actors", "rules": [r["id"] for r in rules], "subjects": ["ca-signed"]}],
+    }
+    return {"transport": _transport(tls), "access_control": access_control}
+
+
+def _actor_rules() -> list[dict]:
+    return [
+        {"id": rule, "permission": "allow", "flows": [flow], "messages": [message], "key_exprs": keys}
+        for rule, flow, message, keys in ACTOR_RULES
+    ]
+
+
+def relay_zenoh_config() -> dict:
+    """A relay's Zenoh settings: TLS only, with its one certificate both for its actors (it listens) and to
+    the learner (it connects). Toward its actors, the learner's own access control: behind a relay an actor may
+    do exactly what it may at the learner, so it cannot overhear another actor's updates there, answer hellos,
+    or broadcast weights and control. Toward the learner, anything in usfnav's key space."""
+    tls = {
+        "root_ca_certificate": CA_FILE,
+        "listen_certificate": CERT_FILE,
+        "listen_private_key": KEY_FILE,
+        "connect_certificate": CERT_FILE,
+        "connect_private_key": KEY_FILE,
+    }
+    rules = _actor_rules()
+    learner_rule = {
+        "id": "learner-all",
+        "permission": "allow",
+        "flows": ["ingress", "egress"],
+        "messages": LEARNER_MESSAGES,
+        "key_exprs": ["usfnav/**"],
+    }
+    access_control = {
+        "enabled": True,
+        "default_permission": "deny",
+        "rules": [*rules, learner_rule],
+        # the learner's link matches both subjects, and gets both policies' rules
+        "subjects": [
+            {"id": "ca-signed", "link_protocols": ["tls"]},
+            {"id": "learner", "cert_common_names": [LEARNER_NAME]},
+        ],
+        "policies": [
+            {"id": "actors", "rules": [r["id"] for r in rules], "subjects": ["ca-signed"]},
+            {"id": "learner", "rules": ["learner-all"], "subjects": ["learner"]},
+        ],
     }
     return {"transport": _transport(tls), "access_control": access_control}
 
@@ -166,13 +234,25 @@ def _write_identity(folder: Path, key, certificate, ca_pem: bytes, zenoh: dict) 
     _public(folder / "zenoh.json5", (json.dumps(zenoh, indent=2) + "\n").encode())
 
 
-def _certificate_name(name: str) -> str:
-    """An actor name without a dot: a certificate for NAME also proves NAME.SUFFIX, the names of replicas that
-    share it (`common/wire/identity.py`), so a dotted certificate name could claim another's replicas."""
-    check_name("actor", name)
+def _certificate_name(name: str, kind: str = "actor") -> str:
+    """A name without a dot: a certificate for NAME also proves NAME.SUFFIX, the names of replicas that
+    share it (`common/wire/identity.py`), so a dotted certificate name could claim another's replicas. Not the
+    learner's: a relay trusts that name with everything (relay_zenoh_config)."""
+    check_name(kind, name)
     if "." in name:
-        raise ValueError(f"actor certificate name {name}: no dots (a certificate for NAME also proves NAME.SUFFIX)")
+        raise ValueError(f"{kind} certificate name {name}: no dots (a certificate for NAME also proves NAME.SUFFIX)")
+    if name == LEARNER_NAME:
+        raise ValueError(f"{kind} certificate name {name}: that is the learner's")
     return name
+
+
+def _new_identity_folder(directory: Path, kind: str, name: str) -> Path:
+    """DIR/actors/NAME or DIR/relays/NAME, refused when either exists: a relay's certificate would also prove
+    the actor name NAME in a hello, so actors and relays share one set of names."""
+    for taken in (directory / "actors" / name, directory / "relays" / name):
+        if taken.exists():
+            raise ValueError(f"{taken} exists already: a name is one identity, an actor's or a relay's")
+    return directory / f"{kind}s" / name
 
 
 def _load_ca(directory: Path) -> tuple[ec.EllipticCurvePrivateKey, x509.Certificate]:
@@ -227,11 +307,23 @@ def init_pki(
 def add_actor(directory: str | Path, name: str, days: int = DEFAULT_DAYS) -> Path:
     """A CA-signed identity for one more actor, in DIR/actors/NAME: it can join a running secure learner."""
     directory = Path(directory)
-    _certificate_name(name)
-    folder = directory / "actors" / name
-    if folder.exists():
-        raise ValueError(f"{folder} exists already: an actor name is one identity")
+    folder = _new_identity_folder(directory, "actor", _certificate_name(name))
     ca_key, ca_certificate = _load_ca(directory)
     key, certificate = _issue(name, ca_key, ca_certificate, days)
     _write_identity(folder, key, certificate, _pem(ca_certificate), actor_zenoh_config())
+    return folder
+
+
+def add_relay(directory: str | Path, name: str, hosts: list[str], days: int = DEFAULT_DAYS) -> Path:
+    """A CA-signed identity for a relay, in DIR/relays/NAME, for every address in `hosts` its actors dial. It
+    joins a running secure learner: the learner admits every CA-signed link, and a relay is one."""
+    directory = Path(directory)
+    if not hosts or not all(hosts):
+        raise ValueError("--host: name at least one host (IP or DNS) that the relay's actors will connect to")
+    if days < 1:
+        raise ValueError(f"--days: at least 1, got {days}")
+    folder = _new_identity_folder(directory, "relay", _certificate_name(name, "relay"))
+    ca_key, ca_certificate = _load_ca(directory)
+    key, certificate = _issue(name, ca_key, ca_certificate, days, list(hosts))
+    _write_identity(folder, key, certificate, _pem(ca_certificate), relay_zenoh_config())
     return folder

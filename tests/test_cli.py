@@ -21,6 +21,7 @@ COMMANDS = [
     ["pretrain"],
     ["learner"],
     ["actor"],
+    ["relay"],
     ["launch"],
     ["eval"],
     ["eval", "zero-shot"],
@@ -36,6 +37,7 @@ COMMANDS = [
     ["secure"],
     ["secure", "init"],
     ["secure", "add-actor"],
+    ["secure", "add-relay"],
 ]
 
 

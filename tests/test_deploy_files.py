@@ -21,7 +21,7 @@ import zenoh
 
 from common.wire.identity import certificate_name
 from common.wire.session import read_zenoh_config
-from deploy.pki import actor_zenoh_config, init_pki, learner_zenoh_config
+from deploy.pki import actor_zenoh_config, add_relay, init_pki, learner_zenoh_config, relay_zenoh_config
 from tests.service import safety
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -32,8 +32,8 @@ README = ROOT / "deploy" / "README.md"
 K8S_VERSION = "1.32.0"
 # Secrets hold private keys, so no file in the repository defines them: deploy/README.md creates them with
 # kubectl create secret generic from the PKI folder (checked below)
-README_SECRETS = {"usfnav-learner-tls", "usfnav-actors-tls"}
-WORKLOADS = ("Deployment", "StatefulSet", "Job")
+README_SECRETS = {"usfnav-learner-tls", "usfnav-relay-tls", "usfnav-actors-tls"}
+WORKLOADS = ("Deployment", "StatefulSet", "DaemonSet", "Job")
 
 
 def k8s_files() -> list[Path]:
@@ -104,6 +104,8 @@ def test_the_kinds_a_run_needs_are_there():
         ("Deployment", "usfnav-learner"),
         ("Service", "usfnav-actor"),
         ("StatefulSet", "usfnav-actor"),
+        ("Service", "usfnav-relay"),
+        ("DaemonSet", "usfnav-relay"),
         ("Job", "usfnav-scenes"),
     } <= kinds
     assert all(o["metadata"].get("namespace") == "usfnav" for o in OBJECTS if o["kind"] != "Namespace")
@@ -168,7 +170,7 @@ def test_workload_selectors_match_their_templates():
         labels = workload["spec"]["template"]["metadata"]["labels"]
         assert workload["spec"]["selector"]["matchLabels"].items() <= labels.items(), workload["metadata"]["name"]
         assert labels["app.kubernetes.io/name"] == "usfnav"
-        assert labels["app.kubernetes.io/component"] in ("learner", "actor", "scenes")
+        assert labels["app.kubernetes.io/component"] in ("learner", "relay", "actor", "scenes")
 
 
 def test_every_service_selects_a_workload_and_its_ports():
@@ -245,22 +247,48 @@ def test_only_the_init_container_sees_every_actors_key():
         assert pod(workload)["automountServiceAccountToken"] is False
 
 
-def test_the_learner_certificate_names_the_hosts_actors_dial():
-    """Actors keep Zenoh's name check on: the host in --connect must be among init's --learner-host."""
+def secure_hosts(command: str) -> set[str]:
+    """Every host that deploy/README.md's `usfnav secure COMMAND pki ...` lines name in their host option."""
+    option = {"init": r"init pki --learner-host", "add-relay": r"add-relay pki \S+ --host"}[command]
     readme = README.read_text()
-    hosts = {h for line in re.findall(r"usfnav secure init pki --learner-host (\S+)", readme) for h in line.split(",")}
+    return {h for line in re.findall(rf"usfnav secure {option} (\S+)", readme) for h in line.split(",")}
+
+
+def connect_target(args: list[str]) -> str:
+    return args[args.index("--connect") + 1]
+
+
+def test_the_learner_certificate_names_the_hosts_relays_dial():
+    """Relays keep Zenoh's name check on: the host in their --connect must be among init's --learner-host."""
     learner = named("Deployment")["usfnav-learner"]
     service = named("Service")["usfnav-learner"]
-    actor = named("StatefulSet")["usfnav-actor"]["spec"]["template"]["spec"]["containers"][0]["args"]
-    assert actor[actor.index("--connect") + 1] == f"tls/usfnav-learner:{service['spec']['ports'][0]['port']}"
+    relay = pod(named("DaemonSet")["usfnav-relay"])["containers"][0]["args"]
+    assert connect_target(relay) == f"tls/usfnav-learner:{service['spec']['ports'][0]['port']}"
+    hosts = secure_hosts("init")
     assert {"usfnav-learner", f"usfnav-learner.{learner['metadata']['namespace']}.svc.cluster.local"} <= hosts
     assert "learner" in hosts  # compose's
+
+
+def test_actors_dial_the_relay_on_their_own_node_which_its_certificate_names():
+    service = named("Service")["usfnav-relay"]
+    relays = named("DaemonSet")["usfnav-relay"]
+    actor = pod(named("StatefulSet")["usfnav-actor"])["containers"][0]["args"]
+    port = service["spec"]["ports"][0]["port"]
+    assert connect_target(actor) == f"tls/usfnav-relay:{port}"
+    # the Service sends an actor's connection to the relay on the actor's node only, and there is one on each
+    assert service["spec"]["internalTrafficPolicy"] == "Local"
+    relay = pod(relays)["containers"][0]
+    assert relay["args"][:3] == ["relay", "--secure", relay["volumeMounts"][0]["mountPath"]]
+    assert relay["args"][relay["args"].index("--listen") + 1] == f"tls/0.0.0.0:{port}"
+    hosts = secure_hosts("add-relay")
+    assert {"usfnav-relay", f"usfnav-relay.{relays['metadata']['namespace']}.svc.cluster.local"} <= hosts
+    assert "relay" in hosts  # compose's
 
 
 # --- the Zenoh configs in the ConfigMap
 
 
-CONFIGS = {"learner.json5": learner_zenoh_config, "actor.json5": actor_zenoh_config}
+CONFIGS = {"learner.json5": learner_zenoh_config, "relay.json5": relay_zenoh_config, "actor.json5": actor_zenoh_config}
 
 
 @pytest.mark.parametrize("key", CONFIGS)
@@ -270,23 +298,34 @@ def test_the_configmap_holds_what_secure_init_writes(key):
     zenoh.Config.from_json5(text)
 
 
-def test_the_learner_volume_is_a_folder_secure_init_would_write(tmp_path):
+@pytest.mark.parametrize(
+    "kind, name, secret, folder",
+    [
+        ("Deployment", "usfnav-learner", "usfnav-learner-tls", "learner"),
+        ("DaemonSet", "usfnav-relay", "usfnav-relay-tls", "relays/usfnav-relay"),
+    ],
+)
+def test_the_identity_volume_is_a_folder_secure_init_or_add_relay_would_write(kind, name, secret, folder, tmp_path):
     """The projected volume's files, laid out as the pod sees them, make a config whose TLS paths resolve."""
-    learner = named("Deployment")["usfnav-learner"]
-    sources = volume(learner, "identity")["projected"]["sources"]
+    workload = named(kind)[name]
+    sources = volume(workload, "identity")["projected"]["sources"]
     paths = {item["path"] for s in sources for item in (s.get("secret") or s.get("configMap"))["items"]}
     assert paths == {"ca.pem", "cert.pem", "key.pem", "zenoh.json5"}
-    (secret,) = [s["secret"] for s in sources if "secret" in s]
-    assert secret["name"] == "usfnav-learner-tls"
+    (projected,) = [s["secret"] for s in sources if "secret" in s]
+    (config_map,) = [s["configMap"] for s in sources if "configMap" in s]
+    assert projected["name"] == secret
     init_pki(tmp_path / "pki", ["usfnav-learner"], [])
-    for item in secret["items"]:
-        (tmp_path / item["path"]).write_bytes((tmp_path / "pki" / "learner" / item["key"]).read_bytes())
-    (tmp_path / "zenoh.json5").write_text(configmap_json5("learner.json5"))
+    add_relay(tmp_path / "pki", "usfnav-relay", ["usfnav-relay"])
+    for item in projected["items"]:
+        (tmp_path / item["path"]).write_bytes((tmp_path / "pki" / folder / item["key"]).read_bytes())
+    (json5,) = [item["key"] for item in config_map["items"]]
+    (tmp_path / "zenoh.json5").write_text(configmap_json5(json5))
+    assert json.loads(configmap_json5(json5)) == json.loads((tmp_path / "pki" / folder / "zenoh.json5").read_text())
     config = read_zenoh_config(tmp_path / "zenoh.json5")
     assert json.loads(config.get_json("transport/link/tls/listen_private_key")) == str(tmp_path / "key.pem")
-    args = " ".join(containers(learner)[0]["args"])
-    mount = next(m["mountPath"] for m in containers(learner)[0]["volumeMounts"] if m["name"] == "identity")
-    assert f"--secure {mount} --listen tls/0.0.0.0:7447" in args
+    args = " ".join(containers(workload)[0]["args"])
+    mount = next(m["mountPath"] for m in containers(workload)[0]["volumeMounts"] if m["name"] == "identity")
+    assert f"--secure {mount} " in args and " --listen tls/0.0.0.0:" in args
 
 
 # --- the actors' init container, run here with sh against a real PKI
@@ -359,21 +398,26 @@ def compose_command(service: dict) -> list[str]:
     return ["usfnav", *command]
 
 
-def test_compose_actors_share_one_certificate_and_dial_the_learner_service():
+def test_compose_actors_share_one_certificate_and_dial_the_relay_which_dials_the_learner():
     services = compose()["services"]
-    actor, learner = compose_command(services["actor"]), compose_command(services["learner"])
+    actor, relay = compose_command(services["actor"]), compose_command(services["relay"])
+    learner = compose_command(services["learner"])
     assert actor[:2] == ["usfnav", "actor"] and "--replica" in actor and "--name" not in actor
-    assert learner[:3] == ["exec", "usfnav", "learner"]
-    host, port = actor[actor.index("--connect") + 1].removeprefix("tls/").split(":")
-    assert host == "learner" and host in services
-    assert learner[learner.index("--listen") + 1] == f"tls/0.0.0.0:{port}"
+    assert relay[:2] == ["usfnav", "relay"] and learner[:3] == ["exec", "usfnav", "learner"]
+    for client, server in ((actor, relay), (relay, learner)):
+        host, port = connect_target(client).removeprefix("tls/").split(":")
+        assert host in services and compose_command(services[host]) == server
+        assert server[server.index("--listen") + 1] == f"tls/0.0.0.0:{port}"
+    assert services["actor"]["depends_on"] == ["relay"] and services["relay"]["depends_on"] == ["learner"]
     assert services["actor"]["restart"] == "on-failure" and services["actor"]["deploy"]["replicas"] >= 1
     mounts = {v.split(":")[1]: v.split(":")[0] for s in services.values() for v in s["volumes"]}
     assert services["actor"]["volumes"][0] == "../pki/actors/compose-actor:/pki:ro"
+    assert services["relay"]["volumes"] == ["../pki/relays/compose-relay:/pki:ro"]
     assert services["learner"]["volumes"][0] == "../pki/learner:/pki:ro"
-    assert actor[actor.index("--secure") + 1] == learner[learner.index("--secure") + 1] == "/pki"
+    assert {c[c.index("--secure") + 1] for c in (actor, relay, learner)} == {"/pki"}
     assert (ROOT / mounts["/data/scenes"].removeprefix("../")).parent == ROOT / "scenes"
     assert "usfnav secure init pki --learner-host learner --actors compose-actor" in COMPOSE.read_text()
+    assert "usfnav secure add-relay pki compose-relay --host relay" in COMPOSE.read_text()
 
 
 # --- the image
@@ -425,5 +469,6 @@ def test_the_secure_configs_carry_the_multi_host_settings():
     """deploy/zenoh/multi-host.json5 (the open profile across machines) and the secure profile's configs agree."""
     multi_host = zenoh.Config.from_json5((ROOT / "deploy" / "zenoh" / "multi-host.json5").read_text())
     secure = zenoh.Config.from_json5(json.dumps(actor_zenoh_config()))
-    for key in ("shared_memory/enabled", "link/tx/lease", "link/tx/keep_alive", "link/rx/max_message_size"):
+    keys = ("shared_memory/enabled", "link/tx/lease", "link/tx/keep_alive", "link/rx/max_message_size")
+    for key in (*keys, "link/tx/queue/congestion_control/drop/max_wait_before_drop_fragments"):
         assert secure.get_json(f"transport/{key}") == multi_host.get_json(f"transport/{key}"), key

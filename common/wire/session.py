@@ -1,4 +1,4 @@
-"""Zenoh sessions for the learner (router mode) and actors (client mode).
+"""Zenoh sessions for the learner and relays (router mode) and actors (client mode).
 
 The settings that matter, and why (see docs/protocol.md):
 - no multicast scouting: endpoints are explicit, and test traffic stays on loopback;
@@ -50,15 +50,24 @@ def read_zenoh_config(path: str | Path) -> zenoh.Config:
 
 
 def zenoh_config(
-    mode: str, listen: list[str] = (), connect: list[str] = (), base: str | Path | None = None
+    mode: str,
+    listen: list[str] = (),
+    connect: list[str] = (),
+    base: str | Path | None = None,
+    shared_memory: bool = False,
 ) -> zenoh.Config:
+    """`shared_memory`: on, with the large pool, even where `base` turns it off. A relay wants it for its own
+    host's actors while the file it shares with the learner turns it off; Zenoh probes each link and uses it
+    only where both ends enable it on one host, so the link to another host stays plain."""
     if base:
         config = read_zenoh_config(base)
     else:
         config = zenoh.Config()
     config.insert_json5("mode", json.dumps(mode))
     config.insert_json5("scouting/multicast/enabled", "false")
-    if not base:
+    if shared_memory:
+        config.insert_json5("transport/shared_memory/enabled", "true")
+    if shared_memory or not base:
         config.insert_json5("transport/shared_memory/transport_optimization/pool_size", str(SHM_POOL_BYTES))
     if listen:
         config.insert_json5("listen/endpoints", json.dumps(list(listen)))

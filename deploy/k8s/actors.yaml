@@ -2,8 +2,10 @@
 # certificate, whose CN is that name. Scale with kubectl scale statefulset/usfnav-actor --replicas=N, after
 # the Secret holds certificates for every ordinal below N.
 #
+# Actors dial the relay on their own node (relay.yaml), which links them to the learner.
+#
 # Kubernetes requires a governing Service for a StatefulSet. Headless, and with no ports: nothing connects
-# to an actor; actors only dial the learner.
+# to an actor; actors only dial their relay.
 apiVersion: v1
 kind: Service
 metadata:
@@ -98,13 +100,14 @@ spec:
         - name: actor
           image: usfnav:0.1.0
           imagePullPolicy: IfNotPresent
-          # with --secure the actor's name is its certificate's CN, which is the pod's name
+          # with --secure the actor's name is its certificate's CN, which is the pod's name; it reaches the
+          # learner through its node's relay
           args:
             - actor
             - --secure
             - /etc/usfnav/identity
             - --connect
-            - tls/usfnav-learner:7447
+            - tls/usfnav-relay:7448
             - --scenes
             - /data/scenes
             - --envs

@@ -7,6 +7,7 @@ resources:
   - zenoh-configmap.yaml
   - storage.yaml
   - learner.yaml
+  - relay.yaml
   - actors.yaml
 # the one place to name the image in your registry; the manifests say usfnav:0.1.0
 images:

@@ -1,6 +1,6 @@
-# The learner: one Zenoh router per run, reached by the actors as tls/usfnav-learner:7447. Its certificate
-# must name this Service (usfnav secure init pki --learner-host usfnav-learner,usfnav-learner.usfnav.svc.cluster.local),
-# since the actors keep Zenoh's name check on.
+# The learner: one Zenoh router per run, reached by the relays (relay.yaml) as tls/usfnav-learner:7447. Its
+# certificate must name this Service (usfnav secure init pki --learner-host
+# usfnav-learner,usfnav-learner.usfnav.svc.cluster.local), since the relays keep Zenoh's name check on.
 apiVersion: v1
 kind: Service
 metadata:
