@@ -226,7 +226,9 @@ def helper_main(job: dict) -> None:
     try:
         keys = Keys(job["run"])
         mode, envs, credit = job["mode"], job["envs"], job["credit"]
-        session = zenoh.open(zenoh_config("client", connect=[job["endpoint"]]))
+        # a host's offered load (bench/multi_host.py): updates per second for all of this helper's actors together
+        pace = job.get("frames_per_second")
+        session = zenoh.open(zenoh_config("client", connect=[job["endpoint"]], base=job.get("zenoh_config")))
         weights_sub = session.declare_subscriber(keys.weights, RingChannel(1))  # keeps only the newest
         welcomes = {
             name: register(session, keys, Hello(name, mode, envs, socket.gethostname(), os.getpid()))
@@ -268,6 +270,7 @@ def helper_main(job: dict) -> None:
 
         threading.Thread(target=commands, daemon=True).start()
         go.wait()
+        began = time.perf_counter()
         latencies: list[tuple[float, float]] = []  # (when read, seconds since the learner published)
         pending_latencies: list[float] = []
         next_stats = time.perf_counter() + STATS_SECONDS
@@ -285,6 +288,8 @@ def helper_main(job: dict) -> None:
             now = time.perf_counter()
             progressed = False
             for a in actors:
+                if pace and totals["sent"] * frames_per_update >= (now - began) * pace:
+                    break  # this host's actors act no faster than `pace` frames/s
                 if credit and a.pushed - a.consumed >= max_in_flight:
                     # credit-based flow control, as actor/worker.py: wait for the learner, at most 2 s
                     a.waiting_since = a.waiting_since or now
@@ -345,11 +350,12 @@ def helper_main(job: dict) -> None:
 class Helper:
     """A synthetic-actor process; `receive` reads its JSON replies, failing with its log when it died."""
 
-    def __init__(self, job: dict, log: Path):
+    def __init__(self, job: dict, log: Path, prefix: tuple[str, ...] = ()):
+        """`prefix`: a command that runs it elsewhere, as `ip netns exec HOST` (bench/multi_host.py)."""
         self.log = log
         with open(log, "w") as err:
             self.process = subprocess.Popen(
-                [sys.executable, str(Path(__file__).resolve()), HELPER, json.dumps(job)],
+                [*prefix, sys.executable, str(Path(__file__).resolve()), HELPER, json.dumps(job)],
                 stdin=subprocess.PIPE,
                 stdout=subprocess.PIPE,
                 stderr=err,
@@ -413,11 +419,20 @@ def percentile(values: list[float], q: float) -> float | None:
 
 
 class Learner:
-    """One `usfnav learner` process on a free loopback port, and a Zenoh client that queries its status."""
+    """One `usfnav learner` process on a free loopback port (or `endpoint`, with a Zenoh config file), and a
+    Zenoh client that queries its status."""
 
-    def __init__(self, mode: str, args: argparse.Namespace, folder: Path, processes: Processes):
+    def __init__(
+        self,
+        mode: str,
+        args: argparse.Namespace,
+        folder: Path,
+        processes: Processes,
+        endpoint: str | None = None,
+        zenoh_config_file: str | None = None,
+    ):
         self.folder = folder
-        self.endpoint = free_endpoint()
+        self.endpoint = endpoint or free_endpoint()
         minutes = (args.warmup + args.seconds + 180) / 60  # a safety limit: the learner stops itself
         self.process = processes.start(
             "learner",
@@ -432,11 +447,12 @@ class Learner:
             RUN,
             "--minutes",
             f"{minutes:.2f}",
+            *(("--zenoh-config", zenoh_config_file) if zenoh_config_file else ()),
             *("--set", f"mode={mode}", "--set", "status_seconds=1", "--set", "dashboard=false"),
             *(item for setting in args.set for item in ("--set", setting)),  # the user's, last: they win
         )
         self.pid = self.process.pid
-        self.observer = connect_observer(self.endpoint, RUN, expected=6)
+        self.observer = connect_observer(self.endpoint, RUN, expected=6, base=zenoh_config_file)
         try:
             wait_for(lambda: self.check() and self.observer.status_reply(), 6, "the learner to answer status queries")
         except BaseException:
@@ -637,16 +653,19 @@ HEADER = (
 )
 
 
+def lag_cell(lag: dict) -> str:
+    """A status's policy lag as a table cell: mean / max, or - before any update."""
+    return "-" if lag.get("mean") is None else f"{lag['mean']:.1f} / {lag['max']:.0f}"
+
+
 def row(r: dict) -> str:
-    lag = r["lag"]
-    lag_text = "-" if lag.get("mean") is None else f"{lag['mean']:.1f} / {lag['max']:.0f}"
     p50, p99 = r["latency_p50"], r["latency_p99"]
     latency = "-" if p50 is None else f"{p50:.0f} / {p99:.0f}"
     mode = r["mode"] + ("" if r["credit"] else ", no credit")
     return (
         f"| {mode} | {r['actors']} | {r['sent_per_second']:,.1f} | {r['applied_per_second']:,.1f} "
         f"| {r['steps_per_second']:,.1f} | {r['frames_per_second']:,.0f} | {r['queue_max']} / {r['queue_size']} "
-        f"| {sum(r['dropped'].values()):,} | {sum(r['rejected'].values()):,} | {lag_text} | {latency} "
+        f"| {sum(r['dropped'].values()):,} | {sum(r['rejected'].values()):,} | {lag_cell(r['lag'])} | {latency} "
         f"| {r['idle_rss']:,.0f} / {r['peak_rss']:,.0f} ({r['shm_rss']:,.0f}) | {r['learner_cores']:.2f} "
         f"| {r['credit_waits']:,} |"
     )
