@@ -8,9 +8,13 @@ A leaf module: it imports nothing of the project.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import reprlib
 import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 
 ROOT = "usfnav"
@@ -55,3 +59,26 @@ def configure_logging(prefix: str = "", level: int = logging.INFO) -> None:
     handler.setFormatter(logging.Formatter(prefix.replace("%", "%%") + "%(message)s"))
     logger.setLevel(level)
     logger.propagate = False  # the lines are the program's output, not records for the root logger
+
+
+class _ConsoleLogHandler(logging.FileHandler):
+    """The handler `console_log` installs, one per file."""
+
+
+@contextlib.contextmanager
+def console_log(path: str | Path) -> Iterator[None]:
+    """While it lasts, every `usfnav.*` line also goes to the end of `path`, stamped with its UTC time: the
+    run folder keeps what the console showed."""
+    logger = logging.getLogger(ROOT)
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    handler = _ConsoleLogHandler(Path(path), encoding="utf-8")
+    formatter = logging.Formatter("%(asctime)s %(message)s", "%Y-%m-%dT%H:%M:%SZ")
+    formatter.converter = time.gmtime
+    handler.setFormatter(formatter)
+    logger.addHandler(handler)
+    logger.setLevel(min(logger.level or logging.INFO, logging.INFO))
+    try:
+        yield
+    finally:
+        logger.removeHandler(handler)
+        handler.close()

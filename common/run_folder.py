@@ -7,6 +7,7 @@ report, dashboard, plot) finds its files here. A leaf module: it imports nothing
 from __future__ import annotations
 
 import dataclasses
+import datetime
 import hashlib
 import json
 import os
@@ -16,7 +17,9 @@ from pathlib import Path
 from typing import Any
 
 CONFIG = "config.toml"  # the run's hyperparameters, as it ran
-CHECKPOINT = "checkpoint.pt"  # weights, optimiser statistics, counters (common/training/checkpoint.py)
+CHECKPOINT = "checkpoint.pt"  # the latest weights, optimiser statistics, counters (common/training/checkpoint.py)
+BEST_CHECKPOINT = "checkpoint-best.pt"  # the checkpoint whose worst goal's length ratio was the lowest
+CONSOLE_LOG = "console.log"  # the run's log lines, as the console showed them
 SUMMARY = "summary.json"  # written when the run ends
 LEARNER_READY = "learner.json"  # a distributed learner's endpoints, run name and incarnation, once it listens
 METRICS = "metrics.jsonl"  # every scalar and finished episode, one JSON object a line
@@ -39,6 +42,18 @@ class RunFolder:
     @property
     def checkpoint(self) -> Path:
         return self.path / CHECKPOINT
+
+    @property
+    def best_checkpoint(self) -> Path:
+        return self.path / BEST_CHECKPOINT
+
+    def numbered_checkpoint(self, frames: int) -> Path:
+        """A checkpoint kept by keep_checkpoints_every, named by the frames it had trained on."""
+        return self.path / f"checkpoint-{frames}.pt"
+
+    @property
+    def console_log(self) -> Path:
+        return self.path / CONSOLE_LOG
 
     @property
     def summary(self) -> Path:
@@ -79,6 +94,11 @@ class RunFolder:
     def recording_id(self, run: str) -> str:
         """The same for every process of a run, and across --resume; different for runs in other folders."""
         return f"{run}-{hashlib.sha1(str(self.path.resolve()).encode()).hexdigest()[:8]}"
+
+
+def utc_now() -> str:
+    """The time stamps a run folder's files carry: UTC, to the second, ISO 8601."""
+    return datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
 
 
 def atomic_write(path: str | Path, write: Callable[[Path], Any]) -> Path:

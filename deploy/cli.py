@@ -13,7 +13,7 @@ from pathlib import Path
 from common.addresses import DEFAULT_ENDPOINT, RELAY_ENDPOINT
 from common.agents.registry import AGENT_NAMES
 from common.evaluation.zero_shot import ZeroShotOptions
-from common.logs import configure_logging
+from common.logs import configure_logging, console_log
 from common.run_folder import RECORDING, RunFolder
 from common.scenes.features import DEFAULT_EXTRACTOR, EXTRACTORS, FeatureExtractorError
 from common.scenes.format import SceneFormatError, load_scene, scene_paths
@@ -28,7 +28,6 @@ from common.training.config import (
     run_config,
     training_tasks,
 )
-from common.training.state import summary_lines
 
 USER_ERRORS = (SceneFormatError, FeatureExtractorError, ValueError, FileNotFoundError)
 
@@ -115,7 +114,7 @@ def cmd_demo(args) -> int:
     config = load_config(None, {**settings, "seed": args.seed, "status_seconds": 10})
     run = RunFolder(out / "run")
     spec = LearnerSpec(config, str(out / "scenes"), run.path, listen=())
-    print("\n".join(summary_lines(launch(spec, args.actors))))
+    launch(spec, args.actors)  # the learner prints the summary's lines
     print(f"the run's rerun recording: {run.path / RECORDING}; open it with usfnav dashboard {run.path}")
     return 0
 
@@ -179,13 +178,8 @@ def cmd_train(args) -> int:
     config = _run_config(args)
     scenes = [load_scene(p) for p in scene_paths(args.scenes)]
     tasks = training_tasks(args.goals, scenes)
-    trainer = HogwildTrainer(config, scenes, tasks, args.out, resume=args.resume)
-    print(
-        f"training {config.agent} on {len(tasks)} tasks in {len(scenes)} scenes with {config.workers} workers x "
-        f"{config.envs_per_worker} envs; run folder {args.out}",
-        flush=True,
-    )
-    print("\n".join(summary_lines(trainer.run())))
+    with console_log(RunFolder(args.out).console_log):
+        HogwildTrainer(config, scenes, tasks, args.out, resume=args.resume).run()  # which prints the summary's lines
     return 0
 
 
@@ -193,8 +187,7 @@ def cmd_learner(args) -> int:
     """The parameter-server learner: a Zenoh router that applies actors' updates and publishes weights."""
     from learner.parameter_server import run_learner
 
-    summary = run_learner(_learner_spec(args, tuple(args.listen or [DEFAULT_ENDPOINT])))
-    print("\n".join(summary_lines(summary)))
+    run_learner(_learner_spec(args, tuple(args.listen or [DEFAULT_ENDPOINT])))  # which prints the summary's lines
     return 0
 
 
@@ -288,8 +281,7 @@ def cmd_launch(args) -> int:
     from deploy.launch import launch
 
     spec = _learner_spec(args, tuple(args.listen or ()))
-    summary = launch(spec, args.actors, dashboard=args.dashboard, secure=args.secure)
-    print("\n".join(summary_lines(summary)))
+    launch(spec, args.actors, dashboard=args.dashboard, secure=args.secure)  # the learner prints the summary's lines
     return 0
 
 

@@ -19,6 +19,7 @@ from pathlib import Path
 from actor.worker import run_actor
 from common.addresses import free_endpoint
 from common.dashboard.viewer import has_display, start_viewer, stop_process
+from common.logs import console_log
 from common.run_folder import RunFolder
 from common.training.config import ActorSpec, LearnerSpec
 from deploy.pki import add_actor, init_pki
@@ -110,12 +111,12 @@ def launch(spec: LearnerSpec, actors: int, dashboard: bool = False, secure: bool
         )
         for i in range(actors)
     ]
-    LOG.info(
-        f"launch: learner on {spec.listen[0]}, run {spec.run}, {actors} actors x {config.actor_envs} envs in "
-        f"{config.mode} mode; run folder {spec.out}"
-    )
-    started = time.perf_counter()
-    with interrupt_on_sigterm_and_sigint():
+    with interrupt_on_sigterm_and_sigint(), console_log(folder.console_log):
+        LOG.info(
+            f"launch: learner on {spec.listen[0]}, run {spec.run}, {actors} actors x {config.actor_envs} envs in "
+            f"{config.mode} mode; run folder {spec.out}"
+        )
+        started = time.perf_counter()
         learner.start()
         for process in fleet:
             process.start()

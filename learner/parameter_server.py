@@ -48,8 +48,8 @@ from common.addresses import encrypted, endpoint_interface, plaintext_beyond_loo
 from common.dashboard.trace import view_entity
 from common.env.rules import REWARD_SCHEMES
 from common.env.vector import VectorNavigationEnv
-from common.logs import configure_logging, reason, shown
-from common.run_folder import write_json_atomically
+from common.logs import configure_logging, console_log, reason, shown
+from common.run_folder import RunFolder, write_json_atomically
 from common.scenes.format import load_scene, scene_paths
 from common.training.config import GRADIENTS, ROLLOUTS, LearnerSpec, training_tasks
 from common.training.rollout import Rollout, Update, input_table
@@ -606,11 +606,13 @@ class ParameterServer(TrainingState):
                 self.monitor(start)
             except KeyboardInterrupt:
                 self.log.info("learner: interrupted: saving a checkpoint")
+                self.end("interrupted")
             self.stop.set()
             for t in threads:
                 t.join(timeout=30)
             session.put(self.keys.control, encode_finished(self.keys.run, Finished(self.incarnation, self.version)))
             if self.errors:
+                self.fail(start_frames, start)
                 raise self.errors[0]
             return self.finish(start_frames, start)
         finally:
@@ -625,7 +627,7 @@ class ParameterServer(TrainingState):
             target(*args)
         except BaseException as exc:  # a crashed thread ends the run instead of hanging it
             self.errors.append(exc)
-            self.stop.set()
+            self.end(f"error: {reason(exc)}")
 
     def _write_ready_file(self) -> None:
         ready = {
@@ -646,21 +648,22 @@ def run_learner(spec: LearnerSpec) -> dict:
     configure_logging()
     if not spec.listen:
         raise ValueError("the learner needs at least one endpoint to listen on (--listen)")
-    for endpoint in plaintext_beyond_loopback(spec.listen):
-        ParameterServer.log.warning(
-            f"learner: {endpoint} is plaintext beyond this machine: anyone who can reach the port can stop or "
-            "poison the run (use --secure; deploy/README.md)"
-        )
     paths = scene_paths(spec.scenes)
     scenes = [load_scene(p) for p in paths]
     tasks = training_tasks(spec.goals, scenes)
-    server = ParameterServer(spec, scenes, tasks, [str(Path(p).resolve()) for p in paths])
+    with console_log(RunFolder(spec.out).console_log):
+        for endpoint in plaintext_beyond_loopback(spec.listen):
+            ParameterServer.log.warning(
+                f"learner: {endpoint} is plaintext beyond this machine: anyone who can reach the port can stop or "
+                "poison the run (use --secure; deploy/README.md)"
+            )
+        server = ParameterServer(spec, scenes, tasks, [str(Path(p).resolve()) for p in paths])
 
-    def on_signal(signum, frame):
-        if not server.stop.is_set():
-            server.log.info(f"learner: {signal.Signals(signum).name}: finishing (checkpoint and summary)")
-        server.stop.set()
+        def on_signal(signum, frame):
+            if not server.stop.is_set():
+                server.log.info(f"learner: {signal.Signals(signum).name}: finishing (checkpoint and summary)")
+            server.end(f"signal {signal.Signals(signum).name}")
 
-    signal.signal(signal.SIGTERM, on_signal)
-    signal.signal(signal.SIGINT, on_signal)
-    return server.serve()
+        signal.signal(signal.SIGTERM, on_signal)
+        signal.signal(signal.SIGINT, on_signal)
+        return server.serve()

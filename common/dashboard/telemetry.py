@@ -24,7 +24,8 @@ from common.dashboard.recorder import APP_ID, Recorder
 from common.dashboard.scene_map import EPISODE_COLOURS, SceneMap
 from common.dashboard.viewer import RecordingSaver
 from common.env.episodes import Episode
-from common.run_folder import RunFolder, write_json_atomically
+from common.logs import reason
+from common.run_folder import RunFolder, utc_now, write_json_atomically
 from common.scenes.format import Scene
 
 LOG = logging.getLogger("usfnav.dashboard")
@@ -59,6 +60,8 @@ class RunTelemetry:
         self.scenes = [s.name for s in scenes]
         self.bottleneck = bottleneck
         self.views: list[str] = []
+        self.server_file: Path | None = None  # dashboard.json, which close() marks as ended
+        self.server_info: dict = {}
         self.url: str | None = None
         self.saver: RecordingSaver | None = None
         self.recording_id = folder.recording_id(run)
@@ -86,6 +89,7 @@ class RunTelemetry:
                 "recording": str(self.recording),
             }
             write_json_atomically(folder.dashboard_server, server)
+            self.server_file, self.server_info = folder.dashboard_server, server
         self.recorder = Recorder(stream, folder.metrics)
         self.pending: list[tuple[str, Episode, dict]] = []
         self.pending_lock = threading.Lock()
@@ -183,6 +187,13 @@ class RunTelemetry:
         self.recorder.close()
         if self.saver is not None:
             self.saver.finish()
+        if self.server_file is not None:  # `usfnav dashboard` then opens the recording, not a server that is gone
+            try:
+                write_json_atomically(
+                    self.server_file, {**self.server_info, "url": None, "pid": None, "ended": utc_now()}
+                )
+            except OSError as exc:
+                LOG.warning(f"dashboard: {self.server_file} not marked as ended: {reason(exc)}")
         problems = self.recorder.problems()
         return f"dashboard: {problems}" if problems else None
 

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from common.scenes.format import Scene
-from common.training.checkpoint import check_scenes, load_checkpoint
+from common.training.checkpoint import load_training_checkpoint
 from common.training.config import saved_config
 from common.training.hogwild import HogwildTrainer
 
@@ -89,8 +89,7 @@ def finetune(
     overrides: dict | None = None,
 ) -> Path:
     """Every (trial, distance) fine-tuning run; writes and returns curves.csv."""
-    checkpoint = load_checkpoint(checkpoint_path)
-    check_scenes(checkpoint, scenes, checkpoint_path)
+    checkpoint = load_training_checkpoint(checkpoint_path, scenes).state
     if trials > len(TRIAL_SEEDS):
         raise ValueError(f"--trials: at most {len(TRIAL_SEEDS)} (the fixed trial seeds)")
     for d in distances:

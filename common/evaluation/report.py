@@ -26,7 +26,7 @@ from common.evaluation.zero_shot import SUMMARY, TABLE, ZeroShotOptions, label_o
 from common.logs import configure_logging
 from common.run_folder import RunFolder
 from common.scenes.format import Scene, load_scene
-from common.training.checkpoint import load_checkpoint
+from common.training.checkpoint import load_training_checkpoint
 
 SETTINGS_FILE = "settings.json"  # what a protocol folder's results were made with
 RANDOM_LABEL = "random policy"
@@ -240,7 +240,9 @@ def report(
     # only what the report needs from each checkpoint, not its weights and optimiser statistics
     states = {
         label: {
-            key: value for key, value in load_checkpoint(c).items() if key in ("agent", "tasks", "frames", "updates")
+            key: value
+            for key, value in load_training_checkpoint(c, scenes).state.items()
+            if key in ("agent", "tasks", "frames", "updates")
         }
         for label, c in zip(labels, checkpoints)
     }

@@ -23,8 +23,7 @@ from common.env.rules import valid_starts
 from common.env.vector import VectorNavigationEnv
 from common.run_folder import CHECKPOINT
 from common.scenes.format import NUM_ACTIONS, Scene
-from common.training.checkpoint import check_scenes, load_checkpoint
-from common.training.config import saved_config
+from common.training.checkpoint import load_training_checkpoint
 from common.training.state import build_agent, pick_device
 
 # acts for the running episodes: (env, observation ids (B, H), running mask (B,)) -> actions (B,)
@@ -290,13 +289,11 @@ def load_policy(
     checkpoint: str | Path, scenes: Sequence[Scene], greedy: bool, seed: int
 ) -> tuple[NetworkPolicy, dict, list | None]:
     """The checkpoint's agent, checked against the scenes it must be evaluated on."""
-    state = load_checkpoint(checkpoint)
-    check_scenes(state, scenes, checkpoint)
-    config = saved_config(state["config"])
-    device = pick_device(config.device)
-    net, tables = build_agent(config, scenes, device)
-    net.load_state_dict(state["model"])
-    return NetworkPolicy(net, device, greedy, seed), state, tables
+    saved = load_training_checkpoint(checkpoint, scenes)
+    device = pick_device(saved.config.device)
+    net, tables = build_agent(saved.config, scenes, device)
+    net.load_state_dict(saved.state["model"])
+    return NetworkPolicy(net, device, greedy, seed), saved.state, tables
 
 
 def label_of(checkpoint: str | Path) -> str:

@@ -1,17 +1,30 @@
 """Training hyperparameters (one dataclass, read from TOML, overridable from the command line), and the
-specs of the learner and the actor processes that run with them."""
+specs of the learner and the actor processes that run with them.
+
+Every key has a type and a range, which pydantic checks whenever a config is built, whatever it came from: a
+TOML file, `--set`, a checkpoint being resumed or evaluated, an actor's welcome. A bad value is one line that
+names the key, the value and what is allowed.
+"""
 
 from __future__ import annotations
 
 import dataclasses
 import tomllib
+import types
 import typing
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any, Literal
+
+import pydantic
+import pydantic.dataclasses
+import tomli_w
+from annotated_types import Ge, Gt, Le, Lt
+from pydantic import AfterValidator, BeforeValidator, Field
 
 from common.addresses import DEFAULT_ENDPOINT, check_endpoint
 from common.agents.losses import LossWeights
-from common.agents.registry import AgentSpec, agent_spec
+from common.agents.registry import AGENT_NAMES, AgentSpec, agent_spec
+from common.logs import shown
 from common.run_folder import RunFolder
 from common.scenes.format import Scene
 from common.training.precision import PRECISIONS, WIRE_PRECISIONS
@@ -24,128 +37,121 @@ GRADIENTS, ROLLOUTS = ACTOR_MODES = ("gradients", "rollouts")
 # stored features at history 4 it diverges, and the reference's 7.0016e-4 is deploy/configs/reference.toml's.
 DEFAULT_LR = 0.002
 LOSS_REDUCTIONS = ("sum", "mean")
+# the keys a network's shape depends on, besides its scenes: a resumed run may change any other
+NETWORK_SHAPE_KEYS = ("agent", "history")
+DEVICE_PATTERN = r"^(auto|cpu|cuda(:[0-9]+)?|mps)$"
+MEMORY_PATTERN = r"^[0-9]+(\.[0-9]+)? ?([KMGT]i?B|B|%)$"  # what rerun's server_memory_limit reads: 512MiB, 25%
 
 
-@dataclasses.dataclass
+def _integral(value: Any) -> Any:
+    """A count may be written 1e7 (TOML and --set read that as a float); 2.7 or true stays a non-integer."""
+    return int(value) if isinstance(value, float) and value.is_integer() else value
+
+
+def _off_or_at_least_one(value: float) -> float:
+    if 0 < value < 1:
+        raise ValueError("no episode is shorter than its shortest path")
+    return value
+
+
+AtLeastZero = Annotated[int, BeforeValidator(_integral), Field(ge=0)]
+AtLeastOne = Annotated[int, BeforeValidator(_integral), Field(ge=1)]
+Positive = Annotated[float, Field(gt=0, allow_inf_nan=False)]
+NonNegative = Annotated[float, Field(ge=0, allow_inf_nan=False)]
+
+
+@pydantic.dataclasses.dataclass(config=pydantic.ConfigDict(strict=True, extra="forbid"))
 class TrainConfig:
-    agent: str = "zhu"
-    history: int = 4
-    gamma: float = 0.99
-    t_max: int = 5  # steps per rollout before a gradient
-    lr: float = DEFAULT_LR
-    lr_anneal_frames: int = 10_000_000  # lr decays linearly to 0 over this many frames
-    rmsprop_alpha: float = 0.99
-    rmsprop_eps: float = 0.1
-    grad_clip: float = 40.0  # per tensor
-    entropy: float = 0.01
+    agent: Literal[AGENT_NAMES] = "zhu"
+    history: AtLeastOne = 4
+    gamma: Annotated[float, Field(gt=0, le=1)] = 0.99
+    t_max: AtLeastOne = 5  # steps per rollout before a gradient
+    lr: Positive = DEFAULT_LR
+    lr_anneal_frames: AtLeastOne = 10_000_000  # lr decays linearly to 0 over this many frames
+    rmsprop_alpha: Annotated[float, Field(ge=0, lt=1)] = 0.99
+    rmsprop_eps: Positive = 0.1
+    grad_clip: Positive = 40.0  # per tensor
+    entropy: NonNegative = 0.01
     # "sum": the policy and value terms summed over the rollout's frames, as the reference sums them; "mean":
     # averaged per frame, which under RMSProp's eps of 0.1 is like a rate frames times smaller
     # (docs/agents.md, "Loss averaged or summed")
-    loss_reduction: str = "sum"
+    loss_reduction: Literal[LOSS_REDUCTIONS] = "sum"
     # each input dimension at mean 0, sd 1 over its scene's states: observation normalisation, on by default
     # as in Sample Factory (normalize_input) and RLlib (MeanStdFilter); the agents' algorithms are unchanged.
     # The generated scenes' features share most of their length, and on them no agent learned at history 4
     # without it (docs/agents.md, "Learning at thesis scale"); reference.toml turns it off
     standardize_inputs: bool = True
     start_curriculum: bool = False  # opt-in, not in the thesis: episodes start near their goals first
-    value_coef: float | None = None  # None: the agent's default (0.5 for usf-hybrid, Algorithm 13, else 0.25)
-    sf_coef: float | None = None  # None: the agent's default (0.005 sfdp, 0.1 usf-ma and usf-hybrid, else 0.0005)
-    hybrid_lambda: float = 1e-8  # usf-hybrid's weight of A_psi in its advantage
+    value_coef: NonNegative | None = None  # None: the agent's default (0.5 for usf-hybrid, Algorithm 13, else 0.25)
+    sf_coef: NonNegative | None = None  # None: the agent's default (0.005 sfdp, 0.1 usf-ma and usf-hybrid, else 0.0005)
+    hybrid_lambda: NonNegative = 1e-8  # usf-hybrid's weight of A_psi in its advantage
     pretrained: str = ""  # usf-ma, usf-hybrid: the file `usfnav pretrain` wrote
-    info_budget: float = 0.2  # I_c
-    beta_step: float = 1e-6  # alpha_beta of the dual ascent
+    info_budget: NonNegative = 0.2  # I_c
+    beta_step: NonNegative = 1e-6  # alpha_beta of the dual ascent
     # one worker stepping 256 tasks at once (batched acting, one gradient over t_max x 256 frames): 128 tasks
     # reached 1.5x on the tiny preset 2.4x sooner than 32, in as many frames, and 256 keep the matrix units
     # busy enough for 0.78 of this machine's bfloat16 bound, against 0.53 at 128 (docs/agents.md,
     # docs/benchmarks.md); the reference design (batch-1 acting, a Hogwild thread per task) is
     # deploy/configs/reference.toml
-    workers: int = 1  # Hogwild threads
-    envs_per_worker: int = 256  # tasks each worker steps at once; 1: the reference design's batch-1 acting
-    tasks_per_worker: int = 0  # 0: every worker runs every task; 1: the reference's one task per worker
-    max_episode_steps: int = 5000
+    workers: AtLeastOne = 1  # Hogwild threads
+    envs_per_worker: AtLeastOne = 256  # tasks each worker steps at once; 1: the reference design's batch-1 acting
+    tasks_per_worker: AtLeastZero = 0  # 0: every worker runs every task; 1: the reference's one task per worker
+    max_episode_steps: AtLeastOne = 5000
     time_limit_terminal: bool = True
-    frames: int = 10_000_000  # budget; the run stops at frames or minutes, whichever comes first
-    minutes: float = 0.0  # 0: no time limit
-    target_ratio: float = 0.0  # >0: also stop once every task's mean length is within this factor of its shortest path
-    target_min_episodes: int = 100  # episodes per task the target_ratio check needs
-    seed: int = 0
-    status_seconds: float = 5.0
-    checkpoint_seconds: float = 120.0
-    device: str = "auto"
-    precision: str = "auto"  # the networks' number format: auto (bf16 where the hardware computes it fast), fp32, bf16
+    frames: AtLeastOne = 10_000_000  # budget; the run stops at frames or minutes, whichever comes first
+    minutes: NonNegative = 0.0  # 0: no time limit
+    target_ratio: Annotated[NonNegative, AfterValidator(_off_or_at_least_one)] = (
+        0.0  # >0: also stop once every task's mean length is within this factor of its shortest path
+    )
+    target_min_episodes: AtLeastOne = 100  # episodes per task the target_ratio check needs
+    seed: AtLeastZero = 0
+    status_seconds: Positive = 5.0
+    checkpoint_seconds: Positive = 120.0
+    # >0: every Nth checkpoint is also kept as checkpoint-<frames>.pt (checkpoint.pt, the latest, and
+    # checkpoint-best.pt, the best by its worst goal's length ratio, are always kept)
+    keep_checkpoints_every: AtLeastZero = 0
+    device: Annotated[str, Field(pattern=DEVICE_PATTERN, description="auto, cpu, cuda, cuda:N or mps")] = "auto"
+    precision: Literal[PRECISIONS] = (
+        "auto"  # the networks' number format: auto (bf16 where the hardware computes it fast), fp32, bf16
+    )
     # --- the distributed service: usfnav learner, actor and launch --------------------------------
-    mode: str = GRADIENTS  # what actors push: one of ACTOR_MODES
-    wire_precision: str = "bf16"  # weights and gradients on the wire: bf16 (half the bytes) or fp32; masters stay fp32
+    mode: Literal[ACTOR_MODES] = GRADIENTS  # what actors push: one of ACTOR_MODES
+    wire_precision: Literal[WIRE_PRECISIONS] = (
+        "bf16"  # weights and gradients on the wire: bf16 (half the bytes) or fp32; masters stay fp32
+    )
     vtrace: bool = True  # rollouts: V-trace off-policy correction of the learner's returns (rho_bar = c_bar = 1)
     # tasks each actor steps at once in its vector env (batched inference); each update then carries 5 x 128
     # frames, so the weights and gradients on the wire are spread over 8x the frames of 16 envs: 4,057 frames/s
     # in gradient mode against 695 (docs/benchmarks.md)
-    actor_envs: int = 128
-    max_policy_lag: int = 100  # updates computed from weights more than this many versions old are dropped
-    weights_seconds: float = 0.05  # how often the learner publishes new weights (when they changed)
+    actor_envs: AtLeastOne = 128
+    max_policy_lag: AtLeastZero = 100  # updates computed from weights more than this many versions old are dropped
+    weights_seconds: Positive = 0.05  # how often the learner publishes new weights (when they changed)
     # an actor waits while this many of its updates are not yet applied (gradients) or taken (rollouts) by the
     # learner. None: 1 for gradients, so each is computed on the weights holding the actor's last one and the
     # learner sums the actors' gradients of the same weights into one step; 2 for rollouts, which V-trace
     # corrects for the lag (docs/agents.md, "Gradient mode")
-    max_updates_in_flight: int | None = None
-    appliers: int = 2  # learner threads that apply updates Hogwild-style
-    learner_batch: int = 4  # rollouts the learner joins into one gradient; actors whose gradients it sums into one step
+    max_updates_in_flight: AtLeastOne | None = None
+    appliers: AtLeastOne = 2  # learner threads that apply updates Hogwild-style
+    learner_batch: AtLeastOne = (
+        4  # rollouts the learner joins into one gradient; actors whose gradients it sums into one step
+    )
     # bounded hand-off between Zenoh callbacks and the appliers; a full queue drops and counts. 128 actors can
     # each have 2 updates in flight in it; queue_megabytes bounds its memory
-    queue_size: int = 256
-    queue_megabytes: int = 1024  # the same hand-off's bound in bytes, so large updates cannot exhaust memory
+    queue_size: AtLeastOne = 256
+    queue_megabytes: AtLeastOne = 1024  # the same hand-off's bound in bytes, so large updates cannot exhaust memory
     # --- the dashboard (docs/dashboard.md): a rerun recording and metrics.jsonl in the run folder ---------
     dashboard: bool = (
         True  # log to rerun: the learner hosts a gRPC server and saves dashboard.rrd (metrics.jsonl is always written)
     )
     # the learner's rerun gRPC port, on the interface of its first listen endpoint; 0 or a taken port: a free one
-    dashboard_port: int = 9876
-    dashboard_memory: str = "512MiB"  # what the learner's rerun server keeps for viewers that connect late
-    trace_envs: int = 1  # environments per actor whose trajectories are drawn on the scene maps
-    image_every: int = 10  # steps between first-person frames of a traced environment
-    metrics_seconds: float = 1.0  # how often learner and fleet scalars are logged
-
-    def __post_init__(self):
-        agent_spec(self.agent)
-        if self.precision not in PRECISIONS:
-            raise ValueError(f"config: precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
-        if self.wire_precision not in WIRE_PRECISIONS:
-            raise ValueError(
-                f"config: wire_precision must be one of {', '.join(WIRE_PRECISIONS)}, got {self.wire_precision!r}"
-            )
-        if self.loss_reduction not in LOSS_REDUCTIONS:
-            raise ValueError(
-                f"config: loss_reduction must be {' or '.join(LOSS_REDUCTIONS)}, got {self.loss_reduction!r}"
-            )
-        if self.mode not in ACTOR_MODES:
-            raise ValueError(f"config: mode must be {' or '.join(ACTOR_MODES)}, got {self.mode!r}")
-        for name in (
-            "history",
-            "t_max",
-            "workers",
-            "envs_per_worker",
-            "frames",
-            "max_episode_steps",
-            "actor_envs",
-            "appliers",
-            "learner_batch",
-            "queue_size",
-            "queue_megabytes",
-        ):
-            if getattr(self, name) < 1:
-                raise ValueError(f"config: {name} must be at least 1, got {getattr(self, name)}")
-        if self.max_updates_in_flight is not None and self.max_updates_in_flight < 1:
-            raise ValueError(f"config: max_updates_in_flight must be at least 1, got {self.max_updates_in_flight}")
-        if (
-            self.image_every < 1
-            or self.trace_envs < 0
-            or not 0 <= self.dashboard_port <= 65535
-            or self.metrics_seconds <= 0
-        ):
-            raise ValueError(
-                "config: need image_every >= 1, trace_envs >= 0, 0 <= dashboard_port <= 65535 and metrics_seconds > "
-                f"0 (got {self.image_every}, {self.trace_envs}, {self.dashboard_port}, {self.metrics_seconds})"
-            )
+    dashboard_port: Annotated[int, BeforeValidator(_integral), Field(ge=0, le=65535)] = 9876
+    # what the learner's rerun server keeps for viewers that connect late
+    dashboard_memory: Annotated[
+        str, Field(pattern=MEMORY_PATTERN, description="a size such as 512MiB, or a share such as 25%")
+    ] = "512MiB"
+    trace_envs: AtLeastZero = 1  # environments per actor whose trajectories are drawn on the scene maps
+    image_every: AtLeastOne = 10  # steps between first-person frames of a traced environment
+    metrics_seconds: Positive = 1.0  # how often learner and fleet scalars are logged
 
     @property
     def agent_spec(self) -> AgentSpec:
@@ -173,39 +179,87 @@ class TrainConfig:
         return dataclasses.asdict(self)
 
     def to_toml(self) -> str:
-        lines = []
-        for key, value in self.to_dict().items():
-            if value is None:
-                continue
-            if isinstance(value, bool):
-                text = "true" if value else "false"
-            elif isinstance(value, str):
-                text = f'"{value}"'
-            else:
-                text = repr(value)
-            lines.append(f"{key} = {text}")
-        return "\n".join(lines) + "\n"
+        return tomli_w.dumps({key: value for key, value in self.to_dict().items() if value is not None})
 
 
 FIELDS = {f.name: f for f in dataclasses.fields(TrainConfig)}
-# what a --set text becomes, from the key's type hint (`int | None` is an int once set)
-VALUE_TYPES = {
-    name: next((a for a in typing.get_args(hint) if a is not type(None)), hint)
-    for name, hint in typing.get_type_hints(TrainConfig).items()
-}
 
 
-def _coerce(key: str, text: str) -> Any:
-    kind = VALUE_TYPES[key]
-    if kind is bool:
-        if text.lower() not in ("true", "false"):
-            raise ValueError(f"--set {key}: expected true or false, got {text!r}")
-        return text.lower() == "true"
-    if kind is int:
-        return int(float(text))
-    if kind is float:
-        return float(text)
-    return text
+@dataclasses.dataclass(frozen=True)
+class KeyRule:
+    """What one config key accepts, read from its annotation: a type (or choices), bounds, a pattern."""
+
+    kind: type  # bool, int, float or str
+    choices: tuple[str, ...] = ()
+    bounds: tuple[tuple[str, float], ...] = ()  # (">", 0), ("<=", 1), ...
+    pattern: str | None = None
+    words: str | None = None  # the pattern said for people
+    optional: bool = False  # None (left out) means the agent's default
+
+
+def key_rule(key: str) -> KeyRule:
+    info = TrainConfig.__pydantic_fields__[key]
+    kind, optional, metadata = info.annotation, False, list(info.metadata)
+    if typing.get_origin(kind) in (typing.Union, types.UnionType):
+        kind, optional = next(a for a in typing.get_args(kind) if a is not type(None)), True
+    if typing.get_origin(kind) is Annotated:  # an optional key keeps its bounds inside its own Annotated
+        kind, *inner = typing.get_args(kind)
+        metadata += [m for i in inner for m in getattr(i, "metadata", [i])]
+    choices = typing.get_args(kind) if typing.get_origin(kind) is Literal else ()
+    bounds = tuple(
+        (symbol, getattr(m, name))
+        for m in metadata
+        for rule, symbol, name in ((Gt, ">", "gt"), (Ge, ">=", "ge"), (Lt, "<", "lt"), (Le, "<=", "le"))
+        if isinstance(m, rule)
+    )
+    pattern = next((m.pattern for m in metadata if getattr(m, "pattern", None)), None)
+    return KeyRule(str if choices else kind, choices, bounds, pattern, info.description, optional)
+
+
+def allowed(key: str) -> str:
+    """What `key` accepts, in words."""
+    rule = key_rule(key)
+    kinds = {bool: "true or false", int: "an integer", float: "a finite number", str: "text"}
+    return (
+        ("one of " + ", ".join(rule.choices) if rule.choices else kinds[rule.kind])
+        + (" " + " and ".join(f"{symbol} {value:g}" for symbol, value in rule.bounds) if rule.bounds else "")
+        + (f": {rule.words}" if rule.words else f" matching {rule.pattern}" if rule.pattern else "")
+        + (" (0: off, else at least 1)" if key == "target_ratio" else "")
+        + (" (leave it out for the agent's default)" if rule.optional else "")
+    )
+
+
+def _toml_value(text: str) -> Any:
+    """A --set value as TOML reads it (true, 1e-3, 10_000, inf); text that is no TOML value stays text."""
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
+
+
+def parsed_overrides(overrides: dict[str, Any]) -> dict[str, Any]:
+    """--set texts as the values they spell: text keys keep their text, the others are read as TOML values."""
+    return {
+        key: _toml_value(value)
+        if isinstance(value, str) and key in FIELDS and not isinstance(FIELDS[key].default, str)
+        else value
+        for key, value in overrides.items()
+    }
+
+
+def checked_config(values: dict[str, Any], source: str = "config") -> TrainConfig:
+    """A TrainConfig from `values`, or one ValueError line naming each bad key, its value and what it allows."""
+    unknown = sorted(set(values) - set(FIELDS))
+    if unknown:
+        raise ValueError(f"{source}: unknown config keys: {', '.join(unknown)} (known: {', '.join(FIELDS)})")
+    try:
+        return TrainConfig(**values)
+    except pydantic.ValidationError as exc:
+        bad = {str(error["loc"][0]): error for error in exc.errors()}
+        raise ValueError(
+            f"{source}: "
+            + "; ".join(f"{key} = {shown(values[key])} is not allowed: {key} must be {allowed(key)}" for key in bad)
+        ) from None
 
 
 # Keys added after runs had saved their configs, with the value a saved config without the key meant then:
@@ -225,23 +279,20 @@ def _read_toml(path: str | Path) -> dict[str, Any]:
 
 
 def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> TrainConfig:
-    """Defaults, then the TOML file, then command-line overrides (strings are converted by field type)."""
+    """Defaults, then the TOML file, then command-line overrides (--set texts are read as TOML values)."""
     values: dict[str, Any] = _read_toml(path) if path is not None else {}
-    for key, value in (overrides or {}).items():
-        values[key] = (
-            _coerce(key, value)
-            if isinstance(value, str) and key in FIELDS and not isinstance(FIELDS[key].default, str)
-            else value
-        )
-    unknown = sorted(set(values) - set(FIELDS))
-    if unknown:
-        raise ValueError(f"unknown config keys: {', '.join(unknown)} (known: {', '.join(FIELDS)})")
-    return TrainConfig(**values)
+    return checked_config({**values, **parsed_overrides(overrides or {})}, f"config file {path}" if path else "config")
 
 
-def saved_config(values: dict[str, Any], overrides: dict[str, Any] | None = None) -> TrainConfig:
+def saved_config(
+    values: dict[str, Any], overrides: dict[str, Any] | None = None, source: str = "config"
+) -> TrainConfig:
     """The config a run saved (a checkpoint's "config", a run folder's config.toml), then `overrides`."""
-    return load_config(None, {**MEANING_WHEN_MISSING_FROM_A_SAVED_CONFIG, **values, **(overrides or {})})
+    if not isinstance(values, dict):
+        raise ValueError(f"{source}: the saved config is not a table of keys")
+    return checked_config(
+        {**MEANING_WHEN_MISSING_FROM_A_SAVED_CONFIG, **values, **parsed_overrides(overrides or {})}, source
+    )
 
 
 def parse_goals(text: str, scenes: list[Scene]) -> list[tuple[int, int]]:
@@ -264,7 +315,7 @@ def training_tasks(goals: str | None, scenes: list[Scene]) -> list[tuple[int, in
 
 
 def parse_overrides(items: list[str]) -> dict[str, str]:
-    """`--set KEY=VALUE` items as a dict (values stay strings; `load_config` converts them by field type)."""
+    """`--set KEY=VALUE` items as a dict (values stay strings; `load_config` reads them by the key's type)."""
     overrides = {}
     for item in items:
         key, sep, value = item.partition("=")
@@ -279,7 +330,7 @@ def run_config(path: str | Path | None, out: str | Path, resume: bool, overrides
     holds), then `overrides`."""
     saved = RunFolder(out).config
     if path is None and resume and saved.is_file():
-        return saved_config(_read_toml(saved), overrides)
+        return saved_config(_read_toml(saved), overrides, str(saved))
     return load_config(path, overrides)
 
 

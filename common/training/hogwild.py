@@ -16,6 +16,7 @@ import torch
 
 from common.dashboard.trace import EnvTracer
 from common.env.vector import VectorNavigationEnv
+from common.logs import reason
 from common.training.rollout import RolloutCollector
 from common.training.state import TrainingState
 
@@ -50,10 +51,10 @@ class HogwildTrainer(TrainingState):
             self._work(index)
         except KeyboardInterrupt:
             self.interrupted = True
-            self.stop.set()
+            self.end("interrupted")
         except BaseException as exc:  # surface a worker's crash in the main thread
             self.errors.append(exc)
-            self.stop.set()
+            self.end(f"error: {reason(exc)}")
 
     def _work(self, index: int) -> None:
         cfg = self.config
@@ -87,6 +88,10 @@ class HogwildTrainer(TrainingState):
         cfg = self.config
         self.errors, self.envs = [], []
         self.begin(self.folder.default_run_name, "127.0.0.1")
+        self.log.info(
+            f"training {cfg.agent} on {len(self.tasks)} tasks in {len(self.scenes)} scenes with {cfg.workers} workers "
+            f"x {cfg.envs_per_worker} envs; run folder {self.folder.path}"
+        )
         torch.set_num_threads(max(1, (torch.get_num_threads() or 1) // cfg.workers))
         start_frames, start = self.frames, time.perf_counter()
         monitor = threading.Thread(target=self.monitor, args=(start,), name="monitor", daemon=True)
@@ -102,7 +107,7 @@ class HogwildTrainer(TrainingState):
             t.join()
         monitor.join()
         if self.errors:
-            self.telemetry.close()
+            self.fail(start_frames, start)
             raise self.errors[0]
         if self.interrupted:
             self.log.info("interrupted: saving a checkpoint")

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import math
+import shutil
 import threading
 import time
 from collections.abc import Sequence
@@ -21,12 +22,13 @@ from common.agents.losses import dual_ascent_beta
 from common.agents.optim import SharedRMSProp, annealed_lr
 from common.dashboard.telemetry import RunTelemetry
 from common.env.episodes import Episode
-from common.logs import reason, shown
-from common.run_folder import RunFolder, write_json_atomically, write_text_atomically
+from common.logs import reason
+from common.run_folder import RunFolder, atomic_write, utc_now, write_json_atomically, write_text_atomically
 from common.scenes.format import Scene
-from common.training.checkpoint import load_checkpoint, save_checkpoint
-from common.training.config import TrainConfig
+from common.training.checkpoint import load_checkpoint, load_training_checkpoint, save_checkpoint
+from common.training.config import NETWORK_SHAPE_KEYS, TrainConfig
 from common.training.episode_log import EPISODE_WINDOW, EpisodeLog
+from common.training.provenance import provenance
 from common.training.rollout import Rollout, Update, compute_update
 
 
@@ -98,6 +100,10 @@ class TrainingState:
         self.telemetry: RunTelemetry | None = None
         # each task's start-curriculum radius from the checkpoint resumed (start_curriculum only)
         self.resumed_radii: dict[tuple[int, int], int] = {}
+        self.stopped: str | None = None  # why the run ends: frames, minutes, target, a signal's name, error
+        self.best_ratio: float | None = None  # the best checkpoint's worst-goal length ratio (lower is better)
+        self.checkpoints_saved = 0
+        self.provenance = provenance(config.seed, config.precision, self.device, self.scenes)
         if resume:
             self.restore(self.folder.checkpoint)
 
@@ -126,9 +132,17 @@ class TrainingState:
             self.frames += update.frames
             self.updates += 1
             version = self.version
-        if self.frames >= cfg.frames or (cfg.target_ratio > 0 and self.episodes.freeze_if(self.reached_target)):
-            self.stop.set()
+        if self.frames >= cfg.frames:
+            self.end("frames")
+        elif cfg.target_ratio > 0 and self.episodes.freeze_if(self.reached_target):
+            self.end("target")
         return version
+
+    def end(self, why: str) -> None:
+        """Stop the run, for the first reason given (frames, minutes, target, a signal's name, error: ...)."""
+        with self.counter_lock:
+            self.stopped = self.stopped or why
+        self.stop.set()
 
     @property
     def version(self) -> int:
@@ -211,43 +225,63 @@ class TrainingState:
             "scenes": [{"name": s.name, "content_hash": s.content_hash, "states": s.num_states} for s in self.scenes],
             "tasks": [list(t) for t in self.tasks],
             "curriculum": [[scene, goal, radius] for (scene, goal), radius in self.curriculum_radii().items()],
+            "best_ratio": self.best_ratio,
+            "provenance": {**self.provenance, "saved": utc_now()},
         }
 
     def restore(self, path: Path) -> None:
-        """Parameters, optimiser statistics, beta and counters from a checkpoint, once they check out: the
-        same agent and shapes, finite values, counters that are counts. Anything else is one ValueError line."""
-        state = load_checkpoint(path)
-        if state.get("agent") != self.config.agent:
-            raise ValueError(f"{path} holds a {shown(state.get('agent'))} agent, not {self.config.agent}")
-        counts = {name: state.get(name) for name in ("frames", "updates")}
-        if not all(type(v) is int and v >= 0 for v in counts.values()) or not isinstance(state.get("beta"), float):
-            raise ValueError(f"{path}: frames, updates and beta are not counts and a number")
-        version = state.get("version", counts["updates"])  # checkpoints before versions were saved
-        if type(version) is not int or version < counts["updates"]:
-            raise ValueError(f"{path}: version {shown(version)} is below its {counts['updates']} updates")
+        """Parameters, optimiser statistics, beta and counters from a checkpoint that checks out
+        (`load_training_checkpoint`) and fits this run: the same scenes, agent and network shape."""
+        saved = load_training_checkpoint(path, self.scenes)
+        state = saved.state
+        reshaped = [
+            f"{key} {getattr(saved.config, key)} -> {getattr(self.config, key)}"
+            for key in NETWORK_SHAPE_KEYS
+            if getattr(saved.config, key) != getattr(self.config, key)
+        ]
+        if reshaped:
+            raise ValueError(
+                f"--resume: the config changes the network's shape ({', '.join(reshaped)}); resume with the "
+                f"checkpoint's values or train a new run in another folder"
+            )
         try:
             self.net.load_state_dict(state["model"])
             self.optimizer.load_state_dict(state["optimizer"])
         except (KeyError, TypeError, ValueError, RuntimeError, IndexError) as exc:
             raise ValueError(f"{path} does not fit this {self.config.agent} network ({reason(exc)})") from None
-        tensors = {
-            **dict(self.net.state_dict()),
-            **{f"RMSProp {i}": s for i, s in enumerate(self.optimizer.square_avg)},
-        }
-        broken = next((name for name, t in tensors.items() if not torch.isfinite(t).all()), None)
-        if broken is not None or not math.isfinite(state["beta"]):
-            raise ValueError(f"{path} holds NaN or infinity (in {broken or 'beta'}): resume from an earlier checkpoint")
-        radii = state.get("curriculum", [])  # checkpoints before radii were saved have none
-        if not isinstance(radii, list) or not all(
-            isinstance(r, list) and len(r) == 3 and all(type(v) is int and v >= 0 for v in r) for r in radii
-        ):
-            raise ValueError(f"{path}: its start-curriculum radii are not (scene, goal, radius) counts")
-        self.beta, self.frames, self.updates = state["beta"], counts["frames"], counts["updates"]
-        self.version_base = version - self.updates
-        self.resumed_radii = {(scene, goal): radius for scene, goal, radius in radii}
+        self.beta, self.frames, self.updates = state["beta"], state["frames"], state["updates"]
+        self.version_base = state.get("version", self.updates) - self.updates
+        self.resumed_radii = {(scene, goal): radius for scene, goal, radius in state.get("curriculum", [])}
+        self.best_ratio = state.get("best_ratio")
+        self.log.info(f"resumed from {saved.describe()}")
+
+    def worst_ratio(self) -> float | None:
+        """The worst task's mean episode length over its shortest path, once every task has as many episodes as
+        the target needs: what the best checkpoint is chosen by."""
+        per_task = self.episodes.per_task()
+        needed = min(self.config.target_min_episodes, EPISODE_WINDOW)
+        keys = {(self.scenes[s].name, g) for s, g in self.tasks}
+        if not all(k in per_task and per_task[k][0] >= needed for k in keys):
+            return None
+        return max(per_task[k][1] / max(per_task[k][2], 1e-9) for k in keys)
 
     def checkpoint(self) -> Path:
-        return save_checkpoint(self.folder.checkpoint, self.state())
+        """checkpoint.pt, the latest; checkpoint-best.pt when this one's worst goal is the best yet; and
+        checkpoint-<frames>.pt every keep_checkpoints_every-th time. A copy of the file just written is
+        taken for the others, each atomically."""
+        ratio = self.worst_ratio()
+        better = ratio is not None and (self.best_ratio is None or ratio < self.best_ratio)
+        if better:
+            self.best_ratio = ratio
+        path = save_checkpoint(self.folder.checkpoint, self.state())
+        self.checkpoints_saved += 1
+        every = self.config.keep_checkpoints_every
+        copies = [self.folder.best_checkpoint] if better else []
+        if every and self.checkpoints_saved % every == 0:
+            copies.append(self.folder.numbered_checkpoint(self.frames))
+        for copy in copies:
+            atomic_write(copy, lambda partial: shutil.copyfile(path, partial))
+        return path
 
     def report_write_failure(self, what: str, error: OSError) -> None:
         """Once per checkpoint interval, whatever keeps failing (a full disk): training goes on."""
@@ -304,7 +338,7 @@ class TrainingState:
         while not self.stop.wait(0.2):
             now = time.perf_counter()
             if now >= deadline:
-                self.stop.set()
+                self.end("minutes")
             if self.telemetry is not None and now - last_metrics >= cfg.metrics_seconds:
                 seconds = now - last_metrics
                 self.log_metrics(
@@ -337,12 +371,27 @@ class TrainingState:
         except OSError as exc:
             self.log.error(f"{self.folder.summary} not written: {reason(exc)}")
         self.log.info(self.status_line(summary["frames_per_second"]))
+        for line in summary_lines(summary):
+            self.log.info(line)
         if self.telemetry is not None:
             self.telemetry.event(f"run finished: {self.frames:,} frames, {self.updates:,} updates", self.times())
             problems = self.telemetry.close()
             if problems:
                 self.log.warning(problems)
         return summary
+
+    def fail(self, start_frames: int, start: float) -> None:
+        """After a crash: summary.json says so (the last periodic checkpoint stays the run's), and the
+        recording is closed."""
+        wall = time.perf_counter() - start
+        try:
+            write_json_atomically(
+                self.folder.summary, self.summary(wall, (self.frames - start_frames) / wall, self.folder.checkpoint)
+            )
+        except OSError as exc:
+            self.log.error(f"{self.folder.summary} not written: {reason(exc)}")
+        if self.telemetry is not None:
+            self.telemetry.close()
 
     def summary(self, wall: float, fps: float, checkpoint: Path) -> dict:
         per_task = self.episodes.per_task()
@@ -353,7 +402,12 @@ class TrainingState:
             "updates": int(self.updates),
             "wall_seconds": wall,
             "reached_target": self.reached_target() if self.config.target_ratio > 0 else None,
+            "stopped": self.stopped,
             "checkpoint": str(checkpoint),
+            "best_checkpoint": str(self.folder.best_checkpoint) if self.folder.best_checkpoint.is_file() else None,
+            "best_worst_ratio": self.best_ratio,
+            "seed": self.config.seed,
+            "provenance": {**self.provenance, "ended": utc_now()},
             "tasks": [self._task_summary(self.scenes[s].name, g, per_task) for s, g in dict.fromkeys(self.tasks)],
         }
 
@@ -374,8 +428,9 @@ class TrainingState:
 def summary_lines(summary: dict) -> list[str]:
     """What `usfnav train`, `learner` and `launch` print of a run's summary.json when it ends."""
     lines = [
-        f"done: {summary['frames']:,} frames in {summary['wall_seconds']:.0f} s ({summary['frames_per_second']:,.0f} "
-        f"frames/s), {summary['updates']:,} updates; checkpoint {summary['checkpoint']}"
+        f"done ({summary['stopped']}): {summary['frames']:,} frames in {summary['wall_seconds']:.0f} s "
+        f"({summary['frames_per_second']:,.0f} frames/s), {summary['updates']:,} updates; checkpoint "
+        f"{summary['checkpoint']}"
     ]
     if "policy_lag" in summary and summary["policy_lag"]["mean"] is not None:
         lag, latency = summary["policy_lag"], summary["weight_latency_ms"]
