@@ -276,8 +276,15 @@ class TrainingState:
         """Extra status fields a subclass reports (the learner: actors, lag, drops)."""
         return []
 
-    def status_line(self, fps: float) -> str:
-        parts = [f"frames {self.frames:,}", f"{fps:,.0f} frames/s", f"updates {self.updates:,}", *self.status_parts()]
+    def status_line(self, fps: float, elapsed: float, recent_fps: float | None = None) -> str:
+        """`fps` over the last interval; `elapsed` seconds since this process started training (the time limit
+        counts from there); `recent_fps`, the rate over about the last minute, gives the ETA (None: the run
+        has ended, no ETA)."""
+        cfg = self.config
+        parts = [*budget_shares(self.frames, cfg.frames, elapsed, cfg.minutes), f"{fps:,.0f} frames/s"]
+        if recent_fps is not None:
+            parts.append(eta_text(self.frames, cfg.frames, elapsed, cfg.minutes, recent_fps))
+        parts += [f"updates {self.updates:,}", *self.status_parts()]
         if self.config.start_curriculum:
             parts.append(f"goals past the curriculum {self.episodes.tasks_seen()}/{len(set(self.tasks))}")
         for scene, (length, shortest) in sorted(self.episodes.per_scene().items()):
@@ -300,6 +307,7 @@ class TrainingState:
         cfg = self.config
         deadline = start + cfg.minutes * 60 if cfg.minutes else math.inf
         last_status, last_frames, last_checkpoint = start, self.frames, start
+        rate_samples = [(start, self.frames)]  # (time, frames) at recent status lines, for the ETA
         last_metrics, metrics_frames, metrics_updates = start, self.frames, self.updates
         while not self.stop.wait(0.2):
             now = time.perf_counter()
@@ -312,7 +320,8 @@ class TrainingState:
                 )
                 last_metrics, metrics_frames, metrics_updates = now, self.frames, self.updates
             if now - last_status >= cfg.status_seconds:
-                self.log.info(self.status_line((self.frames - last_frames) / (now - last_status)))
+                fps = (self.frames - last_frames) / (now - last_status)
+                self.log.info(self.status_line(fps, now - start, recent_frame_rate(rate_samples, now, self.frames)))
                 last_status, last_frames = now, self.frames
             if now - last_checkpoint >= cfg.checkpoint_seconds:
                 try:
@@ -336,7 +345,7 @@ class TrainingState:
             write_json_atomically(self.folder.summary, summary)
         except OSError as exc:
             self.log.error(f"{self.folder.summary} not written: {reason(exc)}")
-        self.log.info(self.status_line(summary["frames_per_second"]))
+        self.log.info(self.status_line(summary["frames_per_second"], wall))
         if self.telemetry is not None:
             self.telemetry.event(f"run finished: {self.frames:,} frames, {self.updates:,} updates", self.times())
             problems = self.telemetry.close()
@@ -369,6 +378,54 @@ class TrainingState:
             "mean_reward_last_100": reward,
             "mean_max_value_last_100": max_value,
         }
+
+
+def duration_text(seconds: float) -> str:
+    """A duration as a person reads it: "45s", "12m30s", "3h05m" (rounded to the unit shown last)."""
+    total = round(seconds)
+    if total < 60:
+        return f"{total}s"
+    if total < 3600:
+        minutes, secs = divmod(total, 60)
+        return f"{minutes}m{secs:02d}s" if secs else f"{minutes}m"
+    hours, minutes = divmod(round(seconds / 60), 60)
+    return f"{hours}h{minutes:02d}m" if minutes else f"{hours}h"
+
+
+def budget_shares(frames: int, frame_budget: int, elapsed: float, minutes: float) -> list[str]:
+    """The status line's progress: the share of the frame budget done, and of the time limit when one is set
+    (`minutes` 0: none), for the run stops at whichever it reaches first."""
+    parts = [f"frames {frames:,}/{frame_budget:,} ({100 * frames / frame_budget:.1f}%)"]
+    if minutes > 0:
+        limit = minutes * 60
+        parts.append(f"time {duration_text(elapsed)}/{duration_text(limit)} ({100 * elapsed / limit:.1f}%)")
+    return parts
+
+
+def eta_text(frames: int, frame_budget: int, elapsed: float, minutes: float, fps: float) -> str:
+    """How long until the frame budget at `fps`, or until the time limit when that comes first: "eta 41m",
+    "eta 18m (time limit)"; "eta -" when neither can be foreseen (no frames lately and no time limit)."""
+    if frames >= frame_budget:
+        return "eta 0s"
+    to_budget = (frame_budget - frames) / fps if fps > 0 and math.isfinite(fps) else math.inf
+    to_limit = max(minutes * 60 - elapsed, 0.0) if minutes > 0 else math.inf
+    if to_limit < to_budget:
+        return f"eta {duration_text(to_limit)} (time limit)"
+    return f"eta {duration_text(to_budget)}" if math.isfinite(to_budget) else "eta -"
+
+
+ETA_WINDOW_SECONDS = 60.0  # the ETA's frame rate is over about this long: not the whole run, nor one interval
+
+
+def recent_frame_rate(samples: list[tuple[float, int]], now: float, frames: int) -> float:
+    """Frames per second over about the last ETA_WINDOW_SECONDS, so that the warm-up or the frames a resumed
+    run starts with do not skew the ETA. `samples` holds (time, frames) at earlier calls, oldest first; this
+    call adds its own and drops those the window no longer needs."""
+    samples.append((now, frames))
+    while len(samples) > 2 and now - samples[1][0] >= ETA_WINDOW_SECONDS:
+        del samples[0]
+    since, frames_then = samples[0]
+    return (frames - frames_then) / (now - since) if now > since else 0.0
 
 
 def summary_lines(summary: dict) -> list[str]:
