@@ -313,7 +313,7 @@ def cmd_plot(args) -> int:
     """A run's per-goal training curves as a PNG."""
     from common.dashboard.plot import plot_run
 
-    print(f"wrote {plot_run(Path(args.run), args.out, args.smooth)}")
+    print(f"wrote {plot_run(Path(args.run), args.out, args.smooth, args.x)}")
     return 0
 
 
@@ -700,13 +700,25 @@ def build_parser() -> argparse.ArgumentParser:
         sub,
         "plot",
         help="draw a run's per-goal training curves as a PNG",
-        description="Read RUN/metrics.jsonl and draw, per scene, the episode length (optimal dashed), episode reward "
-        "and max value of each training goal against frames, like the thesis's Figs. 4.2 and 4.3.",
+        description="Read RUN/metrics.jsonl and draw, per scene, the episode length (optimal dashed), length / "
+        "shortest path, episode reward and max value of each training goal against frames or minutes, like the "
+        "thesis's Figs. 4.2 and 4.3. The length / shortest row counts only episodes from the run's own starts (not "
+        "a start curriculum's), as the stopping rule does, and draws the run's target_ratio from RUN/config.toml "
+        "(1.5x, the convergence criterion of docs/results.md, when the run set none); with --smooth 100 it is "
+        "the mean the stopping rule compares. The title names the agent and the run folder.",
         func=cmd_plot,
     )
     plot.add_argument("run", help="run folder")
     plot.add_argument("--out", help="PNG path (default: RUN/curves.png)")
     plot.add_argument("--smooth", type=int, default=20, help="mean over this many episodes")
+    plot.add_argument(
+        "--x",
+        choices=("frames", "minutes"),
+        default="frames",
+        help="the x axis: training frames, or minutes of training by the wall clock since the run's first logged "
+        "row; a resumed run's segments follow each other, the time between a segment's end and the --resume "
+        "(15 s or more with nothing logged) left out",
+    )
 
     pre = _command(
         sub,

@@ -1,10 +1,11 @@
 """The rerun dashboard: one recording per run, read back from the run folder; JSONL scalars and plots;
-the viewer command; and logging that never holds up training."""
+the viewer command; logging that never holds up training; and the status lines' progress and ETA."""
 
 from __future__ import annotations
 
 import collections
 import json
+import math
 import signal
 import threading
 import urllib.request
@@ -15,11 +16,13 @@ import pytest
 from rerun.chunk import RrdReader
 
 from common.addresses import grpc_url, port_or_free
-from common.dashboard.plot import plot_run
+from common.dashboard.plot import curves_figure, metrics_rows, plot_run, training_seconds
 from common.dashboard.recorder import Recorder
 from common.dashboard.scene_map import FREE, OBSTACLE, OUTSIDE, SceneMap
 from common.dashboard.telemetry import actor_recorder
 from common.scenes.format import load_scene
+from common.training.config import load_config
+from common.training.state import TrainingState, budget_shares, duration_text, eta_text, recent_frame_rate
 from tests.service import output, safety, wait_for
 
 # one launch (the module's fixture) serves every test
@@ -177,6 +180,113 @@ def test_plot_draws_the_runs_curves(launched_run, tmp_path):
     run, _, _ = launched_run
     png = plot_run(run, tmp_path / "curves.png", window=5)
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 20_000
+
+
+def horizontal_lines(ax) -> dict[str, float]:
+    """label -> y of the axes' horizontal lines (two points at one height)."""
+    return {
+        line.get_label(): float(line.get_ydata()[0])
+        for line in ax.get_lines()
+        if len(line.get_ydata()) == 2 and line.get_ydata()[0] == line.get_ydata()[1]
+    }
+
+
+def test_plot_against_minutes_names_agent_and_run_and_draws_the_convergence_line(launched_run, tmp_path):
+    from deploy.cli import main
+
+    run, _, _ = launched_run
+    out = tmp_path / "minutes.png"
+    assert main(["plot", str(run), "--x", "minutes", "--out", str(out), "--smooth", "5"]) == 0
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and out.stat().st_size > 20_000
+
+    agent = load_config(run / "config.toml").agent
+    figure = curves_figure(run, window=5, x="minutes")
+    try:
+        assert f"run {run.name}, agent {agent}:" in figure.get_suptitle()
+        ratio_axis, bottom = figure.axes[1], figure.axes[-1]
+        assert bottom.get_xlabel() == "minutes of training"
+        # the launch set no target_ratio: the line is at 1.5x, the convergence criterion, and says so
+        assert horizontal_lines(ratio_axis) == {"1.5x: the convergence criterion": 1.5}
+        walls = [row["wall"] for row in metrics_rows(run)]
+        latest = max(x for line in bottom.get_lines() for x in line.get_xdata())
+        assert 0 < latest <= (max(walls) - min(walls)) / 60 + 1e-9  # minutes since the run's first row
+    finally:
+        figure.clear()
+
+
+def test_plot_of_a_resumed_run_joins_its_segments_and_draws_its_target_ratio(tmp_path):
+    """A run trained 10 s, stopped, and was resumed 20 minutes later for 5 s more: minutes of training run on
+    from 10 s, and the target line is the run's own target_ratio."""
+    run = tmp_path / "resumed"
+    run.mkdir()
+    (run / "config.toml").write_text(load_config(None, {"agent": "sfdp", "target_ratio": 2.0}).to_toml())
+    rows = []
+    for segment_start, seconds, first_frames in ((1_000.0, 10, 0), (2_200.0, 5, 8_000)):
+        for t in range(seconds + 1):
+            times = {"frames": first_frames + 1_000 * t, "version": t, "wall": segment_start + t}
+            rows.append({"kind": "learner", **times, "throughput/frames_per_second": 1_000.0})
+            rows.append(
+                {"kind": "episode", **times, "scene": "kitchen", "goal": 3, "length": 8, "shortest": 4}
+                | {"reward": 0.5, "max_value": 0.4, "curriculum": False}
+            )
+    (run / "metrics.jsonl").write_text("".join(json.dumps(row) + "\n" for row in rows))
+
+    assert training_seconds(metrics_rows(run))[-1] == 15.0
+    figure = curves_figure(run, window=3, x="minutes")
+    try:
+        assert "run resumed, agent sfdp:" in figure.get_suptitle()
+        (curve, optimal) = figure.axes[0].get_lines()
+        np.testing.assert_allclose(curve.get_xdata() * 60, [*range(11), *range(10, 16)])
+        assert horizontal_lines(figure.axes[1]) == {"target_ratio 2x": 2.0}
+    finally:
+        figure.clear()
+
+
+def test_status_line_shows_the_share_of_the_budget_and_an_eta(tiny_path, tmp_path):
+    state = TrainingState(
+        load_config(None, {"history": 1, "frames": 10_000_000}), [load_scene(tiny_path)], [], tmp_path
+    )
+    state.frames = 2_500_000
+    line = state.status_line(9_000.0, elapsed=120.0, recent_fps=10_000.0)
+    assert line.startswith("frames 2,500,000/10,000,000 (25.0%) | 9,000 frames/s | eta 12m30s |")
+    assert "\n" not in line and "time " not in line  # no time limit set: no share of one
+    assert "eta" not in state.status_line(9_000.0, elapsed=120.0)  # the line at the end of the run
+
+
+def test_eta_is_the_sooner_of_frame_budget_and_time_limit_and_copes_with_no_rate():
+    assert budget_shares(2_500_000, 10_000_000, 600.0, 30.0) == [
+        "frames 2,500,000/10,000,000 (25.0%)",
+        "time 10m/30m (33.3%)",
+    ]
+    assert eta_text(2_500_000, 10_000_000, 600.0, 0.0, 10_000.0) == "eta 12m30s"
+    assert eta_text(2_500_000, 10_000_000, 600.0, 30.0, 10_000.0) == "eta 12m30s"  # the budget comes first
+    assert eta_text(2_500_000, 10_000_000, 600.0, 15.0, 10_000.0) == "eta 5m (time limit)"
+    assert eta_text(2_500_000, 10_000_000, 600.0, 0.0, 0.0) == "eta -"
+    assert eta_text(2_500_000, 10_000_000, 600.0, 0.0, math.nan) == "eta -"
+    assert eta_text(2_500_000, 10_000_000, 600.0, 15.0, 0.0) == "eta 5m (time limit)"  # the limit ends it anyway
+    assert eta_text(10_000_512, 10_000_000, 600.0, 0.0, 10_000.0) == "eta 0s"
+    assert [duration_text(s) for s in (0.4, 45, 59.6, 750, 3599.6, 3600, 11_100, 360_000)] == [
+        "0s", "45s", "1m", "12m30s", "1h", "1h", "3h05m", "100h"
+    ]  # fmt: skip
+
+
+def test_eta_rate_is_over_the_last_minute_not_the_whole_run():
+    """A resumed run starts at 5,000,000 frames and a warm-up at 100 frames/s: a minute later the rate is the
+    steady one, 10,000 frames/s."""
+    samples = [(0.0, 5_000_000)]
+    frames = 5_000_000
+    for t in range(5, 300, 5):
+        frames += 500 if t <= 30 else 50_000
+        rate = recent_frame_rate(samples, float(t), frames)
+    assert rate == 10_000.0 and len(samples) <= 14
+    assert recent_frame_rate([(7.0, 10)], 7.0, 10) == 0.0  # no time has passed: no rate, not a division by 0
+
+
+def test_launch_status_lines_show_progress_and_eta(launched_run):
+    _, log, _ = launched_run
+    lines = [line for line in log.splitlines() if "/25,000 (" in line and " frames/s" in line]
+    assert lines, log[-3000:]
+    assert any(" | eta " in line and "actors " in line for line in lines), lines  # the learner's own parts too
 
 
 def test_plot_and_dashboard_name_what_is_missing(tmp_path):

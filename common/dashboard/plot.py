@@ -1,8 +1,9 @@
 """`usfnav plot RUN`: the per-goal training curves of a run as a PNG, from its metrics.jsonl.
 
 Laid out like the thesis's Figs. 4.2 and 4.3 (TensorBoard scalars per goal): one column per scene and a
-row each for episode length (with the optimal length from the same starts, dashed), episode reward and
-max value per episode, against training frames, smoothed over a window of episodes.
+row each for episode length (with the optimal length from the same starts, dashed), length / shortest path
+with the run's target ratio, episode reward and max value per episode, against training frames or minutes
+of training, smoothed over a window of episodes.
 """
 
 from __future__ import annotations
@@ -15,12 +16,31 @@ import numpy as np
 
 from common.run_folder import RunFolder
 
-ROWS = (("length", "episode length"), ("reward", "episode reward"), ("max_value", "max value per episode"))
+ROWS = (
+    ("length", "episode length"),
+    ("ratio", "length / shortest\n(own starts)"),
+    ("reward", "episode reward"),
+    ("max_value", "max value per episode"),
+)
+X_AXES = {"frames": "frames", "minutes": "minutes of training"}
+# every goal's mean length within 1.5x its shortest path: the convergence criterion of docs/results.md and
+# bench/time_to_learn.py, drawn for runs that set no target_ratio
+CONVERGED_RATIO = 1.5
+# metrics.jsonl gets a learner row every metrics_seconds (1 s) while a run trains, waiting for actors too: a
+# longer silence is the time between a run's end (or kill) and its --resume, which "minutes of training" leaves
+# out; a restart takes longer than this (imports, scenes, the network)
+PAUSE_SECONDS = 15.0
 
 
 def episode_rows(run: Path) -> list[dict]:
     """Every finished episode of a run (frames, version, wall, scene, goal, length, shortest, reward,
-    max_value), in the order they were logged."""
+    max_value, curriculum), in the order they were logged."""
+    return [row for row in metrics_rows(run) if row.get("kind") == "episode"]
+
+
+def metrics_rows(run: Path) -> list[dict]:
+    """Every row of a run's metrics.jsonl, in the order they were logged; a ValueError when it holds no
+    finished episode yet."""
     path = RunFolder(run).metrics
     if not path.is_file():
         raise ValueError(f"{path} does not exist: is {run} a run folder (usfnav train, learner or launch)?")
@@ -33,19 +53,42 @@ def episode_rows(run: Path) -> list[dict]:
                 if line.endswith("\n"):
                     raise ValueError(f"{path}:{number}: not a JSON line") from None
                 break  # the last line of a run that was killed while writing it
-            if row.get("kind") == "episode":
-                rows.append(row)
-    if not rows:
+            rows.append(row)
+    if not any(row.get("kind") == "episode" for row in rows):
         raise ValueError(f"{path} holds no finished episodes yet")
     return rows
 
 
-def read_episodes(run: Path) -> dict[str, dict[int, dict[str, np.ndarray]]]:
-    """scene -> goal -> column -> values, in the order the episodes finished."""
+def training_seconds(rows: list[dict], pause: float = PAUSE_SECONDS) -> list[float]:
+    """Each row's seconds of training since the run's first row, by its `wall` clock. A resumed run appends
+    to the same file: a silence of more than `pause` seconds between rows is the time between one
+    segment's end and the next one's start, and is left out, so the segments follow each other."""
+    order = sorted(range(len(rows)), key=lambda i: rows[i]["wall"])
+    seconds = [0.0] * len(rows)
+    first = previous = rows[order[0]]["wall"] if rows else 0.0
+    paused = 0.0
+    for i in order:
+        wall = rows[i]["wall"]
+        if wall - previous > pause:
+            paused += wall - previous
+        seconds[i] = wall - first - paused
+        previous = wall
+    return seconds
+
+
+def read_episodes(run: Path, pause: float = PAUSE_SECONDS) -> dict[str, dict[int, dict[str, np.ndarray]]]:
+    """scene -> goal -> column -> values, in the order the episodes finished; the columns are the episode's
+    fields, "minutes" of training when it finished, and "curriculum" (started near its goal)."""
+    rows = metrics_rows(run)
     columns: dict = collections.defaultdict(lambda: collections.defaultdict(lambda: collections.defaultdict(list)))
-    for row in episode_rows(run):
+    for row, seconds in zip(rows, training_seconds(rows, pause)):
+        if row.get("kind") != "episode":
+            continue
+        of_goal = columns[row["scene"]][row["goal"]]
         for key in ("frames", "length", "shortest", "reward", "max_value"):
-            columns[row["scene"]][row["goal"]][key].append(row[key])
+            of_goal[key].append(row[key])
+        of_goal["minutes"].append(seconds / 60)
+        of_goal["curriculum"].append(bool(row.get("curriculum", False)))  # older runs did not log it
     return {
         s: {g: {k: np.asarray(v, dtype=float) for k, v in cols.items()} for g, cols in goals.items()}
         for s, goals in columns.items()
@@ -60,38 +103,83 @@ def smooth(values: np.ndarray, window: int) -> np.ndarray:
     return (sums[index] - sums[lo]) / (index - lo)
 
 
-def plot_run(run: Path, out: Path | None = None, window: int = 20) -> Path:
+def run_description(run: Path) -> tuple[str | None, float, float]:
+    """The agent, its target_ratio (0: none) and the silence that ends a segment, from RUN/config.toml
+    (agent None: the folder has none)."""
+    from common.training.config import run_config  # imports torch: only for the figure, not for episode_rows
+
+    if not RunFolder(run).config.is_file():
+        return None, 0.0, PAUSE_SECONDS
+    config = run_config(None, run, True, {})
+    return config.agent, config.target_ratio, max(PAUSE_SECONDS, 5 * config.metrics_seconds)
+
+
+def curves_figure(run: Path, window: int = 20, x: str = "frames"):
+    """The figure `usfnav plot` saves, titled with the run folder's name and its agent (a matplotlib Figure that
+    the caller closes). `x`: "frames", or "minutes" of training (`training_seconds`)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
 
     if window < 1:
         raise ValueError(f"--smooth must be at least 1, got {window}")
-    episodes = read_episodes(run)
+    if x not in X_AXES:
+        raise ValueError(f"--x must be {' or '.join(X_AXES)}, got {x!r}")
+    agent, target_ratio, pause = run_description(run)
+    target, target_label = (
+        (target_ratio, f"target_ratio {target_ratio:g}x")
+        if target_ratio > 0
+        else (CONVERGED_RATIO, f"{CONVERGED_RATIO:g}x: the convergence criterion")
+    )
+    episodes = read_episodes(run, pause)
     scenes = sorted(episodes)
     fig, axes = plt.subplots(
-        len(ROWS), len(scenes), figsize=(max(6.0, 4.2 * len(scenes)), 8.5), squeeze=False, sharex="col"
+        len(ROWS), len(scenes), figsize=(max(6.0, 4.2 * len(scenes)), 11.0), squeeze=False, sharex="col"
     )
     for col, scene in enumerate(scenes):
         for g, (goal, cols) in enumerate(sorted(episodes[scene].items())):
             colour = f"C{g % 10}"
+            own = ~cols["curriculum"].astype(bool)  # as the stopping rule: only episodes from the run's own starts
             for row, (key, label) in enumerate(ROWS):
                 ax = axes[row, col]
-                ax.plot(cols["frames"], smooth(cols[key], window), color=colour, lw=1.3, label=f"goal {goal}")
+                if key == "ratio":
+                    if own.any():
+                        lengths = smooth(cols["length"][own], window)
+                        shortest = np.maximum(smooth(cols["shortest"][own], window), 1.0)
+                        ax.plot(cols[x][own], lengths / shortest, color=colour, lw=1.3)
+                else:
+                    ax.plot(cols[x], smooth(cols[key], window), color=colour, lw=1.3, label=f"goal {goal}")
                 if key == "length":
-                    ax.plot(cols["frames"], smooth(cols["shortest"], window), color=colour, lw=1.0, ls="--")
+                    ax.plot(cols[x], smooth(cols["shortest"], window), color=colour, lw=1.0, ls="--")
                 ax.set_ylabel(label if col == 0 else "")
+        ratio_axis = axes[[key for key, _ in ROWS].index("ratio"), col]
+        ratio_axis.axhline(target, color="black", lw=1.0, ls=":", label=target_label)
+        ratio_axis.set_yscale("log")
+        # 1x, 2x, 5x, 10x...: matplotlib's own labels of a log axis spanning under two decades read "6 x 10^1"
+        ratio_axis.yaxis.set_major_locator(LogLocator(subs=(1.0, 2.0, 5.0)))
+        ratio_axis.yaxis.set_major_formatter(FuncFormatter(lambda value, _: f"{value:g}x"))
+        ratio_axis.yaxis.set_minor_formatter(NullFormatter())
+        ratio_axis.legend(fontsize=7)
         axes[0, col].set_title(scene)
         axes[0, col].set_yscale("log")
-        axes[-1, col].set_xlabel("frames")
+        axes[-1, col].set_xlabel(X_AXES[x])
         axes[0, col].legend(fontsize=7, ncol=2)
     fig.suptitle(
-        f"{Path(run).resolve().name}: per-goal training curves\n(mean of the last {window} episodes; dashed: optimal "
-        "length from the same starts)",
+        f"run {Path(run).resolve().name}, agent {agent or 'unknown (no config.toml)'}: per-goal training curves\n"
+        f"(mean of the last {window} episodes; dashed: optimal length from the same starts)",
         fontsize=10,
     )
     fig.tight_layout()
+    return fig
+
+
+def plot_run(run: Path, out: Path | None = None, window: int = 20, x: str = "frames") -> Path:
+    """`curves_figure` as a PNG at `out` (default RUN/curves.png)."""
+    import matplotlib.pyplot as plt
+
+    fig = curves_figure(run, window, x)
     out = Path(out) if out else Path(run) / "curves.png"
     fig.savefig(out, dpi=110)
     plt.close(fig)
