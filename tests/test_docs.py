@@ -1,0 +1,287 @@
+"""The documentation's command lines and file names against the code: every `usfnav ...` line in README.md,
+docs/*.md and deploy/README.md parses with the real `usfnav` parser (parsed only, never run), its `--set` keys
+are config keys, and the configs and benchmarks it names exist."""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import functools
+import io
+import re
+import shlex
+from pathlib import Path
+
+import pytest
+
+from common.training.config import FIELDS
+from deploy.cli import build_parser
+
+ROOT = Path(__file__).resolve().parent.parent
+PAGES = sorted([ROOT / "README.md", ROOT / "deploy" / "README.md", *(ROOT / "docs").glob("*.md")])
+# where a command starts: the installed entry point or the module behind it
+COMMAND_START = re.compile(r"(?:^|[\s`\"'(])(?:usfnav|python3? -m deploy\.cli)\s+-{0,2}[a-z]")
+FENCE = re.compile(r"^\s*(```|~~~)")
+INLINE_CODE = re.compile(r"(?<!`)`([^`\n]+(?:\n[^`\n]+)*?)`(?!`)")
+# a placeholder of usage syntax or of a recipe: DIR, CKPT..., <run>, $RUN, "${OUT}", ...; my-agent is the
+# agent docs/agents.md shows how to add
+PLACEHOLDER = re.compile(r"^(?:[A-Z][A-Z0-9_]*(?:\.\.\.)?|<[^>]+>|.*\$.*|\.\.\.|my-agent)$")
+# what a code span in prose may leave out: the required options of the command it names, an option's value
+INCOMPLETE = ("the following arguments are required", "expected one argument", "one of the arguments")
+ENV_ASSIGNMENT = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*=")
+SHELL_OPERATORS = {"|", "||", "&&", ";", "&", "(", ")", "|&"}
+REDIRECTIONS = {">", ">>", ">&", "<", "&>", "&>>"}
+# a file of the tree a page names: deploy/configs/*.toml, bench/*.py, any module, test, doc or figure; paths
+# under a placeholder (DIR/learner/zenoh.json5) or with a glob are not the tree's
+MENTIONED_FILE = re.compile(
+    r"(?<![\w/.$-])((?:common|actor|learner|deploy|bench|tests|docs|\.ci)/[\w/.-]+\.(?:py|toml|json5|yaml|md|sh|png|txt))"
+    r"(?![\w*{])"
+)
+MENTIONED_TEST = re.compile(r"tests/(test_\w+\.py)::(\w+)")
+
+
+@dataclasses.dataclass(frozen=True)
+class DocCommand:
+    page: Path
+    line: int
+    text: str
+    argv: tuple[str, ...]
+    inline: bool  # a code span in prose, which may name a command without its required options
+
+    def where(self) -> str:
+        return f"{self.page.relative_to(ROOT)}:{self.line}: {self.text!r}"
+
+
+def _fenced_lines(text: str) -> tuple[list[tuple[int, str]], list[tuple[int, str]]]:
+    """(line number, text) of the lines inside fenced code blocks, continuations joined, and of the rest."""
+    code: list[tuple[int, str]] = []
+    prose: list[tuple[int, str]] = []
+    in_fence = False
+    pending: tuple[int, str] | None = None
+    for number, line in enumerate(text.splitlines(), start=1):
+        if FENCE.match(line):
+            in_fence = not in_fence
+            prose.append((number, ""))
+            continue
+        if not in_fence:
+            prose.append((number, line))
+            continue
+        if pending is not None:
+            line = pending[1] + " " + line.strip()
+            number = pending[0]
+        if line.rstrip().endswith("\\"):
+            pending = (number, line.rstrip()[:-1])
+            continue
+        pending = None
+        code.append((number, re.sub(r"^\s*\$\s+", "", line)))
+    return code, prose
+
+
+def _inline_spans(prose: list[tuple[int, str]]) -> list[tuple[int, str]]:
+    """Code spans of the prose (a span may wrap over lines within a paragraph), with their first line."""
+    text = "\n".join(line for _, line in prose)
+    starts = [0]
+    for _, line in prose:
+        starts.append(starts[-1] + len(line) + 1)
+    spans = []
+    for match in INLINE_CODE.finditer(text):
+        line = prose[sum(1 for s in starts[1:] if s <= match.start())][0]
+        spans.append((line, " ".join(match.group(1).split())))
+    return spans
+
+
+def _expand_usage(text: str) -> list[str]:
+    """Concrete lines from usage syntax: `[A \\| B]` gives one line per alternative, other brackets drop,
+    `{a,b}` and `a\\|b` take their first alternative."""
+    text = text.replace("\\|", "|")
+    text = re.sub(r"\{([^{},\s]+),[^{}\s]*\}", r"\1", text)
+    group = re.search(r"\[([^\[\]]*)\]", text)
+    if group is None:
+        return [re.sub(r"(?<=\S)\|\S+", "", text)]
+    alternatives = re.split(r"\s\|\s", group.group(1)) if re.search(r"\s\|\s", group.group(1)) else [group.group(1)]
+    lines = []
+    for alternative in alternatives:
+        lines.extend(_expand_usage(text[: group.start()] + alternative + text[group.end() :]))
+    return lines
+
+
+def _commands(text: str) -> list[list[str]]:
+    """The argument lists after `usfnav` in one line of shell: pipes, && chains, env prefixes and `time` apart."""
+    text = re.sub(r"<[^<>\s]+>", "PLACEHOLDER", text)
+    lexer = shlex.shlex(text, posix=True, punctuation_chars=True)
+    lexer.whitespace_split = True
+    try:
+        tokens = list(lexer)
+    except ValueError:  # an unclosed quote: prose that only mentions a command
+        tokens = text.split()
+    segments: list[list[str]] = [[]]
+    redirected = False
+    for token in tokens:
+        if redirected:  # the file or descriptor a redirection names
+            redirected = False
+        elif token in REDIRECTIONS:
+            redirected = True
+            if segments[-1] and segments[-1][-1].isdigit():
+                segments[-1].pop()
+        elif token in SHELL_OPERATORS:
+            segments.append([])
+        else:
+            segments[-1].append(token)
+    commands = []
+    for segment in segments:
+        for start, token in enumerate(segment):
+            if token == "usfnav" or (token == "deploy.cli" and segment[start - 1 : start] == ["-m"]):
+                commands.append(segment[start + 1 :])
+                break
+            if not (ENV_ASSIGNMENT.match(token) or token in ("time", "exec", "python", "python3", "-m")):
+                break
+    return commands
+
+
+def doc_commands() -> list[DocCommand]:
+    found = []
+    for page in PAGES:
+        code, prose = _fenced_lines(page.read_text())
+        candidates = [(line, text, False) for line, text in code]
+        candidates += [(line, text, True) for line, text in _inline_spans(prose)]
+        for line, text, inline in candidates:
+            if not COMMAND_START.search(" " + text):
+                continue
+            for variant in _expand_usage(text):
+                for argv in _commands(variant):
+                    found.append(DocCommand(page, line, text, tuple(argv), inline))
+    return found
+
+
+@functools.cache
+def usfnav_parser():
+    """The parser of the `usfnav` command, built once: parsing leaves it as it was."""
+    return build_parser()
+
+
+def _subcommand_parsers(parser) -> dict | None:
+    for action in parser._actions:
+        if action.choices is not None and action.nargs == "A...":
+            return action.choices
+    return None
+
+
+def _final_parser(argv: list[str]):
+    """The parser of the innermost subcommand `argv` names, and the problem if it names an unknown one."""
+    parser = usfnav_parser()
+    for token in argv:
+        choices = _subcommand_parsers(parser)
+        if choices is None:
+            break
+        if token.startswith("-"):
+            continue
+        if token not in choices:
+            return parser, f"unknown subcommand {token!r} (known: {', '.join(choices)})"
+        parser = choices[token]
+    return parser, None
+
+
+def _placeholder_value(action) -> str | None:
+    """A value the option accepts, for a placeholder in its place."""
+    if action.choices:
+        return str(next(iter(action.choices)))
+    if action.type is int:
+        return "1"
+    if action.type is float:
+        return "1.0"
+    if getattr(action.type, "__name__", "") == "_size":
+        return "300x400"
+    return None
+
+
+def check_command(argv: list[str], inline: bool) -> str | None:
+    """What is wrong with `usfnav ARGV` as the real parser reads it, or None."""
+    parser, problem = _final_parser(argv)
+    if problem:
+        return problem
+    options = parser._option_string_actions
+    concrete = []
+    for index, token in enumerate(argv):
+        flag = token.split("=", 1)[0]
+        if flag.startswith("-") and not re.fullmatch(r"-\d.*", flag):
+            if flag not in options:
+                return f"unknown option {flag} (known: {', '.join(sorted(options))})"
+        previous = options.get(argv[index - 1]) if index else None
+        takes_value = previous is not None and previous.nargs is None
+        if takes_value and PLACEHOLDER.match(token):
+            token = _placeholder_value(previous) or token
+        elif token in ("...", "…"):  # "and so on" in usage syntax
+            continue
+        concrete.append(token)
+    for index, token in enumerate(concrete[:-1]):
+        if token == "--set" and not PLACEHOLDER.match(concrete[index + 1]):
+            key = concrete[index + 1].split("=", 1)[0]
+            if key not in FIELDS:
+                return f"--set {key}: not a config key (common/training/config.py)"
+    errors = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(errors), contextlib.redirect_stdout(io.StringIO()):
+            usfnav_parser().parse_args(concrete)
+    except SystemExit as exit_:
+        message = errors.getvalue().strip().splitlines()[-1:] or [f"exit {exit_.code}"]
+        if exit_.code == 0:  # --help
+            return None
+        if inline and any(words in message[0] for words in INCOMPLETE):
+            return None
+        return message[0]
+    return None
+
+
+DOC_COMMANDS = doc_commands()
+
+
+def test_the_pages_hold_usfnav_command_lines_to_check():
+    assert len(DOC_COMMANDS) > 100
+    assert {c.page.name for c in DOC_COMMANDS} >= {"README.md", "agents.md", "results.md", "evaluation.md"}
+
+
+@pytest.mark.parametrize("command", DOC_COMMANDS, ids=lambda c: f"{c.page.relative_to(ROOT)}:{c.line}")
+def test_every_documented_command_line_parses(command: DocCommand):
+    problem = check_command(list(command.argv), command.inline)
+    assert problem is None, f"{command.where()}: {problem}"
+
+
+@pytest.mark.parametrize("page", PAGES, ids=lambda p: str(p.relative_to(ROOT)))
+def test_every_file_and_test_a_page_names_exists(page: Path):
+    missing = []
+    for number, line in enumerate(page.read_text().splitlines(), start=1):
+        for name in MENTIONED_FILE.findall(line):
+            if not ((ROOT / name).exists() or (page.parent / name).exists() or re.search(r"[A-Z]{3,}", name)):
+                missing.append(f"{page.relative_to(ROOT)}:{number}: {name}")
+        for module, test in MENTIONED_TEST.findall(line):
+            if not re.search(rf"def {test}\(", (ROOT / "tests" / module).read_text()):
+                missing.append(f"{page.relative_to(ROOT)}:{number}: tests/{module}::{test}")
+    assert not missing, "named but not in the tree:\n" + "\n".join(missing)
+
+
+@pytest.mark.parametrize(
+    "line, inline, problem",
+    [
+        ("usfnav trian --agent zhu --scenes s", False, "unknown subcommand 'trian'"),
+        ("usfnav train --agent zhu --scenes s --envs 16", False, "unknown option --envs"),
+        ("usfnav train --agent zhu --scenes s --set actor_env=16", False, "--set actor_env: not a config key"),
+        ("usfnav train --agent nobody --scenes s", False, "invalid choice: 'nobody'"),
+        ("usfnav train --agent zhu", False, "the following arguments are required: --scenes"),
+    ],
+)
+def test_a_broken_command_line_is_reported(line: str, inline: bool, problem: str):
+    (argv,) = _commands(line)
+    assert problem in (check_command(argv, inline) or "")
+
+
+def test_usage_syntax_shell_chains_and_placeholders_become_commands():
+    lines = _expand_usage("usfnav train --agent NAME --scenes DIR [--frames F \\| --minutes M] [--out RUN]")
+    assert [_commands(line) for line in lines] == [
+        [["train", "--agent", "NAME", "--scenes", "DIR", "--frames", "F", "--out", "RUN"]],
+        [["train", "--agent", "NAME", "--scenes", "DIR", "--minutes", "M", "--out", "RUN"]],
+    ]
+    assert _commands("MUJOCO_GL=egl usfnav demo --out <run> 2>&1 | tee log && usfnav plot x") == [
+        ["demo", "--out", "PLACEHOLDER"],
+        ["plot", "x"],
+    ]
+    assert all(check_command(argv, inline=False) is None for line in lines for argv in _commands(line))
