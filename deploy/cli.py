@@ -627,7 +627,7 @@ def build_parser() -> argparse.ArgumentParser:
         func=cmd_secure_add_actor,
     )
     add.add_argument("dir", metavar="DIR", help="the folder of usfnav secure init")
-    add.add_argument("name", metavar="NAME", help="the actor's name (1 to 64 of A-Z a-z 0-9 . _ -)")
+    add.add_argument("name", metavar="NAME", help="the actor's name (1 to 64 of A-Z a-z 0-9 _ -)")
     add.add_argument("--days", type=int, default=365, help="how long the certificate is valid")
     add_relay = _command(
         secure_sub,

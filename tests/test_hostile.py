@@ -1,5 +1,5 @@
 """Hostile and buggy clients against a real learner and a real actor on loopback: one regression test per
-defect the reliability issue found (each ended the run or ruined the model before), and a seeded fuzz of
+defect in docs/reliability.md's table (each ended the run or ruined the model before), and a seeded fuzz of
 thousands of mutated messages of every type. docs/reliability.md lists the defects."""
 
 from __future__ import annotations

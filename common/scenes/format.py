@@ -21,7 +21,7 @@ from common.logs import one_line
 ROTATIONS = (0, 90, 180, 270)
 NUM_ACTIONS = 4  # 0 forward, 1 rotate right, 2 rotate left, 3 backward
 ACTION_NAMES = ("MoveForward", "RotateRight", "RotateLeft", "MoveBackward")
-# Some public dumps mark unreachable pairs with 1000 instead of -1 (reference-code-notes 1.3).
+# Some public dumps mark unreachable pairs with 1000 instead of -1.
 UNREACHABLE_CODES = (-1, 1000)
 
 # Training goals the reference code ran with (docs/scenes.md); used for real dumps, which carry none.
