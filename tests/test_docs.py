@@ -1,6 +1,7 @@
-"""The documentation's command lines and file names against the code: every `usfnav ...` line in README.md,
-docs/*.md and deploy/README.md parses with the real `usfnav` parser (parsed only, never run), its `--set` keys
-are config keys, and the configs and benchmarks it names exist."""
+"""The documentation against the code. Every `usfnav ...` command line in README.md, docs/*.md, deploy/README.md
+and docs/results/reproduce.sh (fenced or in a code span) parses with the real parser of deploy/cli.py, parsed
+only, never run; its `--set` keys are config keys; every `python bench/NAME.py` line uses options the script
+has; and every config, benchmark, module, figure and test a page names exists."""
 
 from __future__ import annotations
 
@@ -19,6 +20,8 @@ from deploy.cli import build_parser
 
 ROOT = Path(__file__).resolve().parent.parent
 PAGES = sorted([ROOT / "README.md", ROOT / "deploy" / "README.md", *(ROOT / "docs").glob("*.md")])
+# scripts the pages point to for reproducing their figures: every line is a command line
+SCRIPTS = [ROOT / "docs" / "results" / "reproduce.sh"]
 # where a command starts: the installed entry point or the module behind it
 COMMAND_START = re.compile(r"(?:^|[\s`\"'(])(?:usfnav|python3? -m deploy\.cli)\s+-{0,2}[a-z]")
 FENCE = re.compile(r"^\s*(```|~~~)")
@@ -29,8 +32,9 @@ PLACEHOLDER = re.compile(r"^(?:[A-Z][A-Z0-9_]*(?:\.\.\.)?|<[^>]+>|.*\$.*|\.\.\.|
 # what a code span in prose may leave out: the required options of the command it names, an option's value
 INCOMPLETE = ("the following arguments are required", "expected one argument", "one of the arguments")
 ENV_ASSIGNMENT = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*=")
-SHELL_OPERATORS = {"|", "||", "&&", ";", "&", "(", ")", "|&"}
-REDIRECTIONS = {">", ">>", ">&", "<", "&>", "&>>"}
+SHELL_OPERATORS = {"|", "||", "&&", ";", "&", "(", ")", "|&", "{", "}"}
+# a redirection and its target: > log, 2>&1, >> "$out.log"
+REDIRECTION = re.compile(r"(?<!\S)\d?(?:>>?|&>>?|<)(?:&\d+|\s*\S+)")
 # a file of the tree a page names: deploy/configs/*.toml, bench/*.py, any module, test, doc or figure; paths
 # under a placeholder (DIR/learner/zenoh.json5) or with a glob are not the tree's
 MENTIONED_FILE = re.compile(
@@ -49,7 +53,11 @@ class DocCommand:
     inline: bool  # a code span in prose, which may name a command without its required options
 
     def where(self) -> str:
-        return f"{self.page.relative_to(ROOT)}:{self.line}: {self.text!r}"
+        return f"{_shown(self.page)}:{self.line}: {self.text!r}"
+
+
+def _shown(page: Path) -> str:
+    return str(page.relative_to(ROOT)) if page.is_relative_to(ROOT) else str(page)
 
 
 def _fenced_lines(text: str) -> tuple[list[tuple[int, str]], list[tuple[int, str]]]:
@@ -70,7 +78,7 @@ def _fenced_lines(text: str) -> tuple[list[tuple[int, str]], list[tuple[int, str
             line = pending[1] + " " + line.strip()
             number = pending[0]
         if line.rstrip().endswith("\\"):
-            pending = (number, line.rstrip()[:-1])
+            pending = (number, line.rstrip()[:-1].rstrip())
             continue
         pending = None
         code.append((number, re.sub(r"^\s*\$\s+", "", line)))
@@ -105,9 +113,9 @@ def _expand_usage(text: str) -> list[str]:
     return lines
 
 
-def _commands(text: str) -> list[list[str]]:
-    """The argument lists after `usfnav` in one line of shell: pipes, && chains, env prefixes and `time` apart."""
-    text = re.sub(r"<[^<>\s]+>", "PLACEHOLDER", text)
+def _segments(text: str) -> list[list[str]]:
+    """The simple commands of one line of shell, as tokens: apart at pipes and && chains, redirections left out."""
+    text = REDIRECTION.sub(" ", re.sub(r"<[^<>\s]+>", "PLACEHOLDER", text))
     lexer = shlex.shlex(text, posix=True, punctuation_chars=True)
     lexer.whitespace_split = True
     try:
@@ -115,20 +123,18 @@ def _commands(text: str) -> list[list[str]]:
     except ValueError:  # an unclosed quote: prose that only mentions a command
         tokens = text.split()
     segments: list[list[str]] = [[]]
-    redirected = False
     for token in tokens:
-        if redirected:  # the file or descriptor a redirection names
-            redirected = False
-        elif token in REDIRECTIONS:
-            redirected = True
-            if segments[-1] and segments[-1][-1].isdigit():
-                segments[-1].pop()
-        elif token in SHELL_OPERATORS:
+        if token in SHELL_OPERATORS:
             segments.append([])
         else:
             segments[-1].append(token)
+    return segments
+
+
+def _commands(text: str) -> list[list[str]]:
+    """The argument lists after `usfnav` in one line of shell: env prefixes and `time` apart."""
     commands = []
-    for segment in segments:
+    for segment in _segments(text):
         for start, token in enumerate(segment):
             if token == "usfnav" or (token == "deploy.cli" and segment[start - 1 : start] == ["-m"]):
                 commands.append(segment[start + 1 :])
@@ -138,19 +144,53 @@ def _commands(text: str) -> list[list[str]]:
     return commands
 
 
-def doc_commands() -> list[DocCommand]:
+def doc_commands(pages: list[Path]) -> list[DocCommand]:
     found = []
-    for page in PAGES:
-        code, prose = _fenced_lines(page.read_text())
-        candidates = [(line, text, False) for line, text in code]
-        candidates += [(line, text, True) for line, text in _inline_spans(prose)]
-        for line, text, inline in candidates:
+    for page in pages:
+        for line, text, inline in _code(page):
             if not COMMAND_START.search(" " + text):
                 continue
             for variant in _expand_usage(text):
                 for argv in _commands(variant):
                     found.append(DocCommand(page, line, text, tuple(argv), inline))
     return found
+
+
+def _code(page: Path) -> list[tuple[int, str, bool]]:
+    """Every fenced line and code span of a page, or every line of a script, with its line number and
+    whether it is a code span in prose."""
+    if page.suffix == ".sh":  # the whole file is code; `sh -c '...'` bodies are read as commands too
+        code, _ = _fenced_lines("```\n" + page.read_text())
+        return [(line - 1, text.replace("'", " "), False) for line, text in code]
+    code, prose = _fenced_lines(page.read_text())
+    return [(line, text, False) for line, text in code] + [(line, text, True) for line, text in _inline_spans(prose)]
+
+
+def bench_commands(pages: list[Path]) -> list[tuple[Path, int, str, str, list[str]]]:
+    """(page, line, text, script, its options) of every `python bench/NAME.py ...` the pages show."""
+    found = []
+    for page in pages:
+        for line, text, _ in _code(page):
+            if "bench/" not in text:
+                continue
+            for segment in _segments(text):
+                for index, token in enumerate(segment):
+                    if re.fullmatch(r"bench/\w+\.py", token):
+                        options = [t.split("=", 1)[0] for t in segment[index + 1 :] if t.startswith("--")]
+                        found.append((page, line, text, token, options))
+    return found
+
+
+def bench_options(script: str) -> set[str]:
+    """The options a bench script declares, with those of the bench modules it builds its parser from."""
+    source = (ROOT / script).read_text()
+    for module in re.findall(r"^from (\w+) import", source, flags=re.MULTILINE):
+        if (ROOT / "bench" / f"{module}.py").exists():
+            source += (ROOT / "bench" / f"{module}.py").read_text()
+    options = set(re.findall(r'"(--[a-z][a-z0-9-]*)"', source)) | {"--help"}
+    if "BooleanOptionalAction" in source:
+        options |= {"--no-" + option[2:] for option in options}
+    return options
 
 
 @functools.cache
@@ -214,8 +254,8 @@ def check_command(argv: list[str], inline: bool) -> str | None:
             continue
         concrete.append(token)
     for index, token in enumerate(concrete[:-1]):
-        if token == "--set" and not PLACEHOLDER.match(concrete[index + 1]):
-            key = concrete[index + 1].split("=", 1)[0]
+        key = concrete[index + 1].split("=", 1)[0]
+        if token == "--set" and not PLACEHOLDER.match(key):
             if key not in FIELDS:
                 return f"--set {key}: not a config key (common/training/config.py)"
     errors = io.StringIO()
@@ -232,31 +272,83 @@ def check_command(argv: list[str], inline: bool) -> str | None:
     return None
 
 
-DOC_COMMANDS = doc_commands()
+def wrong_bench_options(pages: list[Path]) -> list[str]:
+    wrong = []
+    for page, line, text, script, options in bench_commands(pages):
+        if (ROOT / script).exists():  # else missing_names reports it
+            unknown = sorted(set(options) - bench_options(script))
+            if unknown:
+                wrong.append(f"{_shown(page)}:{line}: {text!r}: {script} has no {', '.join(unknown)}")
+    return wrong
+
+
+def missing_names(page: Path) -> list[str]:
+    """The files and tests `page` names that the tree does not hold, each with its line."""
+    missing = []
+    for number, line in enumerate(page.read_text().splitlines(), start=1):
+        for name in MENTIONED_FILE.findall(line):
+            if not ((ROOT / name).exists() or (page.parent / name).exists() or re.search(r"[A-Z]{3,}", name)):
+                missing.append(f"{_shown(page)}:{number}: {name}")
+        for module, test in MENTIONED_TEST.findall(line):
+            test_file = ROOT / "tests" / module
+            if not (test_file.exists() and re.search(rf"def {test}\(", test_file.read_text())):
+                missing.append(f"{_shown(page)}:{number}: tests/{module}::{test}")
+    return missing
+
+
+DOC_COMMANDS = doc_commands(PAGES + SCRIPTS)
 
 
 def test_the_pages_hold_usfnav_command_lines_to_check():
     assert len(DOC_COMMANDS) > 100
-    assert {c.page.name for c in DOC_COMMANDS} >= {"README.md", "agents.md", "results.md", "evaluation.md"}
+    assert {c.page.name for c in DOC_COMMANDS} >= {"README.md", "agents.md", "results.md", "reproduce.sh"}
 
 
-@pytest.mark.parametrize("command", DOC_COMMANDS, ids=lambda c: f"{c.page.relative_to(ROOT)}:{c.line}")
+@pytest.mark.parametrize("command", DOC_COMMANDS, ids=lambda c: f"{_shown(c.page)}:{c.line}")
 def test_every_documented_command_line_parses(command: DocCommand):
     problem = check_command(list(command.argv), command.inline)
     assert problem is None, f"{command.where()}: {problem}"
 
 
-@pytest.mark.parametrize("page", PAGES, ids=lambda p: str(p.relative_to(ROOT)))
+def test_every_benchmark_command_line_uses_options_its_script_has():
+    assert len(bench_commands(PAGES + SCRIPTS)) > 20
+    wrong = wrong_bench_options(PAGES + SCRIPTS)
+    assert not wrong, "\n".join(wrong)
+
+
+@pytest.mark.parametrize("page", PAGES, ids=_shown)
 def test_every_file_and_test_a_page_names_exists(page: Path):
-    missing = []
-    for number, line in enumerate(page.read_text().splitlines(), start=1):
-        for name in MENTIONED_FILE.findall(line):
-            if not ((ROOT / name).exists() or (page.parent / name).exists() or re.search(r"[A-Z]{3,}", name)):
-                missing.append(f"{page.relative_to(ROOT)}:{number}: {name}")
-        for module, test in MENTIONED_TEST.findall(line):
-            if not re.search(rf"def {test}\(", (ROOT / "tests" / module).read_text()):
-                missing.append(f"{page.relative_to(ROOT)}:{number}: tests/{module}::{test}")
+    missing = missing_names(page)
     assert not missing, "named but not in the tree:\n" + "\n".join(missing)
+
+
+def test_a_page_with_broken_lines_fails_with_its_file_line_and_command(tmp_path):
+    page = tmp_path / "page.md"
+    page.write_text(
+        "Train with `usfnav train --agent zhu --scenes s --envs 16`.\n\n"
+        "```bash\n"
+        "MUJOCO_GL=egl usfnav launch --scenes s \\\n"
+        "    --set actor_env=16 | tee log\n"
+        "python bench/time_to_learn.py --scenes s --budget 3\n"
+        "```\n\n"
+        "See deploy/configs/gone.toml and `tests/test_cli.py::test_nothing`.\n"
+    )
+    problems = [f"{c.where()}: {check_command(list(c.argv), c.inline)}" for c in doc_commands([page])]
+    assert len(problems) == 2
+    assert problems[0] == (
+        f"{page}:4: 'MUJOCO_GL=egl usfnav launch --scenes s --set actor_env=16 | tee log': "
+        "--set actor_env: not a config key (common/training/config.py)"
+    )
+    assert problems[1].startswith(
+        f"{page}:1: 'usfnav train --agent zhu --scenes s --envs 16': unknown option --envs (known: --agent, "
+    )
+    assert wrong_bench_options([page]) == [
+        f"{page}:6: 'python bench/time_to_learn.py --scenes s --budget 3': bench/time_to_learn.py has no --budget"
+    ]
+    assert missing_names(page) == [
+        f"{page}:9: deploy/configs/gone.toml",
+        f"{page}:9: tests/test_cli.py::test_nothing",
+    ]
 
 
 @pytest.mark.parametrize(
