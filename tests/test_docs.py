@@ -167,7 +167,7 @@ def _code(page: Path) -> list[tuple[int, str, bool]]:
 
 
 def bench_commands(pages: list[Path]) -> list[tuple[Path, int, str, str, list[str]]]:
-    """(page, line, text, script, its options) of every `python bench/NAME.py ...` the pages show."""
+    """(page, line, text, script, its arguments) of every `python bench/NAME.py ...` the pages show."""
     found = []
     for page in pages:
         for line, text, _ in _code(page):
@@ -176,8 +176,7 @@ def bench_commands(pages: list[Path]) -> list[tuple[Path, int, str, str, list[st
             for segment in _segments(text):
                 for index, token in enumerate(segment):
                     if re.fullmatch(r"bench/\w+\.py", token):
-                        options = [t.split("=", 1)[0] for t in segment[index + 1 :] if t.startswith("--")]
-                        found.append((page, line, text, token, options))
+                        found.append((page, line, text, token, segment[index + 1 :]))
     return found
 
 
@@ -253,11 +252,9 @@ def check_command(argv: list[str], inline: bool) -> str | None:
         elif token in ("...", "…"):  # "and so on" in usage syntax
             continue
         concrete.append(token)
-    for index, token in enumerate(concrete[:-1]):
-        key = concrete[index + 1].split("=", 1)[0]
-        if token == "--set" and not PLACEHOLDER.match(key):
-            if key not in FIELDS:
-                return f"--set {key}: not a config key (common/training/config.py)"
+    for key in _override_keys(concrete):
+        if key not in FIELDS:
+            return f"--set {key}: not a config key (common/training/config.py)"
     errors = io.StringIO()
     try:
         with contextlib.redirect_stderr(errors), contextlib.redirect_stdout(io.StringIO()):
@@ -272,13 +269,25 @@ def check_command(argv: list[str], inline: bool) -> str | None:
     return None
 
 
+def _override_keys(argv: list[str]) -> list[str]:
+    """The config keys that `--set KEY=VALUE` and a study's `--point "KEY=VALUE,..."` name."""
+    keys = []
+    for option, value in zip(argv, argv[1:]):
+        if option in ("--set", "--point"):
+            keys += [item.split("=", 1)[0] for item in value.split(",") if "=" in item]
+    return [key for key in keys if not PLACEHOLDER.match(key)]
+
+
 def wrong_bench_options(pages: list[Path]) -> list[str]:
+    """Options a bench script does not have, and overrides of keys the config does not have."""
     wrong = []
-    for page, line, text, script, options in bench_commands(pages):
+    for page, line, text, script, argv in bench_commands(pages):
         if (ROOT / script).exists():  # else missing_names reports it
-            unknown = sorted(set(options) - bench_options(script))
+            options = {token.split("=", 1)[0] for token in argv if token.startswith("--")}
+            unknown = sorted(options - bench_options(script))
+            unknown += [f"config key {key}" for key in _override_keys(argv) if key not in FIELDS]
             if unknown:
-                wrong.append(f"{_shown(page)}:{line}: {text!r}: {script} has no {', '.join(unknown)}")
+                wrong.append(f"{_shown(page)}:{line}: {text!r}: {script}: unknown {', '.join(unknown)}")
     return wrong
 
 
@@ -329,7 +338,7 @@ def test_a_page_with_broken_lines_fails_with_its_file_line_and_command(tmp_path)
         "```bash\n"
         "MUJOCO_GL=egl usfnav launch --scenes s \\\n"
         "    --set actor_env=16 | tee log\n"
-        "python bench/time_to_learn.py --scenes s --budget 3\n"
+        "python bench/time_to_learn.py --scenes s --budget 3 --set dashbord=false\n"
         "```\n\n"
         "See deploy/configs/gone.toml and `tests/test_cli.py::test_nothing`.\n"
     )
@@ -343,7 +352,8 @@ def test_a_page_with_broken_lines_fails_with_its_file_line_and_command(tmp_path)
         f"{page}:1: 'usfnav train --agent zhu --scenes s --envs 16': unknown option --envs (known: --agent, "
     )
     assert wrong_bench_options([page]) == [
-        f"{page}:6: 'python bench/time_to_learn.py --scenes s --budget 3': bench/time_to_learn.py has no --budget"
+        f"{page}:6: 'python bench/time_to_learn.py --scenes s --budget 3 --set dashbord=false': "
+        "bench/time_to_learn.py: unknown --budget, config key dashbord"
     ]
     assert missing_names(page) == [
         f"{page}:9: deploy/configs/gone.toml",
