@@ -83,16 +83,32 @@ class RunFolder:
 
 def atomic_write(path: str | Path, write: Callable[[Path], Any]) -> Path:
     """`write(partial)` fills PATH.partial, which then replaces PATH in one rename: a crash mid-write leaves
-    the previous file (or none) under the real name, never half of one. A failed write leaves no partial."""
+    the previous file (or none) under the real name, never half of one. A failed write leaves no partial.
+
+    A power loss too: the partial's bytes reach the disk before the rename (else the file system may write the
+    rename first, and a power cut leaves an empty or short file under the real name), and the folder's entry
+    after it (else the rename itself may be lost). Two fsyncs per file are cheap for what is written this way,
+    checkpoints minutes apart and small JSON files, never a message."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     partial = path.with_name(path.name + ".partial")
     try:
         write(partial)
+        _fsync(partial)
         os.replace(partial, path)
     finally:
         partial.unlink(missing_ok=True)
+    _fsync(path.parent)
     return path
+
+
+def _fsync(path: Path) -> None:
+    """Flush a file's data, or a folder's entries, to the disk (a folder opens read-only, as a file can)."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
 
 
 def write_text_atomically(path: str | Path, text: str) -> Path:
