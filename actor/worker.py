@@ -51,6 +51,7 @@ from common.wire.messages import (
     Stats,
     Weights,
     Welcome,
+    decode_challenge,
     decode_finished,
     decode_weights,
     decode_welcome,
@@ -160,23 +161,33 @@ class Actor:
         return self.retry(attempt, f"connected, but no learner has announced a run yet{hidden}")
 
     def register(self, session: zenoh.Session, keys: Keys) -> Welcome:
-        """The learner's welcome. Mode and envs not given are the run's, which the learner fills in. A
-        welcome that fails its checks is ignored (another learner version, or a stranger's reply); an
-        error reply from the learner ends the actor with its reason."""
-        proof = prove(self.spec.identity, keys.run, self.name) if self.spec.identity else None
-        hello = Hello(self.name, self.mode or "", self.envs or 0, socket.gethostname(), os.getpid(), proof)
+        """The learner's welcome. Mode and envs not given are the run's, which the learner fills in. With
+        an identity, two hellos: the first asks for a nonce, the second proves the name by signing it. A
+        reply that fails its checks is ignored (another learner version, or a stranger's reply); an error
+        reply from the learner ends the actor with its reason."""
 
-        def attempt() -> Welcome | None:
-            for reply in session.get(keys.hello, payload=encode_hello(keys.run, hello), timeout=5.0):
+        def hello(proof: dict | None) -> Hello:
+            return Hello(self.name, self.mode or "", self.envs or 0, socket.gethostname(), os.getpid(), proof)
+
+        def ask(proof: dict | None, kind: str, decode: Callable[[bytes, str], T]) -> T | None:
+            for reply in session.get(keys.hello, payload=encode_hello(keys.run, hello(proof)), timeout=5.0):
                 if reply.ok is not None:
-                    welcome = self.received("welcome", decode_welcome, reply.ok.payload.to_bytes(), keys.run)
-                    if welcome is not None:
-                        return welcome
+                    answer = self.received(kind, decode, reply.ok.payload.to_bytes(), keys.run)
+                    if answer is not None:
+                        return answer
                     continue
                 why = one_line(reply.err.payload.to_bytes().decode(errors="replace"))
                 if why != "Timeout":
                     raise ValueError(f"the learner refused this actor: {why}")
             return None
+
+        def attempt() -> Welcome | None:
+            if not self.spec.identity:
+                return ask(None, "welcome", decode_welcome)
+            nonce = ask({}, "challenge", decode_challenge)
+            if nonce is None:
+                return None
+            return ask(prove(self.spec.identity, keys.run, self.name, nonce), "welcome", decode_welcome)
 
         welcome = self.retry(attempt, f"learner of run {keys.run} is not answering with a welcome it can use")
         self.welcomed_at = time.monotonic()

@@ -279,6 +279,19 @@ def cmd_secure_add_relay(args) -> int:
     return 0
 
 
+def cmd_secure_revoke(args) -> int:
+    """Revoke the certificate of actor or relay NAME in DIR: its serial number joins DIR/learner/revoked.crl.pem,
+    a revocation list signed by DIR's CA. A learner started with DIR/learner reads the list within seconds, also
+    while it runs: it refuses that certificate at every hello, and the updates and stats of an actor that
+    registered with it. Revoking twice changes nothing."""
+    from deploy.pki import revoke
+
+    path, newly = revoke(args.dir, args.name)
+    done = f"revoked {args.name}'s certificate in {path}" if newly else f"{args.name} was revoked already ({path})"
+    print(f"{done}: where the learner runs on another machine, copy this file into its folder (next to ca.pem)")
+    return 0
+
+
 def _names(text: str) -> list[str]:
     return [part.strip() for part in text.split(",") if part.strip()]
 
@@ -649,6 +662,17 @@ def build_parser() -> argparse.ArgumentParser:
         help="every IP or DNS name this host's actors dial to reach the relay (the certificate names them)",
     )
     add_relay.add_argument("--days", type=int, default=365, help="how long the certificate is valid")
+    revoke = _command(
+        secure_sub,
+        "revoke",
+        help="revoke an actor's or a relay's certificate: the learner refuses it from then on",
+        description=cmd_secure_revoke.__doc__ + " The TLS link of a revoked certificate still opens (Zenoh's TLS "
+        "reads no revocation list): it can still receive the weights. Where that matters, make a new CA "
+        "(docs/security.md).",
+        func=cmd_secure_revoke,
+    )
+    revoke.add_argument("dir", metavar="DIR", help="the folder of usfnav secure init")
+    revoke.add_argument("name", metavar="NAME", help="the actor or relay whose certificate to revoke")
 
     launch = _command(
         sub,

@@ -1,5 +1,6 @@
 """A private certificate authority for a secure multi-machine run: mutual TLS between the learner and its
-actors, and their relays (`usfnav secure init`, `usfnav secure add-actor` and `usfnav secure add-relay`).
+actors, and their relays (`usfnav secure init`, `usfnav secure add-actor` and `usfnav secure add-relay`), and
+the list of the certificates it revoked (`usfnav secure revoke`).
 
 The layout, so that each machine gets only its own folder:
 
@@ -7,6 +8,9 @@ The layout, so that each machine gets only its own folder:
     DIR/learner/{ca.pem,cert.pem,key.pem,zenoh.json5}
     DIR/actors/NAME/{ca.pem,cert.pem,key.pem,zenoh.json5}
     DIR/relays/NAME/{ca.pem,cert.pem,key.pem,zenoh.json5}   usfnav secure add-relay: one per actor host
+    DIR/learner/revoked.crl.pem           usfnav secure revoke: an X.509 CRL the CA signed, read by the learner
+
+An issued certificate is kept only in its identity folder: `revoke` reads its serial number there.
 
 Keys are ECDSA P-256 in PKCS#8, written 0600 and never printed. A certificate's common name is the
 learner's, the actor's or the relay's name: Zenoh's access control knows a TLS client by it. The learner's
@@ -29,6 +33,8 @@ from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
+from common.run_folder import atomic_write
+from common.wire.identity import REVOCATION_LIST, load_revocation_list
 from common.wire.keys import Keys, check_name
 
 CA_NAME = "usfnav-ca"
@@ -327,3 +333,42 @@ def add_relay(directory: str | Path, name: str, hosts: list[str], days: int = DE
     key, certificate = _issue(name, ca_key, ca_certificate, days, list(hosts))
     _write_identity(folder, key, certificate, _pem(ca_certificate), relay_zenoh_config())
     return folder
+
+
+def revoke(directory: str | Path, name: str) -> tuple[Path, bool]:
+    """Revoke the certificate in DIR/actors/NAME or DIR/relays/NAME: its serial number joins the CA's
+    revocation list, DIR/learner/revoked.crl.pem, which a learner given DIR/learner reads while it runs.
+    Returns the list and whether the certificate is newly revoked (a second revoke changes nothing)."""
+    directory = Path(directory)
+    ca_key, ca_certificate = _load_ca(directory)
+    _certificate_name(name, "actor or relay")
+    found = [
+        f / CERT_FILE for f in (directory / "actors" / name, directory / "relays" / name) if (f / CERT_FILE).exists()
+    ]
+    if not found:
+        raise ValueError(f"{directory} holds no actor or relay named {name} (no actors/{name} or relays/{name})")
+    try:
+        serial = x509.load_pem_x509_certificate(found[0].read_bytes()).serial_number
+    except ValueError:
+        raise ValueError(f"{found[0]}: not a readable certificate") from None
+    path = directory / "learner" / REVOCATION_LIST
+    listed = load_revocation_list(path, ca_certificate)
+    entries = list(listed) if listed is not None else []
+    if serial in {entry.serial_number for entry in entries}:
+        return path, False
+    now = datetime.datetime.now(datetime.UTC)
+    builder = (
+        x509.CertificateRevocationListBuilder()
+        .issuer_name(ca_certificate.subject)
+        .last_update(now)
+        # the CA's own end: the learner reads the list whenever it changes, so it never needs to expire sooner
+        .next_update(max(ca_certificate.not_valid_after_utc, now + datetime.timedelta(days=1)))
+    )
+    for entry in entries:
+        builder = builder.add_revoked_certificate(entry)
+    builder = builder.add_revoked_certificate(
+        x509.RevokedCertificateBuilder().serial_number(serial).revocation_date(now).build()
+    )
+    crl = builder.sign(ca_key, hashes.SHA256())
+    atomic_write(path, lambda partial: partial.write_bytes(crl.public_bytes(serialization.Encoding.PEM)))
+    return path, True

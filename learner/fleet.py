@@ -56,6 +56,8 @@ class ActorRecord:
         self.frames_per_second = 0.0
         self.lags: collections.deque[int] = collections.deque(maxlen=LAG_WINDOW)
         self.token = ""  # the secret of its latest registration, which its updates and stats must carry
+        self.serial: int | None = None  # the secure profile: the certificate its latest registration proved
+        self.revoked = False  # that certificate was revoked since: its token no longer admits anything
         self.consumed = 0  # updates the learner took off its queue since this registration (credit)
         self.owed = 0  # updates dropped at a full queue, whose credit comes back when the queue has room
         self.logged = 0  # rejections logged
@@ -114,11 +116,12 @@ class Fleet:
         self.frames_claimed = 0
 
     # --- joining and leaving ---------------------------------------------------------------------
-    def register(self, hello: Hello) -> tuple[int, Hello, str]:
+    def register(self, hello: Hello, serial: int | None = None) -> tuple[int, Hello, str]:
         """The actor's index (kept when it registers again within RECORD_EXPIRY_SECONDS, so it keeps its
         share of the tasks), its hello with the run's mode and envs filled in, and this registration's
         token: only the querier receives the welcome, so only it can send updates under the name from now
-        on. Credit counts afresh from each registration. A ProtocolError when MAX_ACTORS actors are alive."""
+        on. Credit counts afresh from each registration. `serial`: the certificate the hello proved (the
+        secure profile), for `revoke`. A ProtocolError when MAX_ACTORS actors are alive."""
         hello = Hello(
             hello.actor, hello.mode or self.default_mode, hello.envs or self.default_envs, hello.host, hello.pid
         )
@@ -133,7 +136,18 @@ class Fleet:
             record.burst_frames = hello.envs * self.t_max * (self.in_flight + 1)  # a few updates' worth
             record.consumed, record.owed, record.last_seen, record.stats_frames = 0, 0, time.time(), None
             record.token = secrets.token_hex(16)
+            record.serial, record.revoked = serial, False
             return record.index, hello, record.token
+
+    def revoke(self, serials: frozenset[int]) -> list[str]:
+        """The actors whose registration proved a certificate among `serials`, newly revoked: from now on
+        their updates and stats are refused, whatever token they carry, until they register again (which a
+        revoked certificate cannot)."""
+        with self.lock:
+            revoked = [name for name, r in self.actors.items() if not r.revoked and r.serial in serials]
+            for name in revoked:
+                self.actors[name].revoked = True
+            return revoked
 
     def _evict_one(self) -> bool:
         """Forget the actor that left longest ago, if any has left."""
@@ -207,6 +221,8 @@ class Fleet:
         record = self.actors.get(actor)
         if record is None:
             raise ProtocolError(f"actor {shown(actor)} never registered with this learner")
+        if record.revoked:
+            raise ProtocolError(f"actor {actor}'s certificate is revoked (usfnav secure revoke)")
         if not hmac.compare_digest(token.encode(), record.token.encode()):
             raise ProtocolError(f"not the token of actor {actor}'s registration (another sender, or an older one)")
         return record
@@ -286,6 +302,8 @@ class Fleet:
             self.rejected[kind] += 1
             self.rejections.append({"sender": sender, "kind": kind, "reason": why, "time": time.time()})
             if record is not None:
+                if record.revoked and kind != "hello":
+                    return None  # its revocation was logged once: what it sends after is counted only
                 record.logged += 1
                 return sender if record.logged <= REJECTIONS_LOGGED_PER_SENDER else None
             self.unregistered_logged += 1

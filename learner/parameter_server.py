@@ -54,7 +54,7 @@ from common.scenes.format import load_scene, scene_paths
 from common.training.config import GRADIENTS, ROLLOUTS, LearnerSpec, training_tasks
 from common.training.rollout import Rollout, Update, input_table
 from common.training.state import TrainingState
-from common.wire.identity import load_ca, verify
+from common.wire.identity import IdentityError, Nonces, RevocationList, is_nonce_request, load_ca, verify
 from common.wire.keys import Keys
 from common.wire.messages import (
     MAX_HELLO_BYTES,
@@ -73,6 +73,7 @@ from common.wire.messages import (
     decode_hello,
     decode_rollout,
     decode_stats,
+    encode_challenge,
     encode_finished,
     encode_status,
     encode_weights,
@@ -84,6 +85,7 @@ from learner.gradient_sum import GradientSum
 
 STATS_QUEUE_BYTES = 64 * 1024 * 1024
 EXPIRY_CHECK_SECONDS = 10.0
+REVOCATION_CHECK_SECONDS = 2.0  # how soon a certificate revoked while the learner runs stops its actor's updates
 # Versions are reserved in blocks, persisted before they are used: a learner resumed after a kill -9 starts
 # above every version the killed one can have published, so no version ever names two different weights.
 VERSION_BLOCK = 10_000
@@ -165,8 +167,11 @@ class ParameterServer(TrainingState):
         self.listen = list(spec.listen)
         self.zenoh_base = spec.zenoh_config
         self.scene_files = scene_files
-        # the secure profile: a hello must prove its name with a certificate this CA signed
+        # the secure profile: a hello must prove its name with a certificate this CA signed and did not revoke,
+        # signing a nonce from this learner
         self.identity_ca = load_ca(spec.identity_ca) if spec.identity_ca else None
+        self.revocations = RevocationList(self.identity_ca, spec.identity_ca) if self.identity_ca else None
+        self.nonces = Nonces()
         self.incarnation = secrets.token_hex(6)  # a restarted learner is a new incarnation: older updates are stale
         self.model = ModelSpec(self.net)
         table_env = VectorNavigationEnv(
@@ -256,13 +261,26 @@ class ParameterServer(TrainingState):
         if size > self.size_limits["hello"]:
             raise ProtocolError(f"oversized: {size:,} bytes, the limit for hello is {self.size_limits['hello']:,}")
         hello = decode_hello(query.payload.to_bytes() if query.payload is not None else b"", self.keys.run)
-        query.reply(key, encode_welcome(self.keys.run, self.welcome(hello)))
+        if is_nonce_request(hello.proof):  # the first of a secure actor's two hellos
+            query.reply(key, encode_challenge(self.keys.run, self.nonces.issue()))
+            return
+        try:
+            welcome = self.welcome(hello)
+        except IdentityError as exc:  # logged under the name it claims: a revoked actor's refusal shows as its own
+            self.reject("hello", key, exc, sender=hello.actor)
+            query.reply_err(reason(exc).encode())
+            return
+        query.reply(key, encode_welcome(self.keys.run, welcome))
 
     # --- registration ----------------------------------------------------------------------------
     def welcome(self, hello: Hello) -> Welcome:
+        serial = None
         if self.identity_ca is not None:
-            verify(hello.proof, self.identity_ca, self.keys.run, hello.actor)
-        index, hello, token = self.fleet.register(hello)
+            self.check_revocations()  # at each hello too: a certificate revoked a moment ago is refused at once
+            serial = verify(
+                hello.proof, self.identity_ca, self.keys.run, hello.actor, self.nonces, self.revocations.serials
+            )
+        index, hello, token = self.fleet.register(hello, serial)
         telemetry = self.telemetry
         dashboard = None
         if telemetry is not None and telemetry.url:
@@ -281,8 +299,23 @@ class ParameterServer(TrainingState):
             token=token,
         )
 
-    def reject(self, kind: str, key: str, error: BaseException) -> None:
-        sender = Keys.last_chunk(key)
+    def check_revocations(self) -> None:
+        """Read the CA's revocation list again if it changed; the actors registered with a certificate it now
+        revokes are logged once, and refused from then on."""
+        try:
+            if not self.revocations.refresh():
+                return
+        except ValueError as exc:
+            self.log.warning(f"learner: {exc}")
+            return
+        for name in self.fleet.revoke(self.revocations.serials):
+            line = f"actor {name}'s certificate is revoked: its updates and stats are refused from now on"
+            self.log.warning(f"learner: {line}")
+            if self.telemetry is not None:
+                self.telemetry.event(line, self.times(), level="WARN")
+
+    def reject(self, kind: str, key: str, error: BaseException, sender: str | None = None) -> None:
+        sender = sender or Keys.last_chunk(key)
         why = reason(error)
         logged_as = self.fleet.reject(kind, sender, why)
         if logged_as is not None:
@@ -417,10 +450,14 @@ class ParameterServer(TrainingState):
     # --- bookkeeping --------------------------------------------------------------------------------
     def _bookkeeper(self) -> None:
         next_expiry = time.monotonic() + EXPIRY_CHECK_SECONDS
+        next_revocation_check = time.monotonic() + REVOCATION_CHECK_SECONDS
         while not self.stop.is_set() or not self.book_queue.empty():
             if time.monotonic() > next_expiry:
                 self.fleet.expire()
                 next_expiry = time.monotonic() + EXPIRY_CHECK_SECONDS
+            if self.revocations is not None and time.monotonic() > next_revocation_check:
+                self.check_revocations()
+                next_revocation_check = time.monotonic() + REVOCATION_CHECK_SECONDS
             try:
                 kind, key, payload = self.book_queue.get(timeout=0.2)
             except queue.Empty:

@@ -33,6 +33,7 @@ from common.wire.messages import (
     Hello,
     ModelSpec,
     Status,
+    decode_challenge,
     decode_status,
     decode_weights,
     decode_welcome,
@@ -204,13 +205,18 @@ class ProtocolClient:
     def hello(self, name: str, envs: int = ENVS, identity: str | Path | None = None) -> list:
         """Register `name` (proven with the certificate in `identity`, if given); its welcome's token then goes
         into every update and stats this client builds."""
-        proof = prove(identity, self.run, name) if identity else None
+        proof = prove(identity, self.run, name, self.nonce(name)) if identity else None
         payload = encode_hello(self.run, Hello(name, "gradients", envs, "test", os.getpid(), proof))
-        replies = list(self.session.get(self.keys.hello, payload=payload, timeout=safety(0.1)))  # answered at once
+        replies = self.hello_raw(payload)
         for reply in replies:
             if reply.ok is not None:
                 self.tokens[name] = decode_welcome(reply.ok.payload.to_bytes(), self.run).token
         return replies
+
+    def nonce(self, name: str) -> bytes:
+        """A nonce of the learner's for a proof to sign: the first of a secure hello's two rounds."""
+        replies = self.hello_raw(encode_hello(self.run, Hello(name, "gradients", ENVS, "test", os.getpid(), {})))
+        return decode_challenge(next(r.ok for r in replies if r.ok is not None).payload.to_bytes(), self.run)
 
     def hello_raw(self, payload: bytes) -> list:
         return list(self.session.get(self.keys.hello, payload=payload, timeout=safety(0.1)))  # answered at once

@@ -203,7 +203,8 @@ def test_every_refused_sender_leaves_the_secure_learners_parameters_bit_for_bit_
         rejected = sum(a0.status().rejected.values())
         a1.put(a1.keys.gradients("a0"), a1.gradient("a0", token=a1.tokens["a1"]))
         a1.put(a1.keys.gradients("a0"), a1.gradient("a0", token=""))
-        stolen = encode_hello(run_name, Hello("a0", "gradients", 8, "h", 1, prove(identity["a1"], run_name, "a0")))
+        proof = prove(identity["a1"], run_name, "a0", a1.nonce("a0"))
+        stolen = encode_hello(run_name, Hello("a0", "gradients", 8, "h", 1, proof))
         refused = a1.hello_raw(stolen)
         refused_why = "proof: the certificate names ['a1'], not a0"
         assert [r.err.payload.to_bytes().decode() for r in refused] == [refused_why]

@@ -238,7 +238,8 @@ class Hello:
     envs: int  # 0 for the run's actor_envs
     host: str
     pid: int
-    proof: dict | None = None  # the secure profile: {certificate, signature} (common/wire/identity.py)
+    # the secure profile: {} asks for a nonce, then {certificate, signature, nonce} (common/wire/identity.py)
+    proof: dict | None = None
 
 
 def encode_hello(run: str, hello: Hello) -> bytes:
@@ -261,6 +262,19 @@ def decode_hello(payload: bytes, run: str) -> Hello:
         raise ProtocolError("field 'proof': expected a map or nil")
     envs, pid = count(message, "envs", 0, 100_000), count(message, "pid")
     return Hello(actor=actor, mode=mode, envs=envs, host=host, pid=pid, proof=proof)
+
+
+def encode_challenge(run: str, nonce: bytes) -> bytes:
+    """The learner's reply to a hello that asks for a nonce (its proof an empty map)."""
+    return pack("challenge", run, nonce=nonce)
+
+
+def decode_challenge(payload: bytes, run: str) -> bytes:
+    """The nonce of a challenge, for the actor's second hello to sign."""
+    nonce = field(unpack(payload, "challenge", run, MAX_HELLO_BYTES), "nonce", bytes)
+    if len(nonce) > 1024:
+        raise ProtocolError(f"field 'nonce': {len(nonce):,} bytes, at most 1024")
+    return nonce
 
 
 @dataclasses.dataclass(frozen=True)
