@@ -1,10 +1,11 @@
-"""The secure profile's first part: a private CA in one command, mutual TLS between a real learner and real
-actors on loopback, Zenoh configs whose errors never echo a secret, and the warning for plaintext beyond
-this machine."""
+"""The secure profile: a private CA in one command, mutual TLS between a real learner and real actors on
+loopback, hellos that cannot be replayed, revocation of a running actor's certificate, Zenoh configs whose
+errors never echo a secret, and the warning for plaintext beyond this machine."""
 
 from __future__ import annotations
 
 import json
+import os
 import signal
 import socket
 import stat
@@ -16,8 +17,11 @@ import zenoh
 from cryptography import x509
 
 from bench.learning_budgets import CHECKS
+from common import run_folder
 from common.addresses import endpoint_port, free_endpoint, plaintext_beyond_loopback
-from common.wire.identity import prove
+from common.run_folder import atomic_write
+from common.wire import identity
+from common.wire.identity import NONCE_SECONDS, IdentityError, Nonces, prove
 from common.wire.messages import Hello, decode_weights, encode_hello, pack
 from common.wire.session import read_zenoh_config, zenoh_config
 from tests.service import ProtocolClient, connect_observer, output, safety, usfnav, wait_for
@@ -235,6 +239,162 @@ def test_every_refused_sender_leaves_the_secure_learners_parameters_bit_for_bit_
     learner.send_signal(signal.SIGINT)
     assert learner.wait(timeout=safety(3)) == 0  # a checkpoint and the summary
     assert leaked(output(learner) + run_texts(run), pki, rogue) == []
+
+
+def start_secure_learner(processes, tiny_dir, tmp_path, pki, run_name: str):
+    """A secure learner of run `run_name` on a free tls/ port of loopback; its process and endpoint."""
+    tls = f"tls/127.0.0.1:{endpoint_port(free_endpoint())}"
+    learner = processes.start(
+        "learner", "learner", "--scenes", str(tiny_dir), "--out", str(tmp_path / "run"), "--secure", str(pki),
+        "--listen", tls, "--run", run_name, "--set", "history=1", "--set", "status_seconds=1",
+        "--set", "dashboard=false",
+    )  # fmt: skip
+    return learner, tls
+
+
+def test_a_captured_hello_cannot_be_replayed(tiny_dir, tmp_path, processes):
+    pki, run_name = tmp_path / "pki", "replay"
+    assert usfnav("secure", "init", str(pki), "--learner-host", "127.0.0.1", "--actors", "a0").returncode == 0
+    learner, tls = start_secure_learner(processes, tiny_dir, tmp_path, pki, run_name)
+    a0 = pki / "actors" / "a0"
+    client, other = (ProtocolClient(tls, tiny_dir, run_name, base=a0 / "zenoh.json5") for _ in range(2))
+    try:
+        captured = encode_hello(
+            run_name, Hello("a0", "gradients", 8, "h", 1, prove(a0, run_name, "a0", client.nonce("a0")))
+        )
+        assert [r.ok is not None for r in client.hello_raw(captured)] == [True]  # the genuine hello
+        replayed_why = "proof: the nonce was used already (a replayed hello): ask for a new one"
+        for session in (client, other):  # replayed on the same link, and on another
+            assert [r.err.payload.to_bytes().decode() for r in session.hello_raw(captured)] == [replayed_why]
+        # a nonce the learner never issued, and a proof without one (an actor from before nonces)
+        made_up = encode_hello(run_name, Hello("a0", "gradients", 8, "h", 1, prove(a0, run_name, "a0", bytes(40))))
+        old = prove(a0, run_name, "a0", b"")
+        del old["nonce"]
+        for payload, why in (
+            (made_up, "proof: a nonce this learner never issued (another learner's, or made up)"),
+            (encode_hello(run_name, Hello("a0", "gradients", 8, "h", 1, old)), "proof: no nonce;"),
+        ):
+            assert [r.err.payload.to_bytes().decode().startswith(why) for r in client.hello_raw(payload)] == [True]
+        status = wait_for(lambda: (s := client.status()) and s.rejected.get("hello", 0) >= 4 and s, 1, "the refusals")
+        assert status.updates == 0 and set(status.actors) == {"a0"}
+        # a fresh nonce still admits the certificate's holder
+        assert [r.ok is not None for r in client.hello("a0", identity=a0)] == [True]
+    finally:
+        client.close()
+        other.close()
+    learner.send_signal(signal.SIGINT)
+    assert learner.wait(timeout=safety(3)) == 0
+    refusals = [line for line in output(learner).splitlines() if "nonce was used already" in line]
+    assert len(refusals) == 2 and all("rejected a hello message from a0" in line for line in refusals)
+
+
+def test_nonces_expire_and_are_bound_to_their_learner(monkeypatch):
+    nonces, another_learner = Nonces(), Nonces()
+    nonce = nonces.issue()
+    with pytest.raises(IdentityError, match="never issued"):
+        another_learner.check(nonce)
+    expires = nonces.check(nonce)
+    now = time.monotonic()
+    monkeypatch.setattr(identity.time, "monotonic", lambda: now + NONCE_SECONDS + 1)
+    with pytest.raises(IdentityError, match=f"older than {NONCE_SECONDS:g} s"):
+        nonces.check(nonce)
+    nonces.spend(nonce, expires)
+    with pytest.raises(IdentityError, match="used already"):
+        nonces.spend(nonce, expires)
+
+
+def test_a_running_actor_whose_certificate_is_revoked_moves_the_parameters_no_more_and_is_refused_at_its_hello(
+    tiny_dir, tmp_path, processes
+):
+    pki, run_name = tmp_path / "pki", "revocation"
+    assert usfnav("secure", "init", str(pki), "--learner-host", "127.0.0.1", "--actors", "a0,a1").returncode == 0
+    learner, tls = start_secure_learner(processes, tiny_dir, tmp_path, pki, run_name)
+    a0, a1 = pki / "actors" / "a0", pki / "actors" / "a1"
+    actor = processes.start("a0", "actor", "--secure", str(a0), "--connect", tls, "--envs", "4")
+    watcher = ProtocolClient(tls, tiny_dir, run_name, base=a1 / "zenoh.json5")
+    try:
+        wait_for(lambda: watcher.status().updates > 0, 10, "a0's first applied update")
+        revoked = usfnav("secure", "revoke", str(pki), "a0")
+        assert revoked.returncode == 0 and "revoked a0's certificate" in revoked.stdout
+        assert (pki / "learner" / "revoked.crl.pem").is_file()
+
+        def refused(status) -> int:
+            return sum(r["sender"] == "a0" and "a0's certificate is revoked" in r["reason"] for r in status.rejections)
+
+        # the running actor carries on with its old token: each of its updates and stats is now refused
+        wait_for(lambda: refused(watcher.status()) >= 2, 5, "a0's updates to be refused")
+        before, status = watcher.weights(), watcher.status()
+        wait_for(lambda: refused(watcher.status()) >= refused(status) + 3, 6, "more of a0's updates, refused")
+        after = watcher.weights()
+        assert actor.poll() is None  # it was sending all along
+        assert watcher.status().updates == status.updates and after.version == before.version
+        assert all(torch.equal(before.state[k], after.state[k]) for k in before.state)  # bit for bit
+        logged = [line for line in output(learner).splitlines() if "a0's certificate is revoked" in line]
+        assert len(logged) == 1 and "its updates and stats are refused from now on" in logged[0]
+
+        # registering again, as a restarted actor does: refused, and it says why in one line
+        actor.send_signal(signal.SIGTERM)
+        actor.wait(timeout=safety(3))
+        again = processes.start("a0-again", "actor", "--secure", str(a0), "--connect", tls, "--envs", "4")
+        assert again.wait(timeout=safety(10)) == 2
+        refusal = "proof: the certificate of a0 is revoked (usfnav secure revoke)"
+        said = [line for line in output(again).splitlines() if "revoked" in line]
+        assert said == [f"usfnav: error: the learner refused this actor: {refusal}"]
+        wait_for(lambda: f"rejected a hello message from a0: {refusal}" in output(learner), 1, "the learner's line")
+        # another certificate of the same CA is still admitted; revoking again changes nothing
+        assert [r.ok is not None for r in watcher.hello("a1", identity=a1)] == [True]
+        crl = (pki / "learner" / "revoked.crl.pem").read_bytes()
+        twice = usfnav("secure", "revoke", str(pki), "a0")
+        assert twice.returncode == 0 and "revoked already" in twice.stdout
+        assert (pki / "learner" / "revoked.crl.pem").read_bytes() == crl
+    finally:
+        watcher.close()
+    learner.send_signal(signal.SIGINT)
+    assert learner.wait(timeout=safety(3)) == 0
+    assert json.loads((tmp_path / "run" / "summary.json").read_text())["version"] == after.version
+
+
+def test_secure_revoke_refuses_bad_input_in_one_line_and_the_learner_a_crl_its_ca_did_not_sign(tiny_dir, tmp_path):
+    pki, rogue = tmp_path / "pki", tmp_path / "rogue"
+    assert usfnav("secure", "init", str(pki), "--learner-host", "127.0.0.1", "--actors", "a0").returncode == 0
+    assert usfnav("secure", "init", str(rogue), "--learner-host", "127.0.0.1", "--actors", "a0").returncode == 0
+    for args, why in (
+        ((str(pki), "nobody"), "holds no actor or relay named nobody"),
+        ((str(tmp_path), "a0"), "holds no usfnav CA"),
+        ((str(pki), "../a0"), "actor or relay name"),
+    ):
+        done = usfnav("secure", "revoke", *args)
+        said = done.stderr.strip().splitlines()
+        assert done.returncode == 2 and len(said) == 1 and why in said[0]
+    assert not (pki / "learner" / "revoked.crl.pem").exists()
+    # a list that another CA signed, put where this learner looks: it refuses to start, in one line
+    assert usfnav("secure", "revoke", str(rogue), "a0").returncode == 0
+    os.replace(rogue / "learner" / "revoked.crl.pem", pki / "learner" / "revoked.crl.pem")
+    learner = usfnav("learner", "--scenes", str(tiny_dir), "--out", str(tmp_path / "run"), "--secure", str(pki),
+                     "--listen", f"tls/127.0.0.1:{endpoint_port(free_endpoint())}")  # fmt: skip
+    assert learner.returncode == 2 and "a revocation list that this CA did not sign" in learner.stderr
+    assert len(learner.stderr.strip().splitlines()) == 1
+
+
+def test_atomic_write_reaches_the_disk_and_a_failing_writer_leaves_the_old_file(tmp_path, monkeypatch):
+    """The revocation list and every checkpoint are written this way."""
+    synced = []
+    real_fsync = os.fsync
+    monkeypatch.setattr(
+        run_folder.os, "fsync", lambda fd: synced.append(os.readlink(f"/proc/self/fd/{fd}")) or real_fsync(fd)
+    )
+    path = tmp_path / "list.pem"
+    atomic_write(path, lambda partial: partial.write_text("first"))
+    # the partial's bytes before the rename, the folder's entry after it
+    assert path.read_text() == "first" and synced == [str(path) + ".partial", str(tmp_path)]
+
+    def failing(partial):
+        partial.write_text("half of a")
+        raise OSError("disk full")
+
+    with pytest.raises(OSError, match="disk full"):
+        atomic_write(path, failing)
+    assert path.read_text() == "first" and sorted(p.name for p in tmp_path.iterdir()) == ["list.pem"]
 
 
 def test_an_actor_that_the_access_control_keeps_from_the_learner_says_so(tiny_dir, tmp_path, processes):
