@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import json
+import platform
 import shutil
 
 import h5py
 import numpy as np
 import pytest
+import torch
 from PIL import Image
 
 from common.scenes.format import load_scene
@@ -38,6 +40,7 @@ COMMANDS = [
     ["secure", "init"],
     ["secure", "add-actor"],
     ["secure", "add-relay"],
+    ["secure", "revoke"],
 ]
 
 
@@ -111,6 +114,24 @@ def test_main_job_trains_with_a_local_learner_and_actors(tmp_path):
     assert (
         tmp_path / "run" / "dashboard.rrd"
     ).stat().st_size > 0 and f"usfnav dashboard {tmp_path / 'run'}" in result.stdout
+    run = tmp_path / "run"
+    assert {"config.toml", "checkpoint.pt", "console.log", "summary.json", "dashboard.json"} <= {
+        p.name for p in run.iterdir()
+    }
+    # where the run came from, and why it stopped
+    assert summary["stopped"] in ("frames", "target") and summary["seed"] == 0
+    made = summary["provenance"]
+    assert made["libraries"]["torch"] == torch.__version__ and made["python"] == platform.python_version()
+    assert {"usfnav", "git", "host", "cpu", "cpu_bf16_units", "started", "ended", "argv"} <= set(made)
+    assert made["device"] == "cpu" or torch.cuda.is_available()
+    assert made["precision"] in ("bf16", "fp32") and made["started"] <= made["ended"]
+    scene = load_scene(next((tmp_path / "scenes").glob("*.h5")))
+    assert made["scenes"] == [{"name": scene.name, "content_hash": scene.content_hash, "states": scene.num_states}]
+    assert torch.load(run / "checkpoint.pt", weights_only=True)["provenance"]["scenes"] == made["scenes"]
+    console = (run / "console.log").read_text()
+    assert "learner: actor actor-1 joined" in console and f"checkpoint {summary['checkpoint']}" in console
+    ended = json.loads((run / "dashboard.json").read_text())
+    assert ended["ended"] >= made["started"] and ended["url"] is None and ended["pid"] is None
 
 
 def test_bad_input_gets_a_message_not_a_traceback(tmp_path):
