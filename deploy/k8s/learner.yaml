@@ -104,6 +104,13 @@ spec:
                     - {key: ca.pem, path: ca.pem}
                     - {key: cert.pem, path: cert.pem}
                     - {key: key.pem, path: key.pem}
+              # what `usfnav secure revoke` wrote (pki/learner/revoked.crl.pem), once there is one: the kubelet
+              # refreshes the file in place, and the learner re-reads it within seconds of a change
+              - secret:
+                  name: usfnav-revocations
+                  optional: true
+                  items:
+                    - {key: revoked.crl.pem, path: revoked.crl.pem}
               - configMap:
                   name: usfnav-zenoh
                   items:
