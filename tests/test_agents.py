@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 
@@ -330,3 +331,74 @@ def test_the_successor_targets_read_the_state_after_each_step(agent, time_limit_
         direct = net(_observations(rollout.next_states, table, cpu).flatten(0, 1), None, scenes_per_step, goal_code)
     for name in ("value", "psi", "phi"):
         torch.testing.assert_close(getattr(reused, name), getattr(direct, name), rtol=1e-5, atol=1e-5, msg=name)
+
+
+@pytest.mark.parametrize("vtrace", [False, True])
+@pytest.mark.parametrize("agent", ["zhu", "usf"])
+def test_a_truncated_episode_bootstraps_from_the_state_it_was_cut_in_and_a_terminal_does_not(agent, vtrace, tiny_dir):
+    """Two envs take the same steps a -> b -> c with the same rewards; the second step ends env 0's episode at
+    the time limit (truncated) and env 1's at a terminal, and both go on from a new start d. Env 0's returns
+    include gamma V(c), and its successor-feature returns gamma psi(c); env 1's include neither, and neither
+    reads d. Acting on-policy, V-trace's targets are the same n-step returns."""
+    from common.env.vector import VectorNavigationEnv
+    from common.scenes.format import load_scene
+    from common.training.config import load_config
+    from common.training.rollout import Rollout, input_table, rollout_targets
+
+    cpu = torch.device("cpu")
+    scene = load_scene(sorted(tiny_dir.glob("*.h5"))[0])
+    goal = int(scene.training_goals[0])
+    a, b, c, d = [s for s in range(scene.num_states) if s != goal][:4]
+    env = VectorNavigationEnv([scene], [(0, goal)], history=1)
+    config = load_config(None, {"agent": agent, "history": 1, "precision": "fp32"})
+    gamma = config.gamma
+    torch.manual_seed(0)
+    net = build_network(agent, scene.feature_dim, 1, 1)
+
+    def outputs(ids: list[int]) -> AgentOutput:
+        features = torch.as_tensor(env.features(np.array(ids)[:, None]))
+        with torch.no_grad():
+            return net(
+                features,
+                torch.as_tensor(env.features(np.full((len(ids), 1), goal))),
+                torch.zeros(len(ids), dtype=torch.long),
+            )
+
+    def both(first, second) -> np.ndarray:  # (T=2, B=2, history 1): the same id in both envs at each step
+        return np.array([[[first]] * 2, [[second]] * 2])
+
+    rewards = np.array([[-0.01, -0.01], [0.5, 0.5]], dtype=np.float32)
+    rollout = Rollout(
+        states=both(a, b),
+        next_states=both(b, c),
+        last_states=np.array([[d], [d]]),
+        goals=np.array([[goal], [goal]]),
+        scene_index=np.zeros(2, dtype=np.int64),
+        actions=np.array([[0, 0], [1, 1]]),
+        rewards=rewards,
+        terminated=np.array([[False, False], [False, True]]),
+        truncated=np.array([[False, False], [True, False]]),
+        behaviour_logits=outputs([a, a, b, b]).logits.view(2, 2, -1).numpy(),  # on-policy: V-trace is n-step
+        version=0,
+    )
+    _, targets = rollout_targets(net, rollout, input_table(env.feature_table, "fp32", cpu), config, vtrace=vtrace)
+
+    now, cut, restart = outputs([b]), outputs([c]), outputs([d])
+    assert abs(float(cut.value - restart.value)) > 1e-4  # reading d instead of c would show
+    r0, r1, value_c = float(rewards[0, 0]), float(rewards[1, 0]), float(cut.value)
+    truncated_returns = [r0 + gamma * (r1 + gamma * value_c), r1 + gamma * value_c]
+    terminal_returns = [r0 + gamma * r1, r1]
+    returns = targets.returns.view(2, 2)
+    torch.testing.assert_close(returns[:, 0], torch.tensor(truncated_returns), rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(returns[:, 1], torch.tensor(terminal_returns), rtol=1e-5, atol=1e-6)
+    # omega (usf-ma, usf-hybrid) regresses the rewards themselves, and only the terminal is done for A_psi
+    torch.testing.assert_close(targets.rewards, torch.as_tensor(rewards).flatten())
+    assert targets.done.view(2, 2).tolist() == [[False, False], [False, True]]
+    if agent == "usf":
+        phi_b, phi_c, psi_c = now.phi[0], cut.phi[0], cut.psi[0]
+        sf = targets.sf_returns.view(2, 2, -1)
+        torch.testing.assert_close(sf[1, 0], phi_c + gamma * psi_c, rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(sf[0, 0], phi_b + gamma * (phi_c + gamma * psi_c), rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(sf[1, 1], phi_c, rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(sf[0, 1], phi_b + gamma * phi_c, rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(targets.next_psi.view(2, 2, -1)[1, 0], psi_c, rtol=1e-5, atol=1e-6)

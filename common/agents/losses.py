@@ -47,8 +47,10 @@ def discounted_returns(
 ) -> torch.Tensor:
     """n-step returns R_t = r_t + gamma R_{t+1}, cut where an episode ended; (T, B, ...) in, same out.
 
-    ``done[t]`` marks that the step from t ended the episode (goal or time-limit terminal), so nothing
-    after it is added; ``bootstrap`` (B, ...) is the value of the state after the last step.
+    ``done[t]`` marks that the step from t ended the episode, so nothing after it is added: a terminal, or
+    a time-limit truncation whose ``rewards[t]`` already includes gamma V(the state it was cut in), as
+    `common.training.rollout.rollout_targets` adds it; ``bootstrap`` (B, ...) is the value of the state
+    after the last step.
     """
     returns = torch.empty_like(rewards)
     running = bootstrap

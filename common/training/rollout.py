@@ -238,17 +238,19 @@ def _after_each_step(
     return after
 
 
-def rollout_loss(
+def rollout_targets(
     net: torch.nn.Module,
     rollout: Rollout,
     table: torch.Tensor | None,
     config: TrainConfig,
     beta: float = 0.0,
     vtrace: bool = False,
-) -> LossTerms:
-    """The agent's loss on one rollout (thesis sections 4.1 and 5.2): n-step or V-trace returns, SF returns,
-    and the time-limit bootstrap from the state an episode was cut in. `table` is the `input_table` the
-    rollout's ids index (None for a rollout by value)."""
+) -> tuple[AgentOutput, LossTargets]:
+    """The network's outputs on one rollout's states and what its loss regresses them to (thesis sections 4.1
+    and 5.2): n-step or V-trace returns and SF returns. An episode cut by the time limit (`truncated`) is not
+    ended by a terminal, so its returns bootstrap from the value (and psi) of the state it was cut in; a
+    terminal adds nothing after it. `table` is the `input_table` the rollout's ids index (None for a rollout
+    by value)."""
     agent = config.agent_spec
     device = next(net.parameters()).device
     steps, envs = rollout.actions.shape
@@ -268,8 +270,8 @@ def rollout_loss(
         out = _float32(net(_observations(rollout.states, table, device).flatten(0, 1), None, scenes, every_step))
         if successor or cut.any():  # phi of every next state, or values where an episode was cut
             nxt = _after_each_step(net, rollout, out, boot, table, scenes, _detached(every_step))
-    if cut.any():  # a time-limit truncation is not a terminal: bootstrap from the state it stopped in
-        rewards = rewards + gamma * cut * nxt.value.view(steps, envs)
+    # the return of a cut step is r + gamma V(the state it was cut in), and nothing after it is added
+    bootstrapped = rewards + gamma * cut * nxt.value.view(steps, envs) if cut.any() else rewards
     ended = done | cut
     advantage = None
     if vtrace and agent.off_policy_correction:
@@ -278,14 +280,14 @@ def rollout_loss(
             behaviour,
             out.logits.detach().view(steps, envs, -1),
             torch.as_tensor(rollout.actions, device=device),
-            rewards,
+            bootstrapped,
             gamma * (~ended).to(rewards.dtype),
             out.value.detach().view(steps, envs),
             boot.value,
         )
         advantage = advantage.flatten()
     else:
-        returns = discounted_returns(rewards, ended, boot.value, gamma)
+        returns = discounted_returns(bootstrapped, ended, boot.value, gamma)
     sf_returns = None
     if successor:
         next_phi = nxt.phi.view(steps, envs, -1) + gamma * cut[..., None] * nxt.psi.view(steps, envs, -1)
@@ -295,16 +297,29 @@ def rollout_loss(
         returns=returns.flatten(),
         advantage=advantage,
         sf_returns=sf_returns,
-        rewards=rewards.flatten(),
+        rewards=rewards.flatten(),  # omega regresses the step's own reward, never a bootstrapped value
         next_phi=nxt.phi if successor else None,
         next_psi=nxt.psi if successor else None,
         done=done.flatten(),
         gamma=gamma,
         beta=beta,
     )
-    terms = agent.loss(out, targets, config.loss_weights)
+    return out, targets
+
+
+def rollout_loss(
+    net: torch.nn.Module,
+    rollout: Rollout,
+    table: torch.Tensor | None,
+    config: TrainConfig,
+    beta: float = 0.0,
+    vtrace: bool = False,
+) -> LossTerms:
+    """The agent's loss on one rollout, against its `rollout_targets`."""
+    out, targets = rollout_targets(net, rollout, table, config, beta, vtrace)
+    terms = config.agent_spec.loss(out, targets, config.loss_weights)
     if config.loss_reduction == "mean":  # the summed terms per frame; the successor term is a mean already
-        frames = steps * envs
+        frames = rollout.frames
         policy, value = terms.policy / frames, terms.value / frames
         total = terms.total - terms.policy - terms.value + policy + value
         terms = dataclasses.replace(terms, total=total, policy=policy, value=value)
