@@ -62,17 +62,23 @@ def test_history_collisions_rewards_and_terminal(public_dump):
         np.testing.assert_array_equal(obs["state"][:3], np.repeat(scene.features[blocked, 0][None], 3, axis=0))
 
 
-def test_time_limit_is_terminal_by_default_and_truncation_on_request(tiny_path):
+def test_time_limit_is_a_truncation_by_default_and_terminal_on_request(tiny_path):
     scene = load_scene(tiny_path)
     goal = 0
     start = int(np.flatnonzero(scene.distance[:, goal] > 3)[0])
-    for terminal in (True, False):
-        env = NavigationEnv(tiny_path, goal, max_episode_steps=3, time_limit_terminal=terminal)
+    for terminal in (None, True, False):
+        chosen = {} if terminal is None else {"time_limit_terminal": terminal}
+        env = NavigationEnv(tiny_path, goal, max_episode_steps=3, **chosen)
         env.reset(seed=0, options={"start": start})
-        ends = [env.step(1)[2:4] for _ in range(3)]  # turning in place never reaches the goal
-        assert ends[:2] == [(False, False), (False, False)]
-        assert ends[2] == ((True, False) if terminal else (False, True))
+        steps = [env.step(1) for _ in range(3)]  # turning in place never reaches the goal
+        assert [s[2:4] for s in steps[:2]] == [(False, False), (False, False)]
+        assert steps[2][2:4] == ((True, False) if terminal else (False, True))
+        assert [s[4]["time_limit"] for s in steps] == [False, False, True]
     assert NavigationEnv(tiny_path, goal).max_episode_steps == 5000
+    vector = VectorNavigationEnv([scene], [(0, goal)], max_episode_steps=3)
+    vector.reset_to(np.array([start]))
+    *_, terminated, truncated, info = [vector.step(np.array([1])) for _ in range(3)][-1]
+    assert (terminated[0], truncated[0], info["time_limit"][0]) == (False, True, True)
 
 
 def test_bad_arguments_are_clear(tiny_path):

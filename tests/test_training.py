@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import subprocess
+from pathlib import Path
 
 import pytest
 import torch
@@ -28,6 +29,14 @@ def test_set_overrides_take_the_type_of_their_key():
     assert config.updates_in_flight("gradients") == config.updates_in_flight("rollouts") == 3
     defaults = load_config()
     assert (defaults.updates_in_flight("gradients"), defaults.updates_in_flight("rollouts")) == (1, 2)
+
+
+def test_the_time_limit_cut_is_a_truncation_unless_a_reference_preset_makes_it_terminal():
+    """gymnasium's convention by default; the reference trainer's terminal where the presets reproduce it."""
+    assert not load_config().time_limit_terminal
+    configs = Path(__file__).resolve().parent.parent / "deploy" / "configs"
+    for preset in ("reference.toml", "thesis-reproduction.toml"):
+        assert load_config(configs / preset).time_limit_terminal, preset
 
 
 def test_train_writes_config_checkpoint_and_summary_then_resumes(tiny_dir, tmp_path):

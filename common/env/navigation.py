@@ -27,8 +27,10 @@ class NavigationEnv(gym.Env):
     first; the goal is its state's feature repeated ``history`` times. Actions: 0 forward, 1 rotate
     right, 2 rotate left, 3 backward.
 
-    ``max_episode_steps`` cuts an episode (None: never); with ``time_limit_terminal`` the cut is a
-    terminal, as in the reference trainer (no bootstrap), otherwise it is reported as truncation.
+    ``max_episode_steps`` cuts an episode (None: never). The cut is reported as ``truncated``, as gymnasium
+    defines it, so a learner bootstraps from the state it stopped in; with ``time_limit_terminal`` it is
+    reported as ``terminated`` instead, as the reference trainer treats it (no bootstrap). ``info["time_limit"]``
+    marks the cut either way.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 4}
@@ -41,7 +43,7 @@ class NavigationEnv(gym.Env):
         history: int = 4,
         reward: str = "training",
         max_episode_steps: int | None = MAX_EPISODE_STEPS,
-        time_limit_terminal: bool = True,
+        time_limit_terminal: bool = False,
         feature_sample: int = 0,
         render_mode: str | None = None,
     ):

@@ -36,7 +36,7 @@ class VectorNavigationEnv:
         history: int = 4,
         reward: str = "training",
         max_episode_steps: int | None = MAX_EPISODE_STEPS,
-        time_limit_terminal: bool = True,
+        time_limit_terminal: bool = False,
         feature_sample: int = 0,
         input_tables: Sequence[np.ndarray] | None = None,
         start_curriculum: bool = False,

@@ -138,8 +138,7 @@ def run_episodes(
             [(s, g) for s, g, _ in chunk],
             history=history,
             reward="evaluation",
-            max_episode_steps=max_steps,
-            time_limit_terminal=True,
+            max_episode_steps=max_steps,  # a cut episode ends as a failure, truncated or terminal alike
             input_tables=input_tables,
         )
         starts = np.array([env.offsets[s] + start for s, _, start in chunk])

@@ -63,7 +63,7 @@ class TrainConfig:
     envs_per_worker: int = 256  # tasks each worker steps at once; 1: the reference design's batch-1 acting
     tasks_per_worker: int = 0  # 0: every worker runs every task; 1: the reference's one task per worker
     max_episode_steps: int = 5000
-    time_limit_terminal: bool = True
+    time_limit_terminal: bool = False  # the max_episode_steps cut is a truncation (bootstrapped); true: a terminal
     frames: int = 10_000_000  # budget; the run stops at frames or minutes, whichever comes first
     minutes: float = 0.0  # 0: no time limit
     target_ratio: float = 0.0  # >0: also stop once every task's mean length is within this factor of its shortest path
