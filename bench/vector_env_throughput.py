@@ -10,10 +10,14 @@ preset is built into a temporary folder; pass the thesis preset for the figures 
 from __future__ import annotations
 
 import argparse
+import sys
 import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # the repository, when run without an install
 
 from common.env.vector import VectorNavigationEnv
 from common.scenes.build import build_preset

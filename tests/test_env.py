@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import functools
+import itertools
+
 import gymnasium as gym
 import numpy as np
 import pytest
-from gymnasium.utils.env_checker import check_env
+from gymnasium.utils.env_checker import check_env, data_equivalence
+from gymnasium.utils.passive_env_checker import data_shares_objects
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -216,3 +220,110 @@ def test_start_curriculum_starts_near_the_goal_and_widens_to_every_start_as_the_
     assert env.curriculum.completed_rows() == 1
     assert flags[0] and not flags[-1]
     assert max(distance[starts]) == distance.max() and min(distance[starts]) >= 1
+
+
+@pytest.fixture
+def two_scene_vector(tiny_path, public_like_tiny):
+    """Six tasks over two scenes, with a short time limit so episodes are cut as well as finished."""
+    paths = [tiny_path, public_like_tiny]
+    tasks = [(0, 0), (0, 5), (1, 3), (1, 0), (0, 5), (1, 20)]
+    return paths, tasks, lambda **kwargs: VectorNavigationEnv([load_scene(p) for p in paths], tasks, **kwargs)
+
+
+def test_vector_env_keeps_the_gymnasium_vector_env_contract(two_scene_vector):
+    _, tasks, make = two_scene_vector
+    env = make(max_episode_steps=7)
+    assert isinstance(env, gym.vector.VectorEnv) and env.num_envs == len(tasks)
+    assert env.metadata["autoreset_mode"] == gym.vector.AutoresetMode.SAME_STEP
+    assert env.single_action_space == gym.spaces.Discrete(4)
+    assert env.action_space == gym.vector.utils.batch_space(env.single_action_space, len(tasks))
+    assert env.single_observation_space.shape == (4,) and env.single_observation_space.dtype == np.int64
+    assert env.observation_space == gym.vector.utils.batch_space(env.single_observation_space, len(tasks))
+    ids, info = env.reset(seed=3)
+    assert ids in env.observation_space and isinstance(info, dict)
+    env.action_space.seed(3)
+    calls, reached, cut = [(ids, info)], 0, 0
+    for _ in range(60):
+        ids, rewards, terminated, truncated, info = env.step(env.action_space.sample())
+        calls.append((ids, info))
+        assert ids in env.observation_space
+        for values in (rewards, terminated, truncated):
+            assert isinstance(values, np.ndarray) and values.shape == (len(tasks),)
+        assert terminated.dtype == truncated.dtype == np.bool_ and not (terminated & truncated).any()
+        if "final_obs" in info:
+            done = terminated | truncated
+            np.testing.assert_array_equal(info["_final_obs"], done)
+            for row in np.flatnonzero(done):
+                final = info["final_obs"][row]
+                assert final in env.single_observation_space and final[-1] == info["final_state"][row]
+                if terminated[row]:  # the ended episode's last ids, not the new one's: no episode starts at its goal
+                    assert final[-1] == env.goal[row] != ids[row, -1]
+        reached, cut = reached + int(terminated.sum()), cut + int(truncated.sum())
+    assert reached > 0 and reached + cut >= len(tasks) * (60 // 7)  # an episode ends every 7 steps at the latest
+    for (ids_1, info_1), (ids_2, info_2) in itertools.combinations(calls, 2):  # users keep what they are given
+        assert not data_shares_objects(ids_1, ids_2) and not data_shares_objects(info_1, info_2)
+    env.close()
+    assert env.closed
+    env.close()  # closing twice is allowed
+
+
+@pytest.mark.parametrize("terminal", [False, True])
+def test_vector_env_matches_gymnasiums_same_step_sync_vector_env_of_single_envs(two_scene_vector, terminal):
+    """gymnasium's own SyncVectorEnv over single envs, in SAME_STEP autoreset mode and reset with seed (so task
+    i is seeded seed + i): the same observations, rewards, terminations, truncations and final observations,
+    and gymnasium's episode statistics wrapper counts the same episodes."""
+    paths, tasks, make = two_scene_vector
+    kwargs = dict(max_episode_steps=7, time_limit_terminal=terminal)
+    ours = gym.wrappers.vector.RecordEpisodeStatistics(make(**kwargs))
+    theirs = gym.vector.SyncVectorEnv(
+        [functools.partial(NavigationEnv, paths[s], g, **kwargs) for s, g in tasks],
+        observation_mode="different",  # the scenes' feature ranges differ
+        autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
+    )
+    vec = ours.unwrapped
+    ids, _ = ours.reset(seed=11)
+    obs, _ = theirs.reset(seed=11)
+    np.testing.assert_array_equal(vec.features(ids), obs["state"])
+    actions = np.random.default_rng(11).integers(0, 4, size=(150, len(tasks)))
+    cut = 0
+    for row in actions:
+        ids, rewards, terminated, truncated, info = ours.step(row)
+        obs, their_rewards, their_terminated, their_truncated, their_info = theirs.step(row)
+        np.testing.assert_array_equal(vec.features(ids), obs["state"])
+        np.testing.assert_array_equal(vec.features(vec.goal_ids()), obs["goal"])
+        np.testing.assert_allclose(rewards, their_rewards)
+        np.testing.assert_array_equal(terminated, their_terminated)
+        np.testing.assert_array_equal(truncated, their_truncated)
+        np.testing.assert_array_equal(
+            info.get("_final_obs", np.zeros(len(tasks), bool)), their_info.get("_final_obs", np.zeros(len(tasks), bool))
+        )
+        for i in np.flatnonzero(info.get("_final_obs", [])):
+            np.testing.assert_array_equal(vec.features(info["final_obs"][i]), their_info["final_obs"][i]["state"])
+        if "episode" in info:
+            np.testing.assert_array_equal(info["episode"]["l"], info["episode_length"])
+            np.testing.assert_allclose(info["episode"]["r"], info["episode_return"])
+        cut += int(info["time_limit"].sum())
+    assert cut > 0 and len(ours.length_queue) > len(tasks)
+    ours.close()
+    theirs.close()
+
+
+def test_vector_env_reset_is_reproducible_by_seed_and_takes_fixed_starts(two_scene_vector):
+    _, tasks, make = two_scene_vector
+    actions = np.random.default_rng(0).integers(0, 4, size=(40, len(tasks)))
+
+    def run(env, seed):
+        outputs = [env.reset(seed=seed)]
+        outputs += [env.step(row) for row in actions]
+        return outputs
+
+    first, second = make(max_episode_steps=7), make(max_episode_steps=7)
+    assert data_equivalence(run(first, 5), run(second, 5), exact=True)
+    assert data_equivalence(run(first, 5), run(first, 5), exact=True)  # reseeding the same env starts over
+    assert not data_equivalence(run(first, 5), run(first, 6), exact=True)
+    starts = np.array([first.offsets[s] + (1 if g != 1 else 2) for s, g in tasks])
+    ids, info = first.reset(seed=5, options={"starts": starts})
+    np.testing.assert_array_equal(ids[:, -1], starts)
+    np.testing.assert_array_equal(info["state"], starts)
+    with pytest.raises(ValueError, match="unknown reset options \\['start'\\]"):
+        first.reset(options={"start": starts})

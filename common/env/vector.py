@@ -1,18 +1,19 @@
 """B navigation tasks stepped together with numpy: the environment actors and evaluators use.
 
-All scenes are concatenated into one global state table, so a step for every task is a handful of
-array lookups with no per-task Python loop. Observations are state ids (B, history); call
-:meth:`VectorNavigationEnv.features` to gather feature vectors only when a model needs them, so that
-stepping stays cheap and rollouts can travel by reference.
+A ``gymnasium.vector.VectorEnv`` of B tasks with gymnasium's same-step autoreset
+(``metadata["autoreset_mode"]`` is ``AutoresetMode.SAME_STEP``). All scenes are concatenated into one
+global state table, so a step for every task is a handful of array lookups with no per-task Python loop.
+Observations are state ids (B, history); call :meth:`VectorNavigationEnv.features` to gather feature
+vectors only when a model needs them, so that stepping stays cheap and rollouts can travel by reference.
 
 Episodes reset in the same step they end: the returned ids, and ``info``'s state, distance, location
-and rotation, are the new episode's first frame, while ``info["final_state"]``,
-``info["final_ids"]``, ``info["episode_length"]``, ``info["episode_return"]``, ``info["episode_shortest"]``
-(the shortest path from its start) and ``info["curriculum"]`` (present when any episode ended; -1, 0 or
-false elsewhere, and ``final_ids`` is only meaningful on ended rows) describe the ended one. Start
-states are drawn from one generator per task, seeded ``seed + i`` like gymnasium's vector envs, with the
-same draw as :class:`~common.env.navigation.NavigationEnv`, so task i agrees step for step with a single
-env reset with ``seed + i`` (unless a start curriculum draws them).
+and rotation, are the new episode's first frame. When any episode ended, ``info`` also describes the
+ended ones: ``final_obs`` (B, history) holds their last ids on the rows gymnasium's mask ``_final_obs``
+marks (``final_ids`` is the same array), and ``final_state``, ``episode_length``, ``episode_return``,
+``episode_shortest`` (the shortest path from its start) and ``curriculum`` hold -1, 0 or false on the
+other rows. Start states are drawn from one generator per task, seeded ``seed + i`` like gymnasium's
+vector envs, with the same draw as :class:`~common.env.navigation.NavigationEnv`, so task i agrees step
+for step with a single env reset with ``seed + i`` (unless a start curriculum draws them).
 """
 
 from __future__ import annotations
@@ -20,14 +21,26 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
+from gymnasium import spaces
 from gymnasium.utils import seeding
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
 
 from common.env.curriculum import StartCurriculum
 from common.env.rules import MAX_EPISODE_STEPS, reward_scheme, sample_start, shortest_path_actions, valid_starts
-from common.scenes.format import Scene
+from common.scenes.format import NUM_ACTIONS, Scene
 
 
-class VectorNavigationEnv:
+class VectorNavigationEnv(VectorEnv[np.ndarray, np.ndarray, np.ndarray]):
+    """``num_envs`` navigation tasks; observations are global state ids (num_envs, history), oldest first.
+
+    ``step`` reports the ``max_episode_steps`` cut as ``truncated``, as gymnasium defines it, unless
+    ``time_limit_terminal`` reports it as ``terminated``, as the reference trainer treats it;
+    ``info["time_limit"]`` marks the cut either way. ``close`` has nothing to release.
+    """
+
+    metadata = {"autoreset_mode": AutoresetMode.SAME_STEP}
+
     def __init__(
         self,
         scenes: Sequence[Scene],
@@ -64,6 +77,10 @@ class VectorNavigationEnv:
         sizes = [s.num_states for s in self.scenes]
         self.offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
         total = int(self.offsets[-1])
+        self.single_observation_space = spaces.Box(0, total - 1, (history,), np.int64)
+        self.single_action_space = spaces.Discrete(NUM_ACTIONS)
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
         graphs = []
         for scene, off in zip(self.scenes, self.offsets):
             graphs.append(np.where(scene.graph >= 0, scene.graph + off, -1))
@@ -122,9 +139,17 @@ class VectorNavigationEnv:
         self.episode_length[envs] = 0
         self.episode_return[envs] = 0.0
 
-    def reset(self, seed: int | None = None) -> tuple[np.ndarray, dict]:
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
+        """A new episode in every task. ``seed`` seeds task i's start draws with ``seed + i``;
+        ``options={"starts": ids}`` starts the tasks at those global state ids, as :meth:`reset_to` does."""
+        unknown = set(options or {}) - {"starts"}
+        if unknown:
+            raise ValueError(f"unknown reset options {sorted(unknown)}: the only one is 'starts'")
+        super().reset(seed=seed)
         if seed is not None:
             self._rngs = [seeding.np_random(seed + i)[0] for i in range(self.num_envs)]
+        if options and options.get("starts") is not None:
+            return self.reset_to(options["starts"])
         self._restart(self._env_index)
         return self.history_ids.copy(), self._info(np.zeros(self.num_envs, dtype=bool))
 
@@ -151,7 +176,7 @@ class VectorNavigationEnv:
             "rotation": self.rotation[state],
         }
 
-    def step(self, actions: np.ndarray):
+    def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict]:
         """(B,) actions -> ids (B, history), rewards, terminated, truncated, info (arrays of B)."""
         actions = np.asarray(actions, dtype=np.int64)
         nxt = self.graph[self.state, actions]
@@ -173,9 +198,14 @@ class VectorNavigationEnv:
         done = terminated | truncated
         ended = {}
         if done.any():
+            # one (B, history) array, not gymnasium's object array of rows: building that costs a few percent
+            # of a step at B = 256
+            final_obs = self.history_ids.copy()
             ended = {
+                "final_obs": final_obs,
+                "_final_obs": done,
+                "final_ids": final_obs,
                 "final_state": np.where(done, nxt, -1),
-                "final_ids": self.history_ids.copy(),  # rows of ended episodes: their last history
                 "episode_length": np.where(done, self.episode_length, 0),
                 "episode_return": np.where(done, self.episode_return, 0.0),
                 "episode_shortest": np.where(done, self.start_distance, 0),
