@@ -97,7 +97,7 @@ class TrainConfig:
     envs_per_worker: AtLeastOne = 256  # tasks each worker steps at once; 1: the reference design's batch-1 acting
     tasks_per_worker: AtLeastZero = 0  # 0: every worker runs every task; 1: the reference's one task per worker
     max_episode_steps: AtLeastOne = 5000
-    time_limit_terminal: bool = True
+    time_limit_terminal: bool = False  # the max_episode_steps cut is a truncation (bootstrapped); true: a terminal
     frames: AtLeastOne = 10_000_000  # budget; the run stops at frames or minutes, whichever comes first
     minutes: NonNegative = 0.0  # 0: no time limit
     target_ratio: Annotated[NonNegative, AfterValidator(_off_or_at_least_one)] = (
