@@ -290,7 +290,7 @@ def test_an_averaged_loss_is_the_summed_loss_per_frame(tiny_dir):
     assert averaged.losses["loss"] == pytest.approx(summed.losses["loss"] / rollout.frames, rel=1e-4)
     for total, mean in zip(summed.grads, averaged.grads):
         torch.testing.assert_close(mean, total / rollout.frames, rtol=1e-4, atol=1e-9)
-    with pytest.raises(ValueError, match="loss_reduction must be sum or mean"):
+    with pytest.raises(ValueError, match="loss_reduction must be one of sum, mean"):
         load_config(None, {"loss_reduction": "max"})
 
 

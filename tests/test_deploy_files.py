@@ -19,7 +19,7 @@ import pytest
 import yaml
 import zenoh
 
-from common.wire.identity import certificate_name
+from common.wire.identity import REVOCATION_LIST, certificate_name
 from common.wire.session import read_zenoh_config
 from deploy.pki import actor_zenoh_config, add_relay, init_pki, learner_zenoh_config, relay_zenoh_config
 from tests.service import safety
@@ -32,7 +32,7 @@ README = ROOT / "deploy" / "README.md"
 K8S_VERSION = "1.32.0"
 # Secrets hold private keys, so no file in the repository defines them: deploy/README.md creates them with
 # kubectl create secret generic from the PKI folder (checked below)
-README_SECRETS = {"usfnav-learner-tls", "usfnav-relay-tls", "usfnav-actors-tls"}
+README_SECRETS = {"usfnav-learner-tls", "usfnav-relay-tls", "usfnav-actors-tls", "usfnav-revocations"}
 WORKLOADS = ("Deployment", "StatefulSet", "DaemonSet", "Job")
 
 
@@ -309,6 +309,12 @@ def test_the_identity_volume_is_a_folder_secure_init_or_add_relay_would_write(ki
     """The projected volume's files, laid out as the pod sees them, make a config whose TLS paths resolve."""
     workload = named(kind)[name]
     sources = volume(workload, "identity")["projected"]["sources"]
+    # the learner also reads the CA's revocation list beside ca.pem, from an optional Secret made once there is one
+    optional = [s["secret"] for s in sources if s.get("secret", {}).get("optional")]
+    assert [item for s in optional for item in s["items"]] == (
+        [{"key": REVOCATION_LIST, "path": REVOCATION_LIST}] if folder == "learner" else []
+    )
+    sources = [s for s in sources if not s.get("secret", {}).get("optional")]
     paths = {item["path"] for s in sources for item in (s.get("secret") or s.get("configMap"))["items"]}
     assert paths == {"ca.pem", "cert.pem", "key.pem", "zenoh.json5"}
     (projected,) = [s["secret"] for s in sources if "secret" in s]

@@ -90,7 +90,7 @@ AGENT_NAMES = tuple(AGENTS)
 
 def agent_spec(name: str) -> AgentSpec:
     if name not in AGENTS:
-        raise ValueError(f"unknown agent {name!r}; choose from {', '.join(AGENT_NAMES)}")
+        raise ValueError(f"unknown agent {name!r}; choose from {', '.join(AGENTS)}")
     return AGENTS[name]
 
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import collections
 import json
+import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -105,13 +106,20 @@ def smooth(values: np.ndarray, window: int) -> np.ndarray:
 
 def run_description(run: Path) -> tuple[str | None, float, float]:
     """The agent, its target_ratio (0: none) and the silence that ends a segment, from RUN/config.toml
-    (agent None: the folder has none)."""
-    from common.training.config import run_config  # imports torch: only for the figure, not for episode_rows
-
-    if not RunFolder(run).config.is_file():
+    (agent None: the folder has none). The run wrote every key there, so the file is read as it is, without
+    the config's validation (which lives above this package)."""
+    path = RunFolder(run).config
+    if not path.is_file():
         return None, 0.0, PAUSE_SECONDS
-    config = run_config(None, run, True, {})
-    return config.agent, config.target_ratio, max(PAUSE_SECONDS, 5 * config.metrics_seconds)
+    try:
+        values = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise ValueError(f"{path}: {exc}") from None
+    return (
+        values.get("agent"),
+        float(values.get("target_ratio", 0.0)),
+        max(PAUSE_SECONDS, 5 * float(values.get("metrics_seconds", 0.0))),
+    )
 
 
 def curves_figure(run: Path, window: int = 20, x: str = "frames"):

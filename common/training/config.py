@@ -23,7 +23,7 @@ from pydantic import AfterValidator, BeforeValidator, Field
 
 from common.addresses import DEFAULT_ENDPOINT, check_endpoint
 from common.agents.losses import LossWeights
-from common.agents.registry import AGENT_NAMES, AgentSpec, agent_spec
+from common.agents.registry import AGENTS, AgentSpec, agent_spec
 from common.logs import shown
 from common.run_folder import RunFolder
 from common.scenes.format import Scene
@@ -48,6 +48,11 @@ def _integral(value: Any) -> Any:
     return int(value) if isinstance(value, float) and value.is_integer() else value
 
 
+def _registered_agent(name: str) -> str:
+    agent_spec(name)  # agents are rows of a registry that a user may extend at run time (docs/agents.md)
+    return name
+
+
 def _off_or_at_least_one(value: float) -> float:
     if 0 < value < 1:
         raise ValueError("no episode is shorter than its shortest path")
@@ -62,7 +67,7 @@ NonNegative = Annotated[float, Field(ge=0, allow_inf_nan=False)]
 
 @pydantic.dataclasses.dataclass(config=pydantic.ConfigDict(strict=True, extra="forbid"))
 class TrainConfig:
-    agent: Literal[AGENT_NAMES] = "zhu"
+    agent: Annotated[str, AfterValidator(_registered_agent)] = "zhu"
     history: AtLeastOne = 4
     gamma: Annotated[float, Field(gt=0, le=1)] = 0.99
     t_max: AtLeastOne = 5  # steps per rollout before a gradient
@@ -205,7 +210,7 @@ def key_rule(key: str) -> KeyRule:
     if typing.get_origin(kind) is Annotated:  # an optional key keeps its bounds inside its own Annotated
         kind, *inner = typing.get_args(kind)
         metadata += [m for i in inner for m in getattr(i, "metadata", [i])]
-    choices = typing.get_args(kind) if typing.get_origin(kind) is Literal else ()
+    choices = typing.get_args(kind) if typing.get_origin(kind) is Literal else tuple(AGENTS) if key == "agent" else ()
     bounds = tuple(
         (symbol, getattr(m, name))
         for m in metadata
