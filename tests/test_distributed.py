@@ -314,7 +314,7 @@ def test_bad_command_lines_fail_with_one_line(tiny_dir, tmp_path):
         ),
         (
             ["learner", "--scenes", str(tiny_dir), "--out", str(tmp_path / "r"), "--set", "mode=telepathy"],
-            "mode must be gradients or rollouts",
+            "mode must be one of gradients, rollouts",
         ),
     ]
     for args, message in cases:

@@ -338,7 +338,7 @@ def test_a_welcome_with_a_config_the_actor_cannot_run_is_refused():
         version=0,
         dashboard=None,
     )
-    with pytest.raises(ProtocolError, match="unknown agent"):
+    with pytest.raises(ProtocolError, match="agent must be one of"):
         decode_welcome(welcome, RUN)
     with pytest.raises(ProtocolError, match="a 'gradient' message"):
         decode_finished(pack("gradient", RUN, version=1), RUN)
