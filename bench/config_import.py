@@ -1,7 +1,8 @@
 """What validating the config costs a command's start: the import time of the validation libraries usfnav
 could use (pydantic, msgspec, cattrs; those installed), of common.training.config (pydantic, the TrainConfig
-schema built), and of torch, which every training or evaluation command imports anyway. Each figure is the
-median over fresh interpreters, run in turn in one process so that the machine's load is shared alike.
+schema built), and of torch, which every training or evaluation command imports anyway. Each import figure
+is the median over fresh interpreters, run in turn in one process so that the machine's load is shared
+alike. Then the time to build and validate one config, in this process.
 
     python3 bench/config_import.py [--repeats 15]
 """
@@ -24,6 +25,7 @@ CANDIDATES = {
     "cattrs": "import cattrs",
     "common.training.config (pydantic, schema built)": "import common.training.config",
     "torch": "import torch",
+    "torch and pydantic": "import torch, pydantic, pydantic.dataclasses",
 }
 MODULES = {"pydantic": "pydantic", "msgspec": "msgspec", "cattrs": "cattrs"}
 
@@ -50,6 +52,14 @@ def main() -> None:
     for name in names:
         median = statistics.median(times[name])
         print(f"| {name} | {median * 1000:.0f} | {(median - base) * 1000:.0f} |")
+    sys.path.insert(0, str(REPOSITORY))
+    from common.training.config import load_config, parse_overrides
+
+    overrides = parse_overrides(["lr=0.001", "workers=2", "gamma=0.95", "agent=sfdp"])
+    started, count = time.perf_counter(), 2000
+    for _ in range(count):
+        load_config(None, overrides)
+    print(f"\nvalidating one config with four --set values: {(time.perf_counter() - started) / count * 1e6:.0f} us")
 
 
 if __name__ == "__main__":
