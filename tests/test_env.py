@@ -94,6 +94,14 @@ def test_bad_arguments_are_clear(tiny_path):
     env.reset(seed=0)
     with pytest.raises(ValueError, match="action 7"):
         env.step(7)
+    scene = load_scene(tiny_path)
+    vec = VectorNavigationEnv([scene], [(0, g) for g in scene.training_goals])
+    vec.reset(seed=0)
+    state = vec.state.copy()
+    for bad in ([-1, 0, 0, 0, 0], [0, 0, 0, 0, 4], [0, 0]):
+        with pytest.raises(ValueError, match=r"actions: expected 5 integers in \[0, 4\)"):
+            vec.step(np.array(bad))
+    np.testing.assert_array_equal(vec.state, state)  # a refused step moves nothing
 
 
 def test_expert_reaches_every_goal_from_every_start_in_exactly_spd_steps(scene_path):

@@ -179,6 +179,13 @@ class VectorNavigationEnv(VectorEnv[np.ndarray, np.ndarray, np.ndarray]):
     def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict]:
         """(B,) actions -> ids (B, history), rewards, terminated, truncated, info (arrays of B)."""
         actions = np.asarray(actions, dtype=np.int64)
+        # numpy would read action -1 as the last action and step on silently; viewed unsigned, a negative action
+        # is huge, so one reduction checks both ends (3 to 5% of a step at B = 256, measured in-process)
+        if actions.shape != (self.num_envs,) or actions.view(np.uint64).max() >= self.graph.shape[1]:
+            raise ValueError(
+                f"actions: expected {self.num_envs} integers in [0, {self.graph.shape[1]}), got shape "
+                f"{actions.shape} with values {np.unique(actions)[:8].tolist()}"
+            )
         nxt = self.graph[self.state, actions]
         collided = nxt < 0
         nxt = np.where(collided, self.state, nxt)
