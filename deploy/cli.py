@@ -12,6 +12,7 @@ from pathlib import Path
 
 from common.addresses import DEFAULT_ENDPOINT, RELAY_ENDPOINT
 from common.agents.registry import AGENT_NAMES
+from common.env.goal_split import GOAL_SPLITS, THESIS
 from common.evaluation.zero_shot import ZeroShotOptions
 from common.logs import configure_logging, console_log
 from common.run_folder import RECORDING, RunFolder
@@ -177,7 +178,7 @@ def cmd_train(args) -> int:
 
     config = _run_config(args)
     scenes = [load_scene(p) for p in scene_paths(args.scenes)]
-    tasks = training_tasks(args.goals, scenes)
+    tasks = training_tasks(args.goals, scenes, config.goal_split)
     with console_log(RunFolder(args.out).console_log):
         HogwildTrainer(config, scenes, tasks, args.out, resume=args.resume).run()  # which prints the summary's lines
     return 0
@@ -323,7 +324,9 @@ def cmd_plot(args) -> int:
 
 
 def _zero_shot_options(args) -> ZeroShotOptions:
-    return ZeroShotOptions(args.goals_per_scene, args.episodes, args.max_steps, args.greedy, args.batch, args.seed)
+    return ZeroShotOptions(
+        args.goals_per_scene, args.episodes, args.max_steps, args.greedy, args.batch, args.seed, args.split
+    )
 
 
 def cmd_eval_zero_shot(args) -> int:
@@ -379,7 +382,7 @@ def cmd_pretrain(args) -> int:
     from common.training.checkpoint import save_checkpoint
 
     scenes = [load_scene(p) for p in scene_paths(args.scenes)]
-    tasks = training_tasks(args.goals, scenes)
+    tasks = training_tasks(args.goals, scenes, args.goal_split)
     tables = [scene.grey_frames() for scene in scenes]
     result = pretrain(scenes, tasks, tables, args.history, args.steps, args.batch, args.lr, args.seed)
     result["scenes"] = [{"name": s.name, "content_hash": s.content_hash} for s in scenes]
@@ -441,6 +444,13 @@ def _add_zero_shot_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--greedy", action="store_true", help="argmax actions instead of sampling")
     parser.add_argument("--batch", type=int, default=1024, help="episodes per vector env (one forward pass)")
     parser.add_argument("--seed", type=int, default=0, help="starts, goal sample and action sampling")
+    parser.add_argument(
+        "--split",
+        choices=GOAL_SPLITS,
+        default=THESIS,
+        help="the goals reported as unseen: thesis, every state the run did not train on; heldout, only the "
+        "held-out evaluation goals (docs/evaluation.md)",
+    )
 
 
 class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
@@ -749,6 +759,12 @@ def build_parser() -> argparse.ArgumentParser:
     pre.add_argument("--scenes", required=True, help="folder of scene dumps with observations, or one file")
     pre.add_argument("--out", required=True, help="file to write (e.g. runs/pretrained.pt)")
     pre.add_argument("--goals", help="SCENE:STATE,... goals (default: those stored in the scene files)")
+    pre.add_argument(
+        "--goal-split",
+        choices=GOAL_SPLITS,
+        default=THESIS,
+        help="heldout: refuse --goals that are held-out evaluation goals, as a run with goal_split = heldout does",
+    )
     pre.add_argument("--history", type=int, default=4, help="stacked frames; must match the agent's history")
     pre.add_argument("--steps", type=int, default=2000, help="gradient steps")
     pre.add_argument("--batch", type=int, default=64, help="transitions per step")
@@ -771,7 +787,8 @@ def build_parser() -> argparse.ArgumentParser:
         "each (the same for every checkpoint at the same --seed), at most --max-steps steps, sampled "
         "actions unless --greedy. Batched: one forward pass acts for up to --batch episodes. Writes "
         "episodes.csv, goals.csv, table.md (laid out like the thesis's Table 7.1) and summary.json, with "
-        "training goals reported apart from unseen ones.",
+        "training goals reported apart from unseen ones, and a random walk's figures on the same episodes beside "
+        "the agent's (its files in OUT/random). --split heldout: only the held-out evaluation goals count as unseen.",
         func=cmd_eval_zero_shot,
     )
     zero.add_argument("--checkpoint", required=True, help="checkpoint.pt of a run")

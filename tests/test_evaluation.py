@@ -11,8 +11,11 @@ import numpy as np
 import pytest
 
 import common.env  # noqa: F401  (registers usfnav/Navigation-v0)
+from common.env.goal_split import HELDOUT, SPLIT_SEED, THESIS, goal_states, heldout_goals, training_split
+from common.evaluation.finetune import DISTANCES, pick_new_goal
 from common.evaluation.zero_shot import episode_plan, expert_policy, random_policy, run_episodes, summarise
 from common.scenes.format import load_scene
+from common.training.config import training_tasks
 from tests.service import usfnav
 
 # one trained checkpoint (the module's fixture) serves every test
@@ -309,3 +312,98 @@ def test_a_finetuning_bin_that_no_trial_reached_is_a_gap_without_a_warning(recwa
     assert mean[:2].tolist() == [10.5, 10.5] and spread[:2].tolist() == [0.5, 0.5]
     assert np.isnan(mean[2:]).all() and np.isnan(spread[2:]).all()
     assert not [w for w in recwarn if issubclass(w.category, RuntimeWarning)]
+
+
+def test_the_heldout_split_is_a_seeded_partition_of_the_goal_states(tiny_path):
+    scene = load_scene(tiny_path)
+    states = set(goal_states(scene))
+    held, trainable = heldout_goals(scene), training_split(scene)
+    assert held.isdisjoint(trainable) and held | trainable == states
+    assert set(scene.training_goals) <= trainable and len(held) == len(states) // 2
+    # the same from the scene's content on every load; another seed draws another half
+    assert heldout_goals(load_scene(tiny_path)) == held and heldout_goals(scene, seed=1) != held
+
+
+def test_a_run_keeping_the_split_refuses_a_heldout_goal_in_one_line(tiny_dir, tiny_path, tmp_path):
+    scene = load_scene(tiny_path)
+    held, trainable = sorted(heldout_goals(scene)), sorted(training_split(scene) - set(scene.training_goals))
+    goals = f"{scene.name}:{trainable[0]},{scene.name}:{held[0]}"
+    refused = usfnav(
+        "train", "--agent", "sfdp", "--scenes", str(tiny_dir), "--frames", "400", "--out", str(tmp_path / "run"),
+        "--goals", goals, "--set", "goal_split=heldout",
+    )  # fmt: skip
+    assert refused.returncode == 2 and "Traceback" not in refused.stderr, refused.stderr
+    (line,) = refused.stderr.strip().splitlines()
+    assert f"{scene.name}:{held[0]} is a held-out evaluation goal" in line and f":{trainable[0]}" not in line
+    assert not (tmp_path / "run" / "checkpoint.pt").exists()
+    # the training split, and any goal under the thesis's protocol, are accepted
+    assert training_tasks(f"{scene.name}:{trainable[0]}", [scene], HELDOUT) == [(0, trainable[0])]
+    assert training_tasks(goals, [scene], THESIS) == [(0, trainable[0]), (0, held[0])]
+    assert training_tasks(None, [scene], HELDOUT) == [(0, g) for g in scene.training_goals]
+
+
+def test_finetuning_a_run_that_keeps_the_split_never_picks_a_heldout_goal(tiny_path):
+    scene = load_scene(tiny_path)
+    held = heldout_goals(scene)
+    training = [(0, g) for g in scene.training_goals]
+    for distance in DISTANCES:
+        for seed in range(20):
+            _, goal, _ = pick_new_goal([scene], training, distance, np.random.default_rng(seed), {(0, g) for g in held})
+            assert goal not in held and goal not in scene.training_goals
+
+
+def test_zero_shot_on_the_heldout_split(checkpoint, tiny_dir, tiny_path, tmp_path):
+    """Unseen goals are exactly the held-out ones, the random walk acts on the same episodes beside the agent,
+    and a run trained without the split is said to be one."""
+    scene = load_scene(tiny_path)
+    out = tmp_path / "eval"
+    result = evaluate(
+        "zero-shot", checkpoint, tiny_dir, out, "--split", "heldout", "--episodes", "2", "--max-steps", "30",
+        "--batch", "64",
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    warnings = [line for line in result.stdout.splitlines() if "trained without the held-out split" in line]
+    assert len(warnings) == 1 and "0 of its 5 training goals are held-out goals" in warnings[0]
+    with open(out / "goals.csv") as f:
+        goals = list(csv.DictReader(f))
+    assert {int(g["goal"]) for g in goals if g["training_goal"] == "0"} == heldout_goals(scene)
+    assert {int(g["goal"]) for g in goals if g["training_goal"] == "1"} == set(scene.training_goals)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["split"] == "heldout" and summary["split_seed"] == SPLIT_SEED
+    assert summary["overall"]["unseen"]["goals"] == len(heldout_goals(scene))
+    floor = summary["random_walk"]["overall"]
+    assert floor["unseen"]["goals"] == summary["overall"]["unseen"]["goals"]
+    assert floor["all"]["episodes"] == summary["overall"]["all"]["episodes"]
+
+    def episodes(folder):
+        with open(folder / "episodes.csv") as f:
+            return [(r["goal"], r["start"], r["shortest_path"]) for r in csv.DictReader(f)]
+
+    assert episodes(out) == episodes(out / "random")
+    table = (out / "table.md").read_text()
+    assert "heldout goal split" in table and "held-out-goal split (seed 0)" in table
+    assert "| random walk: success, unseen goals |" in table and "| success, unseen goals |" in table
+
+
+def test_the_default_zero_shot_names_the_thesis_split(checkpoint, tiny_dir, tmp_path):
+    out = tmp_path / "eval"
+    result = evaluate(
+        "zero-shot", checkpoint, tiny_dir, out, "--goals-per-scene", "3", "--episodes", "1", "--max-steps", "30"
+    )
+    assert result.returncode == 0 and "held-out split" not in result.stdout, result.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["split"] == "thesis" and summary["split_seed"] is None and "random_walk" in summary
+
+
+def test_report_on_the_heldout_split_names_it_per_table(checkpoint, tiny_dir, tiny_path, tmp_path):
+    out = tmp_path / "report"
+    args = ["report", str(checkpoint), "--scenes", str(tiny_dir), "--out", str(out), "--split", "heldout"]
+    result = usfnav(*args, "--episodes", "1", "--max-steps", "30", "--finetune-frames", "0")
+    assert result.returncode == 0, result.stderr
+    text = (out / "report.md").read_text()
+    by_agent, by_checkpoint = text.split("## Zero-shot success by agent")[1].split("## Zero-shot success by checkpoint")
+    assert by_agent.count("held-out-goal split (seed 0)") == 2 and "heldout goal split" in by_checkpoint
+    held = len(heldout_goals(load_scene(tiny_path)))
+    for folder in (out / checkpoint.parent.name / "zero-shot", out / "random" / "zero-shot"):
+        summary = json.loads((folder / "summary.json").read_text())
+        assert summary["split"] == "heldout" and summary["overall"]["unseen"]["goals"] == held

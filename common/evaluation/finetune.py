@@ -11,11 +11,12 @@ from __future__ import annotations
 import csv
 import logging
 import warnings
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 from pathlib import Path
 
 import numpy as np
 
+from common.env.goal_split import HELDOUT, THESIS, heldout_goals
 from common.scenes.format import Scene
 from common.training.checkpoint import load_training_checkpoint
 from common.training.config import saved_config
@@ -31,11 +32,16 @@ CURVE_COLUMNS = ["agent", "trial", "distance", "scene", "goal", "from_goal", "fr
 
 
 def pick_new_goal(
-    scenes: Sequence[Scene], training: Sequence[tuple[int, int]], distance: str, rng: np.random.Generator
+    scenes: Sequence[Scene],
+    training: Sequence[tuple[int, int]],
+    distance: str,
+    rng: np.random.Generator,
+    forbidden: Collection[tuple[int, int]] = (),
 ) -> tuple[int, int, int]:
     """(scene, new goal, the training goal it is near): a state `distance` steps from a training goal, or
-    any state that is not a training goal for "random". Never a training goal itself."""
-    taken = set(training)
+    any state that is not a training goal for "random". Never a training goal itself, nor a `forbidden` one
+    (the held-out goals, for a run that keeps the held-out split)."""
+    taken = set(training) | set(forbidden)
     order = rng.permutation(len(training))
     for index in order:
         s, g = training[index]
@@ -46,7 +52,8 @@ def pick_new_goal(
         candidates = [int(x) for x in candidates if (scenes[s].distance[:, x] > 0).any()]
         if candidates:
             return s, candidates[rng.integers(len(candidates))], g
-    raise ValueError(f"no state is {distance} steps from any training goal")
+    where = " outside the held-out split" if forbidden else ""
+    raise ValueError(f"no state{where} is {distance} steps from any training goal")
 
 
 def finetune_trial(
@@ -98,11 +105,17 @@ def finetune(
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     training = [tuple(t) for t in checkpoint["tasks"]]
+    # a run that keeps the held-out split is never fine-tuned on a held-out goal either
+    forbidden = (
+        [(s, g) for s, scene in enumerate(scenes) for g in heldout_goals(scene)]
+        if checkpoint["config"].get("goal_split", THESIS) == HELDOUT
+        else []
+    )
     rows = []
     for trial, seed in enumerate(TRIAL_SEEDS[:trials]):
         for distance in distances:
             s, goal, near = pick_new_goal(
-                scenes, training, distance, np.random.default_rng([seed, DISTANCES.index(distance)])
+                scenes, training, distance, np.random.default_rng([seed, DISTANCES.index(distance)]), forbidden
             )
             curve = finetune_trial(
                 checkpoint, scenes, (s, goal), frames, seed, out / "runs" / f"trial{trial}-d{distance}", overrides

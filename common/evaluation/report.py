@@ -22,7 +22,16 @@ from pathlib import Path
 import numpy as np
 
 from common.evaluation.finetune import finetune, plot_curves, read_curves
-from common.evaluation.zero_shot import SUMMARY, TABLE, ZeroShotOptions, label_of, random_zero_shot, zero_shot
+from common.evaluation.zero_shot import (
+    SUMMARY,
+    TABLE,
+    ZeroShotOptions,
+    label_of,
+    random_zero_shot,
+    scene_figures,
+    split_words,
+    zero_shot,
+)
 from common.logs import configure_logging
 from common.run_folder import RunFolder
 from common.scenes.format import Scene, load_scene
@@ -54,7 +63,8 @@ def _run_protocol(
     configure_logging(prefix=f"report: {label}: ")
     if protocol == "zero-shot":
         options = ZeroShotOptions(**settings["options"])
-        summary, _ = zero_shot(checkpoint, scenes, Path(folder), options, progress=False)
+        # the report evaluates the random walk once, for every checkpoint, not once per checkpoint
+        summary, _ = zero_shot(checkpoint, scenes, Path(folder), options, progress=False, random_walk=False)
         overall = summary["overall"]["all"]
         _mark_done(Path(folder), settings)
         return (
@@ -142,7 +152,7 @@ def scene_table(summaries: dict[str, dict], agents: dict[str, str]) -> str:
     mean +- standard deviation over the agent's checkpoints."""
     groups = _by_agent(summaries, agents)
     lines = ["| scene | " + " | ".join(groups) + " |", "|---|" + "---|" * len(groups)]
-    for scene in next(iter(summaries.values())):
+    for scene in scene_figures(next(iter(summaries.values()))):
         lines.append(
             f"| {scene} | "
             + " | ".join(
@@ -290,6 +300,7 @@ def report(
     summaries_with_floor, agents_with_floor = {**summaries, RANDOM_LABEL: floor}, {**agents, RANDOM_LABEL: RANDOM_LABEL}
     zero_plot = plot_zero_shot(summaries, agents, floor, out / "zero_shot.png")
 
+    split = split_words(zero_shot_options.split)
     lines = [
         "# usfnav evaluation report",
         "",
@@ -299,15 +310,18 @@ def report(
         *(["## Training", "", training, ""] if (training := training_table(checkpoints, labels)) else []),
         "## Zero-shot success by agent",
         "",
-        "Mean ± standard deviation over each agent's checkpoints; the random policy acts on the same episodes.",
+        f"Mean ± standard deviation over each agent's checkpoints; the random policy acts on the same episodes; "
+        f"{split}.",
         "",
         agent_table(summaries_with_floor, agents_with_floor),
         f"![zero-shot success]({zero_plot.name})",
         "",
-        "Success on all goals per scene, laid out like the thesis's Tables 7.1 and 8.1:",
+        f"Success on all goals per scene, laid out like the thesis's Tables 7.1 and 8.1; {split}:",
         "",
         scene_table(summaries_with_floor, agents_with_floor),
         "## Zero-shot success by checkpoint",
+        "",
+        f"Each on the {split}.",
         "",
     ]
     lines += [(out / label / "zero-shot" / TABLE).read_text() + "\n" for label in labels]

@@ -12,6 +12,7 @@ import collections
 import csv
 import dataclasses
 import json
+import logging
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 
@@ -19,6 +20,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from common.env.goal_split import HELDOUT, SPLIT_SEED, THESIS, check_split, heldout_goals, heldout_tasks
 from common.env.rules import valid_starts
 from common.env.vector import VectorNavigationEnv
 from common.run_folder import CHECKPOINT
@@ -30,6 +32,10 @@ from common.training.state import build_agent, pick_device
 Policy = Callable[[VectorNavigationEnv, np.ndarray, np.ndarray], np.ndarray]
 SUMMARY = "summary.json"  # in a protocol's output folder, beside episodes.csv, goals.csv and table.md
 TABLE = "table.md"
+# summary.json's keys besides its scenes and "overall": the goal split its figures are on, and the random
+# walk's figures on the same episodes
+SPLIT, SPLIT_SEED_KEY, RANDOM_WALK = "split", "split_seed", "random_walk"
+LOG = logging.getLogger("usfnav.zero_shot")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -42,6 +48,10 @@ class ZeroShotOptions:
     greedy: bool = False  # argmax actions instead of sampling
     batch: int = 1024  # episodes per vector env (one forward pass)
     seed: int = 0  # starts, goal sample and action sampling
+    split: str = THESIS  # the goals reported as unseen, one of GOAL_SPLITS (docs/evaluation.md)
+
+    def __post_init__(self) -> None:
+        check_split(self.split)
 
 
 @dataclasses.dataclass
@@ -201,12 +211,25 @@ def summarise(episodes: Sequence[Episode]) -> dict:
     return result
 
 
-def markdown_table(summary: dict, title: str) -> str:
-    """Scenes as columns, like the thesis's Table 7.1."""
-    columns = list(summary)
+def scene_figures(summary: dict) -> dict:
+    """A summary's figures per scene and "overall", without the split it names or the random walk's."""
+    return {key: value for key, value in summary.items() if key not in (SPLIT, SPLIT_SEED_KEY, RANDOM_WALK)}
 
-    def cell(scene: str, split: str, key: str, percent: bool = False) -> str:
-        value = summary[scene][split]
+
+def split_words(split: str) -> str:
+    """How tables name a goal split."""
+    if split == HELDOUT:
+        return f"held-out-goal split (seed {SPLIT_SEED}): unseen goals are the held-out evaluation goals"
+    return "thesis split: unseen goals are every state the run did not train on"
+
+
+def markdown_table(summary: dict, title: str) -> str:
+    """Scenes as columns, like the thesis's Table 7.1; the random walk's rows below the agent's when the
+    summary holds them."""
+    columns = list(scene_figures(summary))
+
+    def cell(figures: dict, scene: str, split: str, key: str, percent: bool = False) -> str:
+        value = figures[scene][split]
         if value is None:
             return "-"
         return f"{100 * value[key]:.1f}%" if percent else f"{value[key]:.2f}"
@@ -219,13 +242,19 @@ def markdown_table(summary: dict, title: str) -> str:
         ("SPL", "all", "spl", False),
         ("collisions per episode", "all", "collisions_per_episode", False),
     ]
+    sources = [("", summary)]
+    if RANDOM_WALK in summary:
+        sources.append(("random walk: ", summary[RANDOM_WALK]))
     lines = [f"**{title}**", "", "| | " + " | ".join(columns) + " |", "|---|" + "---|" * len(columns)]
     lines += [
-        "| " + name + " | " + " | ".join(cell(c, split, key, pct) for c in columns) + " |"
-        for name, split, key, pct in rows
+        "| " + prefix + name + " | " + " | ".join(cell(figures, c, split, key, pct) for c in columns) + " |"
+        for prefix, figures in sources
+        for name, split, key, pct in rows[: None if not prefix else 5]
     ]
     episodes = summary["overall"]["all"]
-    lines += ["", f"{episodes['episodes']:,} episodes over {episodes['goals']:,} goals."]
+    lines += ["", f"{episodes['episodes']:,} episodes over {episodes['goals']:,} goals; {split_words(summary[SPLIT])}."]
+    if RANDOM_WALK in summary:
+        lines.append("The random walk acted on the same episodes: the same starts and goals.")
     return "\n".join(lines) + "\n"
 
 
@@ -302,18 +331,23 @@ def label_of(checkpoint: str | Path) -> str:
 
 
 def zero_shot_goals(
-    scenes: Sequence[Scene], goals_per_scene: int, seed: int, keep: Sequence[tuple[int, int]] = ()
+    scenes: Sequence[Scene],
+    goals_per_scene: int,
+    seed: int,
+    keep: Sequence[tuple[int, int]] = (),
+    split: str = THESIS,
 ) -> list[tuple[int, int]]:
-    """Every state of every scene, or a seeded sample of `goals_per_scene` per scene. A sample also holds
-    the `keep` goals (the training goals), which a small sample would otherwise miss, so that training and
-    unseen goals are both reported."""
+    """Every state of every scene (the thesis split) or its held-out evaluation goals (the held-out split),
+    or a seeded sample of `goals_per_scene` of them per scene. The `keep` goals (the training goals) are
+    always held too, which a small sample would otherwise miss, so that training and unseen goals are both
+    reported."""
     rng = np.random.default_rng(seed)
     goals = []
     for index, scene in enumerate(scenes):
-        states = np.arange(scene.num_states)
-        if goals_per_scene and goals_per_scene < scene.num_states:
-            states = np.union1d(rng.choice(states, goals_per_scene, replace=False), [g for s, g in keep if s == index])
-        goals += [(index, int(g)) for g in states]
+        states = np.array(sorted(heldout_goals(scene))) if split == HELDOUT else np.arange(scene.num_states)
+        if goals_per_scene and goals_per_scene < len(states):
+            states = rng.choice(states, goals_per_scene, replace=False)
+        goals += [(index, int(g)) for g in np.union1d(states, [g for s, g in keep if s == index])]
     return goals
 
 
@@ -327,16 +361,35 @@ def evaluate_policy(
     title: str,
     options: ZeroShotOptions,
     progress: bool = True,
+    floor: dict | None = None,
 ) -> dict:
-    """The protocol's episodes for one policy; writes its files to `out` and returns the summary."""
-    goals = zero_shot_goals(scenes, options.goals_per_scene, options.seed, training)
+    """The protocol's episodes for one policy; writes its files to `out` and returns the summary, which
+    names the goal split and holds `floor` (the random walk's summary on the same episodes) when given."""
+    goals = zero_shot_goals(scenes, options.goals_per_scene, options.seed, training, options.split)
     plan = episode_plan(scenes, goals, options.episodes, options.seed)
     result = run_episodes(
         scenes, policy, plan, set(training), history, options.max_steps, options.batch, tables, progress
     )
-    summary = summarise(result)
+    summary = {
+        SPLIT: options.split,
+        SPLIT_SEED_KEY: SPLIT_SEED if options.split == HELDOUT else None,
+        **summarise(result),
+        **({RANDOM_WALK: scene_figures(floor)} if floor is not None else {}),
+    }
     write_outputs(result, summary, out, title)
     return summary
+
+
+def _warn_of_a_run_without_the_split(
+    label: str, state: dict, scenes: Sequence[Scene], training: Sequence[tuple[int, int]]
+) -> None:
+    if state["config"].get("goal_split", THESIS) == HELDOUT:
+        return
+    leaked = len(heldout_tasks(scenes, training))
+    LOG.warning(
+        f'zero-shot: {label} was trained without the held-out split (goal_split = "thesis"): {leaked} of its '
+        f"{len(training)} training goals are held-out goals, reported as training goals and not as unseen ones"
+    )
 
 
 def zero_shot(
@@ -345,14 +398,23 @@ def zero_shot(
     out: Path,
     options: ZeroShotOptions = ZeroShotOptions(),
     progress: bool = True,
+    random_walk: bool = True,
 ) -> tuple[dict, str]:
-    """Run the zero-shot protocol on a checkpoint and write its files; returns the summary and the table."""
+    """Run the zero-shot protocol on a checkpoint and write its files; returns the summary and the table.
+    With `random_walk`, the random walk first acts on the same episodes (its files go to OUT/random) and its
+    figures stand beside the agent's."""
     policy, state, tables = load_policy(checkpoint, scenes, options.greedy, options.seed)
     actions = "greedy" if options.greedy else "sampled"
-    title = f"Zero-shot, {state['agent']} ({label_of(checkpoint)}), {actions} actions, {options.max_steps}-step cap"
+    title = (
+        f"Zero-shot, {state['agent']} ({label_of(checkpoint)}), {actions} actions, {options.max_steps}-step cap, "
+        f"{options.split} goal split"
+    )
     training = [tuple(t) for t in state["tasks"]]
+    if options.split == HELDOUT:
+        _warn_of_a_run_without_the_split(label_of(checkpoint), state, scenes, training)
     history = state["config"]["history"]
-    summary = evaluate_policy(scenes, policy, training, history, tables, out, title, options, progress)
+    floor = random_zero_shot(scenes, training, out / "random", options, progress) if random_walk else None
+    summary = evaluate_policy(scenes, policy, training, history, tables, out, title, options, progress, floor)
     return summary, markdown_table(summary, title)
 
 
@@ -364,5 +426,5 @@ def random_zero_shot(
     progress: bool = True,
 ) -> dict:
     """The floor every agent must clear: uniformly random actions on the episodes the agents get."""
-    title = f"Zero-shot, uniformly random actions, {options.max_steps}-step cap"
+    title = f"Zero-shot, uniformly random actions, {options.max_steps}-step cap, {options.split} goal split"
     return evaluate_policy(scenes, random_policy(options.seed), training, 1, None, out, title, options, progress)

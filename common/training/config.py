@@ -24,6 +24,7 @@ from pydantic import AfterValidator, BeforeValidator, Field
 from common.addresses import DEFAULT_ENDPOINT, check_endpoint
 from common.agents.losses import LossWeights
 from common.agents.registry import AGENTS, AgentSpec, agent_spec
+from common.env.goal_split import GOAL_SPLITS, THESIS, refuse_heldout_tasks
 from common.logs import shown
 from common.run_folder import RunFolder
 from common.scenes.format import Scene
@@ -86,6 +87,9 @@ class TrainConfig:
     # The generated scenes' features share most of their length, and on them no agent learned at history 4
     # without it (docs/agents.md, "Learning at thesis scale"); reference.toml turns it off
     standardize_inputs: bool = True
+    # "heldout": the run trains only on the training split, so that zero-shot --split heldout reports goals
+    # it never saw in any form (docs/evaluation.md, "The held-out-goal split"); "thesis": any goals
+    goal_split: Literal[GOAL_SPLITS] = THESIS
     start_curriculum: bool = False  # opt-in, not in the thesis: episodes start near their goals first
     value_coef: NonNegative | None = None  # None: the agent's default (0.5 for usf-hybrid, Algorithm 13, else 0.25)
     sf_coef: NonNegative | None = None  # None: the agent's default (0.005 sfdp, 0.1 usf-ma and usf-hybrid, else 0.0005)
@@ -311,11 +315,14 @@ def parse_goals(text: str, scenes: list[Scene]) -> list[tuple[int, int]]:
     return tasks
 
 
-def training_tasks(goals: str | None, scenes: list[Scene]) -> list[tuple[int, int]]:
-    """--goals when given, else every training goal the scene files store."""
+def training_tasks(goals: str | None, scenes: list[Scene], goal_split: str = THESIS) -> list[tuple[int, int]]:
+    """--goals when given, else every training goal the scene files store; under the "heldout" goal split,
+    never a held-out evaluation goal."""
     tasks = parse_goals(goals, scenes) if goals else [(i, g) for i, s in enumerate(scenes) for g in s.training_goals]
     if not tasks:
         raise ValueError("no training goals: the scenes store none, so pass --goals SCENE:STATE,...")
+    if goal_split != THESIS:
+        refuse_heldout_tasks(scenes, tasks, "--goals")
     return tasks
 
 
