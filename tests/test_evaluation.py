@@ -407,3 +407,25 @@ def test_report_on_the_heldout_split_names_it_per_table(checkpoint, tiny_dir, ti
     for folder in (out / checkpoint.parent.name / "zero-shot", out / "random" / "zero-shot"):
         summary = json.loads((folder / "summary.json").read_text())
         assert summary["split"] == "heldout" and summary["overall"]["unseen"]["goals"] == held
+
+
+def test_a_run_that_keeps_the_split_is_evaluated_on_it_without_a_warning(tiny_dir, tiny_path, tmp_path):
+    scene = load_scene(tiny_path)
+    goal = min(training_split(scene) - set(scene.training_goals))
+    run = tmp_path / "run"
+    trained = usfnav(
+        "train", "--agent", "sfdp", "--scenes", str(tiny_dir), "--frames", "200", "--out", str(run),
+        "--goals", f"{scene.name}:{goal}", "--set", "goal_split=heldout", "--set", "history=1",
+        "--set", "envs_per_worker=4",
+    )  # fmt: skip
+    assert trained.returncode == 0, trained.stderr
+    out = tmp_path / "eval"
+    result = evaluate(
+        "zero-shot", run / "checkpoint.pt", tiny_dir, out, "--split", "heldout", "--episodes", "1",
+        "--max-steps", "20",
+    )  # fmt: skip
+    assert result.returncode == 0 and "trained without the held-out split" not in result.stdout, result.stderr
+    with open(out / "goals.csv") as f:
+        goals = list(csv.DictReader(f))
+    assert [int(g["goal"]) for g in goals if g["training_goal"] == "1"] == [goal]
+    assert {int(g["goal"]) for g in goals if g["training_goal"] == "0"} == heldout_goals(scene)
