@@ -386,6 +386,7 @@ def cmd_pretrain(args) -> int:
     tables = [scene.grey_frames() for scene in scenes]
     result = pretrain(scenes, tasks, tables, args.history, args.steps, args.batch, args.lr, args.seed)
     result["scenes"] = [{"name": s.name, "content_hash": s.content_hash} for s in scenes]
+    result["goals"] = [[scenes[s].name, g] for s, g in tasks]  # what a run keeping the goal split checks
     save_checkpoint(args.out, result)
     print(f"pre-trained on {result['transitions']} expert transitions for {args.steps} steps; wrote {args.out}")
     for key in result["final_losses"]:

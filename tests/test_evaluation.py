@@ -429,3 +429,20 @@ def test_a_run_that_keeps_the_split_is_evaluated_on_it_without_a_warning(tiny_di
         goals = list(csv.DictReader(f))
     assert [int(g["goal"]) for g in goals if g["training_goal"] == "1"] == [goal]
     assert {int(g["goal"]) for g in goals if g["training_goal"] == "0"} == heldout_goals(scene)
+
+
+def test_a_run_that_keeps_the_split_refuses_a_phi_pretrained_on_a_heldout_goal(tiny_dir, tiny_path, tmp_path):
+    scene = load_scene(tiny_path)
+    held = min(heldout_goals(scene))
+    pretrained = tmp_path / "pretrained.pt"
+    command = ["pretrain", "--scenes", str(tiny_dir), "--out", str(pretrained), "--history", "1", "--steps", "2"]
+    goals = ["--goals", f"{scene.name}:{held}"]
+    refused = usfnav(*command, *goals, "--goal-split", "heldout")
+    assert refused.returncode == 2 and "is a held-out evaluation goal" in refused.stderr, refused.stderr
+    assert usfnav(*command, *goals).returncode == 0
+    train = ["train", "--agent", "usf-ma", "--scenes", str(tiny_dir), "--frames", "100", "--out", str(tmp_path / "run")]
+    train += ["--set", f"pretrained={pretrained}", "--set", "history=1", "--set", "envs_per_worker=4"]
+    leaked = usfnav(*train, "--set", "goal_split=heldout")
+    assert leaked.returncode == 2 and "Traceback" not in leaked.stderr, leaked.stderr
+    (line,) = leaked.stderr.strip().splitlines()
+    assert f"(its usfnav pretrain goals): {scene.name}:{held} is a held-out evaluation goal" in line

@@ -22,6 +22,7 @@ from common.agents.losses import dual_ascent_beta
 from common.agents.optim import SharedRMSProp, annealed_lr
 from common.dashboard.telemetry import RunTelemetry
 from common.env.episodes import Episode
+from common.env.goal_split import HELDOUT, refuse_heldout_tasks
 from common.logs import reason
 from common.run_folder import RunFolder, atomic_write, utc_now, write_json_atomically, write_text_atomically
 from common.scenes.format import Scene
@@ -58,6 +59,10 @@ def build_agent(
         tables = [standardized(t) for t in (tables or [s.features[:, 0, :] for s in scenes])]
     feature_dim = tables[0].shape[1] if tables else scenes[0].feature_dim
     pretrained = load_checkpoint(config.pretrained) if agent.pretrained and config.pretrained else None
+    if pretrained is not None and config.goal_split == HELDOUT:
+        index = {scene.name: i for i, scene in enumerate(scenes)}
+        goals = [(index[name], goal) for name, goal in pretrained.get("goals", []) if name in index]
+        refuse_heldout_tasks(scenes, goals, f"pretrained = {config.pretrained} (its usfnav pretrain goals)")
     return agent.build(feature_dim, config.history, len(scenes), pretrained).to(device), tables
 
 
