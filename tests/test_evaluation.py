@@ -446,3 +446,17 @@ def test_a_run_that_keeps_the_split_refuses_a_phi_pretrained_on_a_heldout_goal(t
     assert leaked.returncode == 2 and "Traceback" not in leaked.stderr, leaked.stderr
     (line,) = leaked.stderr.strip().splitlines()
     assert f"(its usfnav pretrain goals): {scene.name}:{held} is a held-out evaluation goal" in line
+
+
+def test_a_run_trained_without_the_split_cannot_resume_keeping_it(checkpoint, tiny_dir, tmp_path):
+    import shutil
+
+    run = tmp_path / "run"
+    shutil.copytree(checkpoint.parent, run)
+    before = (run / "checkpoint.pt").read_bytes()
+    resumed = usfnav(
+        "train", "--agent", "sfdp", "--scenes", str(tiny_dir), "--frames", "800", "--out", str(run), "--resume",
+        "--set", "goal_split=heldout",
+    )  # fmt: skip
+    assert resumed.returncode == 2 and "trained without the held-out goal split" in resumed.stderr, resumed.stderr
+    assert "Traceback" not in resumed.stderr and (run / "checkpoint.pt").read_bytes() == before

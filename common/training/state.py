@@ -249,6 +249,11 @@ class TrainingState:
                 f"--resume: the config changes the network's shape ({', '.join(reshaped)}); resume with the "
                 f"checkpoint's values or train a new run in another folder"
             )
+        if self.config.goal_split == HELDOUT and saved.config.goal_split != HELDOUT:
+            raise ValueError(
+                f"--resume: {path} trained without the held-out goal split, perhaps on held-out goals; a run "
+                "with goal_split = heldout starts in another folder"
+            )
         try:
             self.net.load_state_dict(state["model"])
             self.optimizer.load_state_dict(state["optimizer"])
