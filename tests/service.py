@@ -84,6 +84,25 @@ def usfnav(*args: str, expected: float = 60) -> subprocess.CompletedProcess:
     return subprocess.run([*USFNAV, *args], capture_output=True, text=True, timeout=timeout)
 
 
+def usfnav_at_once(commands: dict[str, list[str]], expected: float = 60) -> dict[str, subprocess.CompletedProcess]:
+    """`usfnav` commands started together, so that their start-ups overlap, each then waited for as `usfnav`
+    waits for one; every one is reaped, also when another fails or times out."""
+    started = {
+        name: subprocess.Popen([*USFNAV, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        for name, args in commands.items()
+    }
+    done = {}
+    try:
+        for name, process in started.items():
+            stdout, stderr = process.communicate(timeout=safety(expected))
+            done[name] = subprocess.CompletedProcess(process.args, process.returncode, stdout, stderr)
+    finally:
+        for process in started.values():
+            process.kill()
+            process.wait()
+    return done
+
+
 def child_pids(pid: int) -> set[int]:
     return {int(c) for task in Path(f"/proc/{pid}/task").iterdir() for c in (task / "children").read_text().split()}
 

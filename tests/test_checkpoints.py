@@ -12,7 +12,7 @@ import torch
 
 from common.addresses import free_endpoint
 from common.training.checkpoint import load_training_checkpoint
-from tests.service import USFNAV, safety, usfnav
+from tests.service import usfnav, usfnav_at_once
 
 SMALL = ["--set", "history=1", "--set", "envs_per_worker=4", "--set", "dashboard=false"]
 
@@ -76,17 +76,10 @@ def test_every_command_refuses_a_broken_checkpoint_in_one_line_and_runs_nothing(
     expected = {"no-scenes": "lacks scenes", "nan": "NaN or infinity", "pickle": "not a usfnav checkpoint"}
     for kind, run in runs.items():
         before = (run / "checkpoint.pt").read_bytes()
-        started = {
-            name: subprocess.Popen([*USFNAV, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-            for name, args in commands(run / "checkpoint.pt", run, str(tiny_dir), str(tmp_path / f"{kind}-out")).items()
-        }
-        for name, process in started.items():
-            try:
-                _, stderr = process.communicate(timeout=safety(15))
-            finally:
-                process.kill()
-            lines = stderr.strip().splitlines()
-            assert process.returncode == 2 and len(lines) == 1 and expected[kind] in lines[0], (kind, name, stderr)
+        results = usfnav_at_once(commands(run / "checkpoint.pt", run, str(tiny_dir), str(tmp_path / f"{kind}-out")), 15)
+        for name, result in results.items():
+            lines = result.stderr.strip().splitlines()
+            assert result.returncode == 2 and len(lines) == 1 and expected[kind] in lines[0], (kind, name, lines)
         assert not any((tmp_path / f"{kind}-out").rglob("*.csv")), f"{kind}: something was evaluated"
         assert (run / "checkpoint.pt").read_bytes() == before and not (run / "summary.json").exists(), kind
     assert not marker.exists(), "the malicious pickle ran"

@@ -3,7 +3,6 @@ config.toml that reads back as it was written."""
 
 from __future__ import annotations
 
-import subprocess
 import tomllib
 
 import pytest
@@ -11,7 +10,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from common.training.config import FIELDS, key_rule, load_config, parse_overrides, saved_config
-from tests.service import USFNAV, safety, usfnav
+from tests.service import usfnav, usfnav_at_once
 
 # bad values by the kind of rule they break, as a user types them
 BAD_VALUES = {
@@ -39,14 +38,10 @@ def test_usfnav_train_refuses_each_bad_value_with_exit_code_2_before_anything_st
     items = ["lr=inf", "lr=nan", "workers=2.7", "gamma=1.5", "gamma=-1", "entropy=-1", "grad_clip=0"]
     runs = {item: tmp_path / item.replace("=", "-") for item in items}
     command = ["train", "--agent", "zhu", "--scenes", str(tiny_dir), "--set"]
-    processes = {item: start_usfnav(*command, item, "--out", str(run)) for item, run in runs.items()}
-    for item, process in processes.items():
-        try:
-            _, stderr = process.communicate(timeout=safety(10))
-        finally:
-            process.kill()
-        lines = stderr.strip().splitlines()
-        assert process.returncode == 2 and len(lines) == 1 and item.partition("=")[0] in lines[0], (item, stderr)
+    results = usfnav_at_once({item: [*command, item, "--out", str(run)] for item, run in runs.items()}, expected=10)
+    for item, result in results.items():
+        lines = result.stderr.strip().splitlines()
+        assert result.returncode == 2 and len(lines) == 1 and item.partition("=")[0] in lines[0], (item, result.stderr)
         assert not runs[item].exists(), f"{item}: the run began"
 
 
@@ -83,10 +78,6 @@ def value(key: str) -> st.SearchStrategy:
         if key == "target_ratio":
             values = st.one_of(st.just(0.0), st.floats(1.0, 100.0))
     return st.one_of(st.none(), values) if rule.optional else values
-
-
-def start_usfnav(*args: str) -> subprocess.Popen:
-    return subprocess.Popen([*USFNAV, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
 CONFIGS = st.fixed_dictionaries({}, optional={key: value(key) for key in FIELDS})

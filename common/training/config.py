@@ -109,9 +109,9 @@ class TrainConfig:
     time_limit_terminal: bool = False  # the max_episode_steps cut is a truncation (bootstrapped); true: a terminal
     frames: AtLeastOne = 10_000_000  # budget; the run stops at frames or minutes, whichever comes first
     minutes: NonNegative = 0.0  # 0: no time limit
-    target_ratio: Annotated[NonNegative, AfterValidator(_off_or_at_least_one)] = (
-        0.0  # >0: also stop once every task's mean length is within this factor of its shortest path
-    )
+    target_ratio: Annotated[
+        NonNegative, AfterValidator(_off_or_at_least_one), Field(description="0 (off), else at least 1")
+    ] = 0.0  # >0: also stop once every task's mean length is within this factor of its shortest path
     target_min_episodes: AtLeastOne = 100  # episodes per task the target_ratio check needs
     seed: AtLeastZero = 0
     status_seconds: Positive = 5.0
@@ -233,7 +233,6 @@ def allowed(key: str) -> str:
         ("one of " + ", ".join(rule.choices) if rule.choices else kinds[rule.kind])
         + (" " + " and ".join(f"{symbol} {value:g}" for symbol, value in rule.bounds) if rule.bounds else "")
         + (f": {rule.words}" if rule.words else f" matching {rule.pattern}" if rule.pattern else "")
-        + (" (0: off, else at least 1)" if key == "target_ratio" else "")
         + (" (leave it out for the agent's default)" if rule.optional else "")
     )
 

@@ -3,6 +3,7 @@ the scenes' contents. summary.json and every checkpoint carry it, so a figure ca
 
 from __future__ import annotations
 
+import functools
 import importlib.metadata
 import platform
 import socket
@@ -23,6 +24,7 @@ LIBRARIES = ("torch", "numpy", "eclipse-zenoh", "rerun-sdk", "mujoco", "gymnasiu
 REPOSITORY = Path(__file__).resolve().parents[2]
 
 
+@functools.cache
 def _version(distribution: str) -> str | None:
     try:
         return importlib.metadata.version(distribution)
@@ -35,6 +37,7 @@ def _git(*args: str) -> str:
     return subprocess.run(command, capture_output=True, text=True, timeout=10, check=True).stdout.strip()
 
 
+@functools.cache  # what cannot change while a process runs is read once, not once per trainer
 def git_commit() -> dict[str, Any] | None:
     """The commit this code was run from, and whether tracked files had changes; None outside a git checkout."""
     if not (REPOSITORY / ".git").exists():
@@ -48,6 +51,7 @@ def git_commit() -> dict[str, Any] | None:
         return None
 
 
+@functools.cache
 def cpu_model() -> str:
     """/proc/cpuinfo's model name where there is one (Linux), else what the platform says."""
     try:

@@ -384,11 +384,7 @@ class TrainingState:
         except OSError as exc:  # a full disk: the last checkpoint that was written stays the run's
             self.log.error(f"the final checkpoint was not written ({reason(exc)}); {self.folder.checkpoint} is older")
             path = self.folder.checkpoint
-        summary = self.summary(wall, (self.frames - start_frames) / wall, path)
-        try:
-            write_json_atomically(self.folder.summary, summary)
-        except OSError as exc:
-            self.log.error(f"{self.folder.summary} not written: {reason(exc)}")
+        summary = self.write_summary(start_frames, wall, path)
         self.log.info(self.status_line(summary["frames_per_second"], wall))
         for line in summary_lines(summary):
             self.log.info(line)
@@ -402,15 +398,19 @@ class TrainingState:
     def fail(self, start_frames: int, start: float) -> None:
         """After a crash: summary.json says so (the last periodic checkpoint stays the run's), and the
         recording is closed."""
-        wall = time.perf_counter() - start
-        try:
-            write_json_atomically(
-                self.folder.summary, self.summary(wall, (self.frames - start_frames) / wall, self.folder.checkpoint)
-            )
-        except OSError as exc:
-            self.log.error(f"{self.folder.summary} not written: {reason(exc)}")
+        self.write_summary(start_frames, time.perf_counter() - start, self.folder.checkpoint)
         if self.telemetry is not None:
             self.telemetry.close()
+
+    def write_summary(self, start_frames: int, wall: float, checkpoint: Path) -> dict:
+        """summary.json, after `wall` seconds of this process's run (a failed write is logged: the run's end
+        goes on)."""
+        summary = self.summary(wall, (self.frames - start_frames) / wall, checkpoint)
+        try:
+            write_json_atomically(self.folder.summary, summary)
+        except OSError as exc:
+            self.log.error(f"{self.folder.summary} not written: {reason(exc)}")
+        return summary
 
     def summary(self, wall: float, fps: float, checkpoint: Path) -> dict:
         per_task = self.episodes.per_task()
