@@ -8,7 +8,8 @@ Threads, and what each may do:
   the shared RMSProp without a lock. Gradients of up to `learner_batch` actors are summed into one step,
   the first waiting briefly for the others (`_gather`): each actor waits for the weights holding its last
   gradient, so the actors compute on the same weights and no gradient is stale. Rollouts are turned into
-  gradients here, batched, by the same learning step the in-process trainer takes (`TrainingState.learn`).
+  gradients here, batched, by the same learning step the in-process trainer takes (`TrainingState.learn`),
+  every applier on the shared weights themselves: no thread copies the parameters.
 - One publisher thread encodes the weights when the version moved on: at once after a step on gradients
   (their actors wait for it), else every `weights_seconds`; it keeps the encoded blob for weight queries.
 - One bookkeeper thread applies stats (finished episodes, frames/s) and actor joins and leaves.
@@ -25,7 +26,6 @@ and hostile inputs this was tried against.
 from __future__ import annotations
 
 import collections
-import copy
 import dataclasses
 import json
 import logging
@@ -337,7 +337,6 @@ class ParameterServer(TrainingState):
 
     # --- appliers ----------------------------------------------------------------------------------
     def _applier(self, index: int) -> None:
-        local = None
         gradient_sum = GradientSum(dict(self.net.named_parameters()), self.config.grad_clip)
         while not self.stop.is_set():
             with self.gathering:  # one applier gathers at a time, so two never split one step's gradients
@@ -362,9 +361,7 @@ class ParameterServer(TrainingState):
                     self.fleet.take(Keys.last_chunk(key))
                 self.stepped.set()  # those actors wait for the new weights: publish them now
             if rollouts:
-                if local is None:
-                    local = copy.deepcopy(self.net)
-                self.guarded(ROLLOUTS, rollouts[0][0], self._learn, local, [r for _, r in rollouts])
+                self.guarded(ROLLOUTS, rollouts[0][0], self._learn, [r for _, r in rollouts])
 
     def _gather(self) -> list[tuple[str, str, bytes]]:
         """The updates of the next step: the rollouts queued now (up to `learner_batch`), or gradients from
@@ -413,15 +410,15 @@ class ParameterServer(TrainingState):
     def apply_update(self, update: Update) -> int:
         return super().apply_update(checked_update(update, self.config.grad_clip))
 
-    def _learn(self, local: torch.nn.Module, rollouts: list[Rollout]) -> None:
-        """Rollouts of equal length (and kind) are joined into one wider batch: one learning step each."""
-        self.sync(local)
+    def _learn(self, rollouts: list[Rollout]) -> None:
+        """Rollouts of equal length (and kind) are joined into one wider batch: one learning step each, on the
+        shared weights themselves, as every applier's at once (Hogwild: no copy of the parameters per step)."""
         by_length = collections.defaultdict(list)
         for r in rollouts:
             by_length[(r.actions.shape[0], r.by_reference)].append(r)
         for group in by_length.values():
             joined = Rollout.concatenate(group)
-            self.learn(local, joined, self.input_table, self.config.vtrace)
+            self.learn(self.net, joined, self.input_table, self.config.vtrace)
             self.fleet.count_applied(joined.frames, verified=True)
 
     # --- weights -------------------------------------------------------------------------------------

@@ -402,3 +402,69 @@ def test_a_truncated_episode_bootstraps_from_the_state_it_was_cut_in_and_a_termi
         torch.testing.assert_close(sf[1, 1], phi_c, rtol=1e-5, atol=1e-6)
         torch.testing.assert_close(sf[0, 1], phi_b + gamma * phi_c, rtol=1e-5, atol=1e-6)
         torch.testing.assert_close(targets.next_psi.view(2, 2, -1)[1, 0], psi_c, rtol=1e-5, atol=1e-6)
+
+
+def test_threads_learn_together_on_one_shared_network(tiny_dir):
+    """The learner's appliers all compute on the shared weights (no copy per step), in float32 too, where the
+    layers keep the weights themselves for the backward pass: a thread's gradient is its own rollout's, never
+    mixed with another thread's, and another thread's step during its backward pass is no error."""
+    import itertools
+    import threading
+
+    from common.agents.optim import SharedRMSProp
+    from common.env.vector import VectorNavigationEnv
+    from common.scenes.format import load_scene
+    from common.training.config import load_config
+    from common.training.rollout import RolloutCollector, compute_update, input_table
+
+    cpu = torch.device("cpu")
+    scenes = [load_scene(p) for p in sorted(tiny_dir.glob("*.h5"))]
+    tasks = [(0, g) for g in scenes[0].training_goals]
+    config = load_config(None, {"history": 1, "precision": "fp32"})
+    torch.manual_seed(0)
+    net = build_network("zhu", scenes[0].feature_dim, 1, 1)
+    env = VectorNavigationEnv(scenes, [tasks[k % len(tasks)] for k in range(64)], history=1)
+    collector = RolloutCollector(env, net, config, cpu, 0, lambda episode: None)
+    rollouts, table = [collector.collect() for _ in range(2)], input_table(env.feature_table, "fp32", cpu)
+    alone = [compute_update(net, rollout, table, config).grads for rollout in rollouts]
+
+    def in_threads(*works) -> list[BaseException]:
+        """Each work in a thread of its own, until the first one is done."""
+        errors: list[BaseException] = []
+        done = threading.Event()
+
+        def run(work, index: int) -> None:
+            try:
+                while not done.is_set():
+                    work()
+                    if index == 0 and next(counter) >= 10:
+                        done.set()
+            except BaseException as exc:
+                errors.append(exc)
+                done.set()
+
+        counter = itertools.count(1)
+        threads = [threading.Thread(target=run, args=(work, i)) for i, work in enumerate(works)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        return errors
+
+    def check(index: int):
+        def work() -> None:
+            for mine, expected in zip(compute_update(net, rollouts[index], table, config).grads, alone[index]):
+                torch.testing.assert_close(mine, expected, rtol=1e-5, atol=1e-7)
+
+        return work
+
+    assert in_threads(check(0), check(1)) == []
+    optimizer = SharedRMSProp(net.parameters())
+    before = [p.detach().clone() for p in net.parameters()]
+    # one thread learns while the other steps as fast as it can, so steps land inside its backward passes
+    assert in_threads(
+        lambda: optimizer.step(compute_update(net, rollouts[0], table, config).grads, 1e-6),
+        lambda: optimizer.step(alone[1], 1e-6),
+    ) == []
+    assert all(p.isfinite().all() for p in net.parameters())
+    assert any(not torch.equal(p, b) for p, b in zip(net.parameters(), before))

@@ -15,9 +15,12 @@ class SharedRMSProp:
     """
 
     def __init__(self, params: Iterable[torch.nn.Parameter], alpha: float = 0.99, eps: float = 0.1):
-        self.params = list(params)
+        # written through `.data`, whose in-place changes autograd does not track: a learner thread whose
+        # backward pass on these same shared weights is under way then reads them as Hogwild allows, instead of
+        # failing autograd's check that no tensor it saved was modified
+        self.weights = [p.data for p in params]
         self.alpha, self.eps = alpha, eps
-        self.square_avg = [torch.ones_like(p) for p in self.params]
+        self.square_avg = [torch.ones_like(w) for w in self.weights]
 
     def share_memory(self) -> SharedRMSProp:
         for s in self.square_avg:
@@ -26,11 +29,11 @@ class SharedRMSProp:
 
     @torch.no_grad()
     def step(self, grads: Iterable[torch.Tensor | None], lr: float) -> None:
-        for p, ms, g in zip(self.params, self.square_avg, grads):
+        for w, ms, g in zip(self.weights, self.square_avg, grads):
             if g is None:  # e.g. another scene's branch
                 continue
             ms.mul_(self.alpha).addcmul_(g, g, value=1.0 - self.alpha)
-            p.addcdiv_(g, ms.add(self.eps).sqrt_(), value=-lr)
+            w.addcdiv_(g, ms.add(self.eps).sqrt_(), value=-lr)
 
     def state_dict(self) -> dict:
         return {"square_avg": [s.clone() for s in self.square_avg], "alpha": self.alpha, "eps": self.eps}

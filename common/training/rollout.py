@@ -347,7 +347,9 @@ def compute_update(
     """Per-tensor clipped gradients of `rollout_loss` with respect to `net`'s parameters (None where a
     parameter took no part, such as another scene's branch)."""
     loss = rollout_loss(net, rollout, table, config, beta, vtrace)
-    net.zero_grad(set_to_none=True)
-    loss.total.backward()
-    grads = clip_per_tensor([p.grad for p in net.parameters()], config.grad_clip)
+    params = list(net.parameters())
+    # autograd.grad, not backward(): nothing lands in `.grad`, so the learner's threads can all compute on the
+    # one shared network at once
+    found = iter(torch.autograd.grad(loss.total, [p for p in params if p.requires_grad], allow_unused=True))
+    grads = clip_per_tensor([next(found) if p.requires_grad else None for p in params], config.grad_clip)
     return Update(grads, rollout.frames, loss.kl.item() if loss.kl is not None else None, loss.scalars())
