@@ -462,9 +462,12 @@ def test_threads_learn_together_on_one_shared_network(tiny_dir):
     optimizer = SharedRMSProp(net.parameters())
     before = [p.detach().clone() for p in net.parameters()]
     # one thread learns while the other steps as fast as it can, so steps land inside its backward passes
-    assert in_threads(
-        lambda: optimizer.step(compute_update(net, rollouts[0], table, config).grads, 1e-6),
-        lambda: optimizer.step(alone[1], 1e-6),
-    ) == []
+    assert (
+        in_threads(
+            lambda: optimizer.step(compute_update(net, rollouts[0], table, config).grads, 1e-6),
+            lambda: optimizer.step(alone[1], 1e-6),
+        )
+        == []
+    )
     assert all(p.isfinite().all() for p in net.parameters())
     assert any(not torch.equal(p, b) for p, b in zip(net.parameters(), before))
