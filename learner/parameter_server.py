@@ -412,7 +412,7 @@ class ParameterServer(TrainingState):
 
     def _learn(self, rollouts: list[Rollout]) -> None:
         """Rollouts of equal length (and kind) are joined into one wider batch: one learning step each, on the
-        shared weights themselves, as every applier's at once (Hogwild: no copy of the parameters per step)."""
+        shared weights themselves while the other appliers take theirs (Hogwild: no copy of the parameters)."""
         by_length = collections.defaultdict(list)
         for r in rollouts:
             by_length[(r.actions.shape[0], r.by_reference)].append(r)
