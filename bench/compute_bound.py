@@ -99,6 +99,12 @@ def bound(bf16: bool, seconds: float, envs: int, acting: bool = True, inputs: in
     return frames / (time.perf_counter() - start)
 
 
+def fresh(folder: Path) -> Path:
+    """A new folder for one measured point's logs."""
+    folder.mkdir()
+    return folder
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--scenes", required=True, help="folder of scene dumps (the thesis preset)")
@@ -134,10 +140,8 @@ def main() -> None:
     folder = Path(tempfile.mkdtemp(prefix="compute-bound-"))
     try:
         for round_ in range(1, args.rounds + 1):
-            for part in ("train", "learner"):
-                (folder / f"{part}-{round_}").mkdir()
             fp32, bf16 = bound(False, args.seconds, args.envs), bound(True, args.seconds, args.envs)
-            trained = learner_capacity.measure_train(capacity, folder / f"train-{round_}")["frames_per_second"]
+            trained = learner_capacity.measure_train(capacity, fresh(folder / f"train-{round_}"))["frames_per_second"]
             own = bf16 if trainer_bf16 else fp32
             ratios["usfnav train"].append(trained / own)
             print(
@@ -148,7 +152,7 @@ def main() -> None:
             )
             if args.learner:
                 learning = bound(trainer_bf16, args.seconds, args.envs, acting=False)
-                point = learner_capacity.measure(ROLLOUTS, args.learner, capacity, folder / f"learner-{round_}")
+                point = learner_capacity.measure(ROLLOUTS, args.learner, capacity, fresh(folder / f"learner-{round_}"))
                 ratios["learner"].append(point["frames_per_second"] / learning)
                 print(
                     f"round {round_}: learning alone {learning:,.0f} frames/s; the learner on rollouts of "
