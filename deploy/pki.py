@@ -154,8 +154,14 @@ MULTI_HOST_TRANSPORT = {
         "tx": {
             "lease": 20000,
             "keep_alive": 4,
-            # as deploy/zenoh/multi-host.json5: a weights broadcast must not be dropped for taking 100 ms at 1 Gbit/s
-            "queue": {"congestion_control": {"drop": {"max_wait_before_drop_fragments": 1_000_000}}},
+            # as deploy/zenoh/multi-host.json5: a weights broadcast must not be dropped for taking 100 ms at 1 Gbit/s,
+            # and an actor blocked on a learner that reads nothing for a while keeps its link for the lease
+            "queue": {
+                "congestion_control": {
+                    "drop": {"max_wait_before_drop_fragments": 1_000_000},
+                    "block": {"wait_before_close": 20_000_000},
+                }
+            },
         },
         "rx": {"max_message_size": 268435456},
     },

@@ -476,5 +476,6 @@ def test_the_secure_configs_carry_the_multi_host_settings():
     multi_host = zenoh.Config.from_json5((ROOT / "deploy" / "zenoh" / "multi-host.json5").read_text())
     secure = zenoh.Config.from_json5(json.dumps(actor_zenoh_config()))
     keys = ("shared_memory/enabled", "link/tx/lease", "link/tx/keep_alive", "link/rx/max_message_size")
-    for key in (*keys, "link/tx/queue/congestion_control/drop/max_wait_before_drop_fragments"):
+    queue = "link/tx/queue/congestion_control"
+    for key in (*keys, f"{queue}/drop/max_wait_before_drop_fragments", f"{queue}/block/wait_before_close"):
         assert secure.get_json(f"transport/{key}") == multi_host.get_json(f"transport/{key}"), key

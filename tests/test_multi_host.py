@@ -1,19 +1,27 @@
-"""A learner and actors on two "hosts": separate network namespaces joined by a veth pair, so real TCP
-runs between them, with the multi-host Zenoh config of deploy/. Skipped where `ip netns` is not allowed."""
+"""The multi-host Zenoh config of deploy/: a learner and actors on two "hosts", separate network namespaces
+joined by a veth pair, so real TCP runs between them (skipped where `ip netns` is not allowed), and its links
+over loopback TCP kept through a learner that stops reading."""
 
 from __future__ import annotations
 
 import contextlib
 import json
 import os
+import signal
 import subprocess
+import sys
+import threading
 from pathlib import Path
 
 import pytest
+import zenoh
 
+from common.addresses import free_endpoint
+from common.wire.session import zenoh_config
 from tests.service import LEARNER_ADDRESS, NamespacesUnavailable, Processes, output, safety, two_namespaces, wait_for
 
 REPO = Path(__file__).resolve().parent.parent
+MULTI_HOST = REPO / "deploy" / "zenoh" / "multi-host.json5"
 
 
 @pytest.fixture
@@ -94,3 +102,54 @@ def test_learner_and_actors_in_separate_network_namespaces(two_hosts, tiny_dir, 
             )[:20]
     finally:
         processes.close()
+
+
+# A router, as the learner opens it, that prints the size of each message it receives
+COUNTING_ROUTER = """
+import sys, threading
+import zenoh
+from common.wire.session import zenoh_config
+session = zenoh.open(zenoh_config("router", listen=[sys.argv[1]], base=sys.argv[2]))
+subscriber = session.declare_subscriber("test/updates", lambda s: print(len(s.payload.to_bytes()), flush=True))
+threading.Event().wait()
+"""
+
+
+def test_an_actor_blocked_on_a_paused_learner_keeps_its_link_and_its_updates(tmp_path):
+    """Updates are put with congestion control "block": while the learner reads nothing (here SIGSTOP for 7 s,
+    longer than the 5 s after which Zenoh closes such a link by default), the actor waits, and once the
+    learner reads again every update arrives, over the same link."""
+    endpoint = free_endpoint()
+    log = tmp_path / "router.log"
+    with open(log, "w") as out:
+        router = subprocess.Popen(
+            [sys.executable, "-c", COUNTING_ROUTER, endpoint, str(MULTI_HOST)],
+            stdout=out,
+            stderr=subprocess.STDOUT,
+            cwd=REPO,
+            start_new_session=True,
+        )
+    session = None
+    resume = threading.Timer(7.0, lambda: os.kill(router.pid, signal.SIGCONT))
+    try:
+        received = lambda: [int(line) for line in log.read_text().split() if line.isdigit()]  # noqa: E731
+        session = zenoh.open(zenoh_config("client", connect=[endpoint], base=MULTI_HOST))
+        publisher = session.declare_publisher("test/updates", congestion_control=zenoh.CongestionControl.BLOCK)
+        wait_for(lambda: publisher.matching_status.matching, 1, "the router's subscriber")
+        update = bytes(12_600_000)  # a thesis-preset gradient in bf16
+        publisher.put(update)
+        wait_for(lambda: len(received()) == 1, 1, "the router to receive the first update")
+        os.kill(router.pid, signal.SIGSTOP)
+        resume.start()
+        for _ in range(11):  # more than the socket buffers hold: the puts block until the router reads again
+            publisher.put(update)
+        wait_for(lambda: len(received()) == 12, 2, "every update after the pause")
+        assert received() == [len(update)] * 12
+        assert not resume.is_alive()  # the puts waited for the pause to end
+    finally:
+        resume.cancel()
+        os.kill(router.pid, signal.SIGCONT)
+        if session is not None:
+            session.close()
+        router.kill()
+        router.wait(timeout=safety(1))

@@ -59,6 +59,7 @@ def zenoh_config(
     """`shared_memory`: on, with the large pool, even where `base` turns it off. A relay wants it for its own
     host's actors while the file it shares with the learner turns it off; Zenoh probes each link and uses it
     only where both ends enable it on one host, so the link to another host stays plain."""
+    zenoh.try_init_log_from_env()  # RUST_LOG=zenoh=debug shows why Zenoh closed a link or dropped a message
     if base:
         config = read_zenoh_config(base)
     else:

@@ -23,6 +23,9 @@ data:
               "congestion_control": {
                 "drop": {
                   "max_wait_before_drop_fragments": 1000000
+                },
+                "block": {
+                  "wait_before_close": 20000000
                 }
               }
             }
@@ -246,6 +249,9 @@ data:
               "congestion_control": {
                 "drop": {
                   "max_wait_before_drop_fragments": 1000000
+                },
+                "block": {
+                  "wait_before_close": 20000000
                 }
               }
             }
@@ -508,6 +514,9 @@ data:
               "congestion_control": {
                 "drop": {
                   "max_wait_before_drop_fragments": 1000000
+                },
+                "block": {
+                  "wait_before_close": 20000000
                 }
               }
             }
