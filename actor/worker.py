@@ -35,6 +35,7 @@ from common.env.vector import VectorNavigationEnv
 from common.logs import configure_logging, one_line, reason, shown
 from common.scenes.format import Scene, load_scene, scene_paths
 from common.training.config import GRADIENTS, ROLLOUTS, ActorSpec
+from common.training.hindsight import hindsight_goals
 from common.training.rollout import RolloutCollector, compute_update
 from common.training.state import build_agent, pick_device
 from common.wire.identity import prove
@@ -258,6 +259,9 @@ class Actor:
         self.device = pick_device(config.device)
         self.net, tables = build_agent(config, self.scenes, self.device)
         self.model = ModelSpec(self.net)
+        self.hindsight = hindsight_goals(self.scenes, config)
+        if self.hindsight is not None and self.spec.by_value and self.mode == ROLLOUTS:
+            raise ValueError("--by-value: the run relabels goals (goal_relabelling = true), which needs state ids")
         self.env = VectorNavigationEnv(
             self.scenes,
             mine,
@@ -377,7 +381,9 @@ class Actor:
     def encode_update(self, keys: Keys, rollout) -> bytes:
         """What this actor pushes for one rollout: its gradients, or the rollout itself."""
         if self.mode == GRADIENTS:
-            update = compute_update(self.net, rollout, self.collector.table, self.config, self.beta)
+            update = compute_update(
+                self.net, rollout, self.collector.table, self.config, self.beta, hindsight=self.hindsight
+            )
             named = {name: g for (name, _), g in zip(self.net.named_parameters(), update.grads) if g is not None}
             token = self.welcome.token
             gradient = Gradient(

@@ -352,6 +352,100 @@ def test_finetuning_a_run_that_keeps_the_split_never_picks_a_heldout_goal(tiny_p
             assert goal not in held and goal not in scene.training_goals
 
 
+def _relabelled(agent: str, tiny_path, steps: int = 5, envs: int = 32):
+    """A real rollout of `agent` on the tiny scene under the held-out split, and its hindsight copy."""
+    import torch
+
+    from common.agents.registry import build_network
+    from common.env.vector import VectorNavigationEnv
+    from common.training.config import load_config
+    from common.training.hindsight import hindsight_goals
+    from common.training.rollout import RolloutCollector
+
+    scene = load_scene(tiny_path)
+    config = load_config(
+        None, {"agent": agent, "history": 2, "t_max": steps, "goal_split": HELDOUT, "goal_relabelling": True}
+    )
+    torch.manual_seed(0)
+    net = build_network(agent, scene.feature_dim, 2, 1)
+    env = VectorNavigationEnv([scene], [(0, scene.training_goals[k % 5]) for k in range(envs)], history=2)
+    collector = RolloutCollector(env, net, config, torch.device("cpu"), 0, lambda episode: None)
+    hindsight = hindsight_goals([scene], config)
+    rollouts = [collector.collect() for _ in range(4)]
+    return scene, config, net, collector, hindsight, rollouts
+
+
+def test_relabelled_rewards_are_those_of_the_relabelled_goal(tiny_path):
+    """Each relabelled env, replayed in a fresh env whose goal is its relabelled goal from the same start with
+    the same actions, gets the rewards and terminals the relabelled copy says, and the goal is never held out."""
+    from common.env.vector import VectorNavigationEnv
+
+    scene, _, _, _, hindsight, rollouts = _relabelled("usf", tiny_path)
+    held = heldout_goals(scene)
+    relabelled = 0
+    for rollout in rollouts:
+        copy = hindsight.relabel(rollout)
+        if copy is None:
+            continue
+        goals = copy.goals[:, -1]
+        relabelled += len(goals)
+        assert not set(goals.tolist()) & held and set(goals.tolist()) <= training_split(scene)
+        assert (copy.goals == goals[:, None]).all() and copy.frames <= rollout.frames
+        replay = VectorNavigationEnv([scene], [(0, int(g)) for g in goals], history=2)
+        replay.reset_to(copy.states[0, :, -1])
+        for t in range(copy.actions.shape[0]):
+            _, rewards, terminated, truncated, _ = replay.step(copy.actions[t])
+            np.testing.assert_array_equal(rewards.astype(np.float32), copy.rewards[t])
+            np.testing.assert_array_equal(terminated, copy.terminated[t])
+            assert not truncated.any() and not copy.truncated[t].any()
+        assert copy.terminated[-1].all() and not copy.terminated[:-1].any()
+    assert relabelled > 0
+
+
+def test_relabelling_trains_on_the_reached_goals_and_never_on_a_heldout_one(tiny_dir, tiny_path, tmp_path, monkeypatch):
+    """A run with goal_relabelling: every goal its updates were computed for, relabelled or not, lies in the
+    training split, and the relabelled copies change the update."""
+    from common.training.config import load_config
+    from common.training.hindsight import HindsightGoals
+    from common.training.hogwild import HogwildTrainer
+    from common.training.rollout import compute_update
+
+    used: list[int] = []
+    relabel = HindsightGoals.relabel
+
+    def watched(self, rollout):
+        used.extend(rollout.goals[:, -1].tolist())
+        copy = relabel(self, rollout)
+        if copy is not None:
+            used.extend(copy.goals[:, -1].tolist())
+        return copy
+
+    monkeypatch.setattr(HindsightGoals, "relabel", watched)
+    scene = load_scene(tiny_path)
+    values = {"agent": "sfdp", "history": 1, "envs_per_worker": 16, "frames": 1200, "goal_split": HELDOUT}
+    config = load_config(None, {**values, "goal_relabelling": True})
+    HogwildTrainer(config, [scene], [(0, g) for g in scene.training_goals], tmp_path / "run").run()
+    assert used and not set(used) & heldout_goals(scene)
+    assert set(used) - set(scene.training_goals)  # states reached became goals too
+    # the same rollout with and without its relabelled copy
+    _, config, net, collector, hindsight, rollouts = _relabelled("sfdp", tiny_path)
+    rollout = next(r for r in rollouts if hindsight.relabel(r) is not None)
+    plain = compute_update(net, rollout, collector.table, config)
+    both = compute_update(net, rollout, collector.table, config, hindsight=hindsight)
+    assert plain.frames == both.frames == rollout.frames
+    assert any(a is not None and not np.allclose(a.numpy(), b.numpy()) for a, b in zip(plain.grads, both.grads))
+
+
+def test_goal_relabelling_without_the_heldout_split_is_refused_in_one_line(tiny_dir, tmp_path):
+    refused = usfnav(
+        "train", "--agent", "usf", "--scenes", str(tiny_dir), "--frames", "200", "--out", str(tmp_path / "run"),
+        "--set", "goal_relabelling=true",
+    )  # fmt: skip
+    assert refused.returncode == 2 and "Traceback" not in refused.stderr, refused.stderr
+    (line,) = refused.stderr.strip().splitlines()
+    assert 'goal_relabelling = true needs goal_split = "heldout"' in line
+
+
 def test_zero_shot_on_the_heldout_split(checkpoint, tiny_dir, tiny_path, tmp_path):
     """Unseen goals are exactly the held-out ones, the random walk acts on the same episodes beside the agent,
     and a run trained without the split is said to be one."""

@@ -24,7 +24,7 @@ from pydantic import AfterValidator, BeforeValidator, Field
 from common.addresses import DEFAULT_ENDPOINT, check_endpoint
 from common.agents.losses import LossWeights
 from common.agents.registry import AGENTS, AgentSpec, agent_spec
-from common.env.goal_split import GOAL_SPLITS, THESIS, refuse_heldout_tasks
+from common.env.goal_split import GOAL_SPLITS, HELDOUT, THESIS, refuse_heldout_tasks
 from common.logs import shown
 from common.run_folder import RunFolder
 from common.scenes.format import Scene
@@ -90,6 +90,9 @@ class TrainConfig:
     # "heldout": the run trains only on the training split, so that zero-shot --split heldout reports goals
     # it never saw in any form (docs/evaluation.md, "The held-out-goal split"); "thesis": any goals
     goal_split: Literal[GOAL_SPLITS] = THESIS
+    # opt-in, not in the thesis: each rollout also learns the states its envs reached as their goals (hindsight
+    # relabelling, common/training/hindsight.py); needs goal_split = "heldout", whose training half they come from
+    goal_relabelling: bool = False
     start_curriculum: bool = False  # opt-in, not in the thesis: episodes start near their goals first
     value_coef: NonNegative | None = None  # None: the agent's default (0.5 for usf-hybrid, Algorithm 13, else 0.25)
     sf_coef: NonNegative | None = None  # None: the agent's default (0.005 sfdp, 0.1 usf-ma and usf-hybrid, else 0.0005)
@@ -261,13 +264,24 @@ def checked_config(values: dict[str, Any], source: str = "config") -> TrainConfi
     if unknown:
         raise ValueError(f"{source}: unknown config keys: {', '.join(unknown)} (known: {', '.join(FIELDS)})")
     try:
-        return TrainConfig(**values)
+        config = TrainConfig(**values)
     except pydantic.ValidationError as exc:
         bad = {str(error["loc"][0]): error for error in exc.errors()}
         raise ValueError(
             f"{source}: "
             + "; ".join(f"{key} = {shown(values[key])} is not allowed: {key} must be {allowed(key)}" for key in bad)
         ) from None
+    check_goal_relabelling(config, source)
+    return config
+
+
+def check_goal_relabelling(config: TrainConfig, source: str = "config") -> None:
+    """Relabelled goals come from the held-out split's training half, and nowhere else."""
+    if config.goal_relabelling and config.goal_split != HELDOUT:
+        raise ValueError(
+            f'{source}: goal_relabelling = true needs goal_split = "heldout": it trains on goals beyond the '
+            "training goals, which the thesis's protocol would report as unseen"
+        )
 
 
 # Keys added after runs had saved their configs, with the value a saved config without the key meant then:

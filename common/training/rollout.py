@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable
+from typing import Protocol
 
 import numpy as np
 import torch
@@ -336,6 +337,12 @@ class Update:
     losses: dict[str, float]  # the loss terms, for the status line and the dashboard
 
 
+class Relabelling(Protocol):
+    """What gives a rollout a second set of goals (common/training/hindsight.py)."""
+
+    def relabel(self, rollout: Rollout) -> Rollout | None: ...
+
+
 def compute_update(
     net: torch.nn.Module,
     rollout: Rollout,
@@ -343,13 +350,20 @@ def compute_update(
     config: TrainConfig,
     beta: float = 0.0,
     vtrace: bool = False,
+    hindsight: Relabelling | None = None,
 ) -> Update:
     """Per-tensor clipped gradients of `rollout_loss` with respect to `net`'s parameters (None where a
-    parameter took no part, such as another scene's branch)."""
+    parameter took no part, such as another scene's branch). With `hindsight`, the loss adds that of the
+    rollout's relabelled copy, off-policy corrected where the agent allows it; the losses reported stay the
+    rollout's own."""
     loss = rollout_loss(net, rollout, table, config, beta, vtrace)
+    total = loss.total
+    relabelled = hindsight.relabel(rollout) if hindsight is not None else None
+    if relabelled is not None:
+        total = total + rollout_loss(net, relabelled, table, config, beta, vtrace=True).total
     params = list(net.parameters())
     # autograd.grad, not backward(): nothing lands in `.grad`, so the learner's threads can all compute on the
     # one shared network at once
-    found = iter(torch.autograd.grad(loss.total, [p for p in params if p.requires_grad], allow_unused=True))
+    found = iter(torch.autograd.grad(total, [p for p in params if p.requires_grad], allow_unused=True))
     grads = clip_per_tensor([next(found) if p.requires_grad else None for p in params], config.grad_clip)
     return Update(grads, rollout.frames, loss.kl.item() if loss.kl is not None else None, loss.scalars())

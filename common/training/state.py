@@ -29,6 +29,7 @@ from common.scenes.format import Scene
 from common.training.checkpoint import load_checkpoint, load_training_checkpoint, save_checkpoint
 from common.training.config import NETWORK_SHAPE_KEYS, TrainConfig
 from common.training.episode_log import EPISODE_WINDOW, EpisodeLog
+from common.training.hindsight import hindsight_goals
 from common.training.provenance import provenance
 from common.training.rollout import Rollout, Update, compute_update
 
@@ -90,6 +91,7 @@ class TrainingState:
         # the run's seed decides the initial weights too, so that a one-worker run repeats update for update
         torch.manual_seed(config.seed)
         self.net, self.input_tables = build_agent(config, self.scenes, self.device)
+        self.hindsight = hindsight_goals(self.scenes, config)
         self.optimizer = SharedRMSProp(self.net.parameters(), config.rmsprop_alpha, config.rmsprop_eps)
         self.beta = 0.0  # the bottleneck's Lagrange multiplier: shared and saved, but never differentiated
         self.frames = 0
@@ -164,7 +166,7 @@ class TrainingState:
     def learn(self, local: torch.nn.Module, rollout: Rollout, table: torch.Tensor | None, vtrace: bool = False) -> int:
         """One learning step from one rollout, as the trainer's workers and the learner's appliers take it:
         the gradients of `local` (synced before) on the rollout, applied to the shared parameters."""
-        update = compute_update(local, rollout, table, self.config, self.beta, vtrace)
+        update = compute_update(local, rollout, table, self.config, self.beta, vtrace, self.hindsight)
         return self.apply_update(update)
 
     # --- telemetry: the dashboard's recording and metrics.jsonl ----------------------------------
