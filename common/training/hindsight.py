@@ -36,9 +36,8 @@ class HindsightGoals:
             raise ValueError("goal relabelling needs rollouts of state ids, not of features")
         reached = rollout.next_states[..., -1]  # (T, B) the state after each step
         final = reached[-1]
-        earlier = (reached[:-1] == final).any(axis=0) | (
-            rollout.states[0, :, -1] == final
-        )  # no episode starts on its goal
+        # reached before its last step, or where the segment started: no episode starts on its goal
+        earlier = (reached[:-1] == final).any(axis=0) | (rollout.states[0, :, -1] == final)
         ended = (rollout.terminated | rollout.truncated).any(axis=0)
         eligible = self.allowed[final] & (final != rollout.goals[:, -1]) & ~earlier & ~ended
         envs = np.flatnonzero(eligible)
