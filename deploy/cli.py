@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import socket
 import sys
 import time
+import tomllib
 from collections.abc import Callable
 from pathlib import Path
 
@@ -102,7 +104,7 @@ def cmd_demo(args) -> int:
     """The main job on the embedded default: build the tiny preset, then train zhu on it with a local
     learner and two actor processes (usfnav launch) for a bounded time."""
     from common.scenes.build import build_preset
-    from deploy.launch import launch
+    from deploy.launch import fleet_config, launch
 
     out = Path(args.out)
     paths = build_preset("tiny", out / "scenes", args.seed)
@@ -114,7 +116,7 @@ def cmd_demo(args) -> int:
         settings.update(frames=args.frames, minutes=0.0)
     config = load_config(None, {**settings, "seed": args.seed, "status_seconds": 10})
     run = RunFolder(out / "run")
-    spec = LearnerSpec(config, str(out / "scenes"), run.path, listen=())
+    spec = LearnerSpec(fleet_config(config, args.actors, settings), str(out / "scenes"), run.path, listen=())
     launch(spec, args.actors)  # the learner prints the summary's lines
     print(f"the run's rerun recording: {run.path / RECORDING}; open it with usfnav dashboard {run.path}")
     return 0
@@ -292,11 +294,22 @@ def _names(text: str) -> list[str]:
 
 def cmd_launch(args) -> int:
     """A learner and N actors on this machine."""
-    from deploy.launch import launch
+    from deploy.launch import fleet_config, launch
 
     spec = _learner_spec(args, tuple(args.listen or ()))
+    spec = dataclasses.replace(spec, config=fleet_config(spec.config, args.actors, _chosen_keys(args)))
     launch(spec, args.actors, dashboard=args.dashboard, secure=args.secure)  # the learner prints the summary's lines
     return 0
+
+
+def _chosen_keys(args) -> set[str]:
+    """The config keys a user chose: in --config (or the run folder's config.toml, resuming without one),
+    --set and the flags."""
+    keys = set(parse_overrides(args.set)) | ({"actor_envs"} if args.envs else set())
+    source = args.config or (RunFolder(args.out).config if args.resume else None)
+    if source and Path(source).is_file():
+        keys |= set(tomllib.loads(Path(source).read_text()))
+    return keys
 
 
 def cmd_dashboard(args) -> int:
@@ -688,13 +701,20 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_run_options(launch, "runs/launch", agent_required=False)
     _add_service_options(launch)
-    launch.add_argument("--actors", type=int, default=2, help="actor processes")
+    launch.add_argument(
+        "--actors",
+        type=int,
+        default=2,
+        help="actor processes; unless you set actor_envs and learner_batch, they share 256 envs and the learner "
+        "sums one update of each into a step, so a step covers the same frames however many there are "
+        "(docs/scaling.md)",
+    )
     launch.add_argument(
         "--secure",
         action="store_true",
         help="everything over mutual TLS on loopback, with a throwaway CA and certificates in RUN/pki",
     )
-    launch.add_argument("--envs", type=int, help="tasks per actor (config key actor_envs)")
+    launch.add_argument("--envs", type=int, help="tasks per actor (config key actor_envs; default: 256 / --actors)")
     launch.add_argument("--mode", choices=ACTOR_MODES, help="what actors push (config key mode)")
     launch.add_argument(
         "--dashboard",

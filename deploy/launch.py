@@ -12,8 +12,10 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import math
 import multiprocessing
 import time
+from collections.abc import Collection
 from pathlib import Path
 
 from actor.worker import run_actor
@@ -21,14 +23,29 @@ from common.addresses import free_endpoint
 from common.dashboard.viewer import has_display, start_viewer, stop_process
 from common.logs import console_log
 from common.run_folder import RunFolder
-from common.training.config import ActorSpec, LearnerSpec
+from common.training.config import ActorSpec, LearnerSpec, TrainConfig
 from deploy.pki import add_actor, init_pki
 from deploy.signals import interrupt_on_sigterm_and_sigint
 from learner.parameter_server import run_learner
 
+# the envs of 2 actors at the default actor_envs: a fleet whose learner steps (1,280 frames at t_max 5) learn
+# the thesis preset; 8 actors of 128 envs took more frames per frame learned (docs/scaling.md, "8 actors against 2")
+FLEET_ENVS = 256
 REAP_SECONDS = 30.0
 DASHBOARD_WAIT_SECONDS = 60.0
 LOG = logging.getLogger("usfnav.launch")
+
+
+def fleet_config(config: TrainConfig, actors: int, explicit: Collection[str]) -> TrainConfig:
+    """`config` for `actors` actors: unless `explicit` names them, the fleet's FLEET_ENVS envs are split among
+    the actors and the learner's steps sum one update of each, so that a step covers the same frames at lag
+    0 however many actors there are."""
+    changes = {}
+    if "actor_envs" not in explicit:
+        changes["actor_envs"] = max(1, math.ceil(FLEET_ENVS / actors))
+    if "learner_batch" not in explicit:
+        changes["learner_batch"] = max(config.learner_batch, actors)
+    return dataclasses.replace(config, **changes)
 
 
 def reap(process: multiprocessing.Process, seconds: float) -> None:
