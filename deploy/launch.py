@@ -36,10 +36,16 @@ DASHBOARD_WAIT_SECONDS = 60.0
 LOG = logging.getLogger("usfnav.launch")
 
 
+def check_actors(actors: int) -> None:
+    if actors < 1:
+        raise ValueError(f"--actors must be at least 1, got {actors}")
+
+
 def fleet_config(config: TrainConfig, actors: int, explicit: Collection[str]) -> TrainConfig:
     """`config` for `actors` actors: unless `explicit` names them, the fleet's FLEET_ENVS envs are split among
     the actors and the learner's steps sum one update of each, so that a step covers the same frames at lag
     0 however many actors there are."""
+    check_actors(actors)
     changes = {}
     if "actor_envs" not in explicit:
         changes["actor_envs"] = max(1, math.ceil(FLEET_ENVS / actors))
@@ -94,8 +100,7 @@ def launch(spec: LearnerSpec, actors: int, dashboard: bool = False, secure: bool
     """Run the learner of `spec` (on a free loopback port when it names no endpoint) and `actors` actors
     until the learner ends the run; returns its summary. With `dashboard`, the rerun viewer opens too; with
     `secure`, everything goes over mutual TLS (`secure_on_loopback`)."""
-    if actors < 1:
-        raise ValueError(f"--actors must be at least 1, got {actors}")
+    check_actors(actors)
     config = spec.config
     if dashboard and not config.dashboard:
         raise ValueError("--dashboard needs the config's dashboard = true")
