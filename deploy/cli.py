@@ -705,9 +705,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--actors",
         type=int,
         default=2,
-        help="actor processes; unless you set actor_envs and learner_batch, they share 256 envs and the learner "
-        "sums one update of each into a step, so a step covers the same frames however many there are "
-        "(docs/scaling.md)",
+        help="actor processes; unless you set actor_envs they share 256 envs, and unless you set learner_batch "
+        "the learner sums one update of each into a step, so a step covers the same frames however many there "
+        "are (docs/scaling.md)",
     )
     launch.add_argument(
         "--secure",

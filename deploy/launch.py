@@ -28,8 +28,8 @@ from deploy.pki import add_actor, init_pki
 from deploy.signals import interrupt_on_sigterm_and_sigint
 from learner.parameter_server import run_learner
 
-# the envs of 2 actors at the default actor_envs: a fleet whose learner steps (1,280 frames at t_max 5) learn
-# the thesis preset; 8 actors of 128 envs took more frames per frame learned (docs/scaling.md, "8 actors against 2")
+# the envs of 2 actors at the default actor_envs, whose learner steps (1,280 frames at t_max 5) learn the thesis
+# preset; 8 actors of 128 envs needed more frames to learn it (docs/scaling.md, "8 actors against 2")
 FLEET_ENVS = 256
 REAP_SECONDS = 30.0
 DASHBOARD_WAIT_SECONDS = 60.0
