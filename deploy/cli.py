@@ -8,7 +8,6 @@ import os
 import socket
 import sys
 import time
-import tomllib
 from collections.abc import Callable
 from pathlib import Path
 
@@ -26,6 +25,7 @@ from common.training.config import (
     ActorSpec,
     LearnerSpec,
     TrainConfig,
+    chosen_keys,
     load_config,
     parse_overrides,
     run_config,
@@ -122,15 +122,20 @@ def cmd_demo(args) -> int:
     return 0
 
 
-def _run_config(args) -> TrainConfig:
-    """--config (or, with --resume and no --config, the run folder's config.toml), then the flags."""
+def _overrides(args) -> dict:
+    """--set, then the flags that name config keys."""
     overrides = parse_overrides(args.set)
     for key in ("agent", "frames", "minutes", "mode"):
         if getattr(args, key, None):
             overrides[key] = getattr(args, key)
     if getattr(args, "envs", None):
         overrides["actor_envs"] = args.envs
-    return run_config(args.config, args.out, args.resume, overrides)
+    return overrides
+
+
+def _run_config(args) -> TrainConfig:
+    """--config (or, with --resume and no --config, the run folder's config.toml), then the flags."""
+    return run_config(args.config, args.out, args.resume, _overrides(args))
 
 
 def _learner_spec(args, listen: tuple[str, ...]) -> LearnerSpec:
@@ -297,19 +302,10 @@ def cmd_launch(args) -> int:
     from deploy.launch import fleet_config, launch
 
     spec = _learner_spec(args, tuple(args.listen or ()))
-    spec = dataclasses.replace(spec, config=fleet_config(spec.config, args.actors, _chosen_keys(args)))
+    chosen = chosen_keys(args.config, args.out, args.resume, _overrides(args))
+    spec = dataclasses.replace(spec, config=fleet_config(spec.config, args.actors, chosen))
     launch(spec, args.actors, dashboard=args.dashboard, secure=args.secure)  # the learner prints the summary's lines
     return 0
-
-
-def _chosen_keys(args) -> set[str]:
-    """The config keys a user chose: in --config (or the run folder's config.toml, resuming without one),
-    --set and the flags."""
-    keys = set(parse_overrides(args.set)) | ({"actor_envs"} if args.envs else set())
-    source = args.config or (RunFolder(args.out).config if args.resume else None)
-    if source and Path(source).is_file():
-        keys |= set(tomllib.loads(Path(source).read_text()))
-    return keys
 
 
 def cmd_dashboard(args) -> int:

@@ -328,12 +328,14 @@ def test_bad_command_lines_fail_with_one_line(tiny_dir, tmp_path):
 def test_launch_shares_its_envs_among_its_actors_unless_the_user_chose_them(tmp_path):
     """`usfnav launch --actors N` keeps a learner step at the frames of 2 actors of 128 envs, at lag 0: 256
     envs shared, one update of each actor per step; a value the user gave, in a file, --set or --envs, stays."""
-    from deploy.cli import _chosen_keys, _run_config, build_parser
+    from common.training.config import chosen_keys
+    from deploy.cli import _overrides, _run_config, build_parser
     from deploy.launch import fleet_config
 
     def launched(*flags: str) -> tuple[int, int]:
         args = build_parser().parse_args(["launch", "--scenes", str(tmp_path), "--out", str(tmp_path / "r"), *flags])
-        fleet = fleet_config(_run_config(args), args.actors, _chosen_keys(args))
+        chosen = chosen_keys(args.config, args.out, args.resume, _overrides(args))
+        fleet = fleet_config(_run_config(args), args.actors, chosen)
         return fleet.actor_envs, fleet.learner_batch
 
     assert launched() == (128, 4)  # 2 actors: the defaults

@@ -350,13 +350,27 @@ def parse_overrides(items: list[str]) -> dict[str, str]:
     return overrides
 
 
+def _run_config_file(path: str | Path | None, out: str | Path, resume: bool) -> Path | None:
+    """The file a run's config starts from: `path`, or, when resuming without one, the run folder's config.toml."""
+    saved = RunFolder(out).config
+    if path is None and resume and saved.is_file():
+        return saved
+    return Path(path) if path is not None else None
+
+
 def run_config(path: str | Path | None, out: str | Path, resume: bool, overrides: dict[str, Any]) -> TrainConfig:
     """A run's config: the file at `path` (or, when resuming without one, the config.toml the run folder
     holds), then `overrides`."""
-    saved = RunFolder(out).config
-    if path is None and resume and saved.is_file():
-        return saved_config(_read_toml(saved), overrides, str(saved))
+    source = _run_config_file(path, out, resume)
+    if path is None and source is not None:
+        return saved_config(_read_toml(source), overrides, str(source))
     return load_config(path, overrides)
+
+
+def chosen_keys(path: str | Path | None, out: str | Path, resume: bool, overrides: dict[str, Any]) -> set[str]:
+    """The keys `run_config` takes from its file or `overrides`, not from the defaults."""
+    source = _run_config_file(path, out, resume)
+    return set(overrides) | (set(_read_toml(source)) if source is not None else set())
 
 
 @dataclasses.dataclass(frozen=True)

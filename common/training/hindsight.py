@@ -30,8 +30,8 @@ class HindsightGoals:
 
     def relabel(self, rollout: Rollout) -> Rollout | None:
         """The relabelled copy of `rollout`'s eligible envs, or None where none is: an env is eligible when
-        no episode ended in its T steps and its last step reached, for the first time in them (not its first
-        state either), an allowed state other than its goal."""
+        no episode ended in its T steps (so its goal was not reached) and its last step reached, for the first
+        time in them (not its first state either), an allowed state."""
         if not rollout.by_reference:
             raise ValueError("goal relabelling needs rollouts of state ids, not of features")
         reached = rollout.next_states[..., -1]  # (T, B) the state after each step
@@ -39,7 +39,7 @@ class HindsightGoals:
         # reached before its last step, or where the segment started: no episode starts on its goal
         earlier = (reached[:-1] == final).any(axis=0) | (rollout.states[0, :, -1] == final)
         ended = (rollout.terminated | rollout.truncated).any(axis=0)
-        eligible = self.allowed[final] & (final != rollout.goals[:, -1]) & ~earlier & ~ended
+        eligible = self.allowed[final] & ~earlier & ~ended  # an env that reached its own goal has ended
         envs = np.flatnonzero(eligible)
         if not len(envs):
             return None
