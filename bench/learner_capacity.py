@@ -287,6 +287,9 @@ def helper_main(job: dict) -> None:
                         a.consumed = consumed.get(a.name, a.consumed)
             now = time.perf_counter()
             progressed = False
+            if pace:  # an actor bound by its CPU cannot act for the time it waited: at most one update each owed
+                owed = (now - began) * pace - totals["sent"] * frames_per_update
+                began += max(owed - len(actors) * frames_per_update, 0) / pace
             for a in actors:
                 if pace and totals["sent"] * frames_per_update >= (now - began) * pace:
                     break  # this host's actors act no faster than `pace` frames/s

@@ -16,16 +16,18 @@ Each host runs `--sessions` synthetic-actor processes (bench/learner_capacity.py
 credit, stats, one real gradient replayed with the newest version), `--actors-per-session` actors each,
 together offering `--host-fps` frames/s: a host's actors act no faster than that, as real actors bound by their
 CPUs would. With the relay, each host also runs `usfnav relay` connected to the learner, and its sessions
-connect to it on the host's loopback; without it, every session connects to the learner itself.
+connect to it on the host's loopback without a Zenoh file, so with shared memory, as deploy/README.md
+deploys actors beside a relay; without it, every session connects to the learner itself.
 
 Per (link speed, relay, hosts) it prints one markdown row, measured over `--seconds` after `--warmup`:
 offered and absorbed frames/s (what the learner applied), absorbed over hosts x host fps, learner ingress and
 egress bytes per applied frame read from its card's counters (/sys/class/net, not from usfnav's own), the
-card's ingress and egress in Gbit/s, policy lag, drops and rejections, and the learner's CPU.
+card's ingress and egress in Gbit/s, policy lag, drops and rejections, the learner's CPU and the hosts' (their
+relays and synthetic actors together), in cores.
 
 It needs root (network namespaces and tc); it is a bench, not a test, because on one machine every host,
 the learner and the kernel's packet work share the same cores: the learner CPU column says when that, not
-the links, is the limit.
+the links, is the limit; the hosts' CPU column says how much of the machine the simulated hosts took.
 """
 
 from __future__ import annotations
@@ -157,6 +159,7 @@ def measure_point(job: dict, mode: str, hosts: int, relay: bool, folder: Path) -
     args = argparse.Namespace(**job["args"])
     processes = Processes(folder)
     helpers: list[Helper] = []
+    relays: list[subprocess.Popen] = []
     learner = None
     endpoint = f"tcp/{LEARNER_ADDRESS}:{PORT}"
     try:
@@ -165,22 +168,25 @@ def measure_point(job: dict, mode: str, hosts: int, relay: bool, folder: Path) -
         for h in range(hosts):
             prefix = ("ip", "netns", "exec", job["host_ns"][h])
             if relay:
-                processes.start(
-                    f"relay-{h}",
-                    "relay",
-                    "--connect",
-                    endpoint,
-                    "--listen",
-                    RELAY_LISTEN,
-                    "--zenoh-config",
-                    args.zenoh_config,
-                    prefix=prefix,
+                relays.append(
+                    processes.start(
+                        f"relay-{h}",
+                        "relay",
+                        "--connect",
+                        endpoint,
+                        "--listen",
+                        RELAY_LISTEN,
+                        "--zenoh-config",
+                        args.zenoh_config,
+                        prefix=prefix,
+                    )
                 )
             for s in range(args.sessions):
                 names = [f"h{h}-s{s}-a{a}" for a in range(args.actors_per_session)]
                 helper_job = {
                     "endpoint": RELAY_LISTEN if relay else endpoint,
-                    "zenoh_config": args.zenoh_config,
+                    # behind a relay, as deploy/README.md deploys them: no file, so shared memory with the relay
+                    "zenoh_config": None if relay else args.zenoh_config,
                     "run": RUN,
                     "mode": mode,
                     "envs": args.envs,
@@ -194,9 +200,12 @@ def measure_point(job: dict, mode: str, hosts: int, relay: bool, folder: Path) -
         for h in helpers:
             h.send("go")
         learner.wait(args.warmup)
+        hosts_pids = [r.pid for r in relays] + [h.process.pid for h in helpers]
         start, bytes0, cpu0, t0 = learner.status(), card_bytes(job["card"]), cpu_seconds(learner.pid), time.time()
+        hosts_cpu0 = sum(map(cpu_seconds, hosts_pids))
         learner.wait(args.seconds)
         end, bytes1, cpu1, t1 = learner.status(), card_bytes(job["card"]), cpu_seconds(learner.pid), time.time()
+        hosts_cpu1 = sum(map(cpu_seconds, hosts_pids))
         for h in helpers:
             h.send("stop")
         for h in helpers:
@@ -225,6 +234,7 @@ def measure_point(job: dict, mode: str, hosts: int, relay: bool, folder: Path) -
             "frames_per_update": frames_per_update,
             "bytes_per_update": ready[0]["bytes_per_update"],
             "learner_cores": (cpu1 - cpu0) / seconds,
+            "hosts_cores": (hosts_cpu1 - hosts_cpu0) / seconds,  # the hosts' relays and synthetic actors
             "load_average": os.getloadavg()[0],
         }
     finally:
@@ -255,7 +265,8 @@ def inside_main(job: dict) -> None:
 # --- the report ------------------------------------------------------------------------------------------------
 HEADER = (
     "| mode | link | relay | hosts | actors (sessions) | offered frames/s | absorbed frames/s | of linear "
-    "| ingress B/frame | egress B/frame | card in / out Gbit/s | lag mean / max | dropped | rejected | learner CPU |"
+    "| ingress B/frame | egress B/frame | card in / out Gbit/s | lag mean / max | dropped | rejected | learner CPU "
+    "| hosts' CPU |"
 )
 
 
@@ -266,7 +277,7 @@ def row(r: dict) -> str:
         f"| {r['offered']:,.0f} | {r['frames_per_second']:,.0f} | {r['frames_per_second'] / r['offered']:.2f} "
         f"| {r['ingress_per_frame']:,.0f} | {r['egress_per_frame']:,.0f} "
         f"| {r['ingress_gbit']:.2f} / {r['egress_gbit']:.2f} | {lag_cell(r['lag'])} | {r['dropped']:,} "
-        f"| {r['rejected']:,} | {r['learner_cores']:.2f} |"
+        f"| {r['rejected']:,} | {r['learner_cores']:.2f} | {r['hosts_cores']:.2f} |"
     )
 
 
