@@ -318,13 +318,18 @@ def test_a_running_actor_whose_certificate_is_revoked_moves_the_parameters_no_mo
         assert revoked.returncode == 0 and "revoked a0's certificate" in revoked.stdout
         assert (pki / "learner" / "revoked.crl.pem").is_file()
 
-        def refused(status) -> int:
-            return sum(r["sender"] == "a0" and "a0's certificate is revoked" in r["reason"] for r in status.rejections)
+        def refused(status, since: float = 0.0) -> int:
+            """a0's refusals among the status's latest rejections (a bounded list) logged after `since`."""
+            return sum(
+                r["sender"] == "a0" and "a0's certificate is revoked" in r["reason"] and r["time"] > since
+                for r in status.rejections
+            )
 
         # the running actor carries on with its old token: each of its updates and stats is now refused
         wait_for(lambda: refused(watcher.status()) >= 2, 5, "a0's updates to be refused")
         before, status = watcher.weights(), watcher.status()
-        wait_for(lambda: refused(watcher.status()) >= refused(status) + 3, 6, "more of a0's updates, refused")
+        since = max(r["time"] for r in status.rejections)  # counted by time: the list keeps only the latest 50
+        wait_for(lambda: refused(watcher.status(), since) >= 3, 6, "more of a0's updates, refused")
         after = watcher.weights()
         assert actor.poll() is None  # it was sending all along
         assert watcher.status().updates == status.updates and after.version == before.version
