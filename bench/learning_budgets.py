@@ -56,7 +56,9 @@ class LearningCheck:
 
 # The bound is 3x the shortest path at history 1: the 1.5x claims with every default (history 4) are
 # bench/time_to_learn.py's, in docs/agents.md, and take 3 to 4 times the frames (a random walk needs about 25x).
-_QUIET = ("--set", "status_seconds=10", "--set", "dashboard=false")
+# The budgets were measured with episodes starting anywhere, before the start curriculum became a default; a
+# curriculum's episodes do not count toward the bound, so the checks keep the starts they were measured with.
+_QUIET = ("--set", "status_seconds=10", "--set", "dashboard=false", "--set", "start_curriculum=false")
 _TRAIN = ("train", "--set", "history=1", *_QUIET)
 # two actors of 32 envs each at the default learning rate; gradient mode sums the two actors' gradients of the
 # same weights into one step; rollout mode has one applier and two rollouts per learner gradient

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import subprocess
+import tomllib
 from pathlib import Path
 
 import pytest
@@ -15,7 +16,7 @@ from common.agents.registry import AGENT_NAMES, AGENTS
 from common.dashboard.plot import episode_rows
 from common.env.curriculum import FIRST_RADIUS, RADIUS_STEP
 from common.scenes.format import load_scene
-from common.training.config import load_config, parse_overrides
+from common.training.config import load_config, parse_overrides, saved_config
 from tests.service import USFNAV, safety, usfnav
 
 FAST = ["--set", "history=1", "--set", "workers=2", "--set", "envs_per_worker=4", "--set", "status_seconds=0.5"]
@@ -31,12 +32,22 @@ def test_set_overrides_take_the_type_of_their_key():
     assert (defaults.updates_in_flight("gradients"), defaults.updates_in_flight("rollouts")) == (1, 2)
 
 
-def test_the_time_limit_cut_is_a_truncation_unless_a_reference_preset_makes_it_terminal():
-    """gymnasium's convention by default; the reference trainer's terminal where the presets reproduce it."""
-    assert not load_config().time_limit_terminal
+def test_the_defaults_depart_from_the_thesis_where_measured_and_the_reference_presets_do_not():
+    """By default the time-limit cut is a truncation (gymnasium's convention), episodes start on a curriculum
+    and lr anneals over 30 M frames (docs/agents.md, "The defaults"); the presets that reproduce the thesis
+    keep its terminal cut, starts anywhere and the reference's 10 M-frame schedule. A config saved before
+    the curriculum existed is read without it, as it trained."""
+    defaults = load_config()
+    assert not defaults.time_limit_terminal and defaults.start_curriculum
+    assert defaults.lr_anneal_frames == defaults.frames == 30_000_000
     configs = Path(__file__).resolve().parent.parent / "deploy" / "configs"
     for preset in ("reference.toml", "thesis-reproduction.toml"):
-        assert load_config(configs / preset).time_limit_terminal, preset
+        config = load_config(configs / preset)
+        assert config.time_limit_terminal and not config.start_curriculum, preset
+        assert config.lr_anneal_frames == 10_000_000, preset
+    older = tomllib.loads(defaults.to_toml())  # a run folder's config.toml
+    del older["start_curriculum"]
+    assert not saved_config(older).start_curriculum
 
 
 def test_train_writes_config_checkpoint_and_summary_then_resumes(tiny_dir, tmp_path):
@@ -138,11 +149,11 @@ def train_side_by_side(runs: dict[str, list[str]], out, ratio: float, expected: 
 
 
 # A random policy needs about 25x the shortest path on the tiny scene. sfdp and vusfa with every default but
-# history 1 reach 3x within their frame budgets (bench/learning_budgets.py; the seeds measured, their frames and
-# the margin are in docs/benchmarks.md). Each run is deterministic: one worker and a fixed seed end on the same
-# update each time on one machine; the budgets cover the seeds' spread in float32 and bfloat16, for machines
-# that round differently. The 1.5x claims with every default (history 4) are bench/time_to_learn.py's, in
-# docs/agents.md.
+# history 1 and the start curriculum (off, as the budgets were measured) reach 3x within their frame budgets
+# (bench/learning_budgets.py; the seeds measured, their frames and the margin are in docs/benchmarks.md).
+# Each run is deterministic: one worker and a fixed seed end on the same update each time on one machine; the
+# budgets cover the seeds' spread in float32 and bfloat16, for machines that round differently. The 1.5x
+# claims with every default (history 4) are bench/time_to_learn.py's, in docs/agents.md.
 @pytest.mark.learning
 def test_sfdp_and_vusfa_reach_three_times_the_shortest_path_within_their_frame_budgets(tiny_dir, tmp_path):
     checks = [CHECKS["train-sfdp"], CHECKS["train-vusfa"]]

@@ -1,4 +1,4 @@
-"""A reverse curriculum of start states (opt-in, `start_curriculum = true`; not in the thesis).
+"""A reverse curriculum of start states (`start_curriculum`, a training default; not in the thesis).
 
 On the thesis preset the goals whose starts lie far from them are the ones no agent learns: a random walk
 needs thousands of steps to find them, so almost every frame of their episodes teaches nothing

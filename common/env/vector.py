@@ -59,7 +59,8 @@ class VectorNavigationEnv(VectorEnv[np.ndarray, np.ndarray, np.ndarray]):
         ``input_tables`` replaces each scene's ``resnet_feature`` sample as what :meth:`features`
         returns (e.g. grey frames for CNN agents): one (N, D) array per scene.
 
-        ``start_curriculum`` draws starts near each goal first (:mod:`common.env.curriculum`, opt-in);
+        ``start_curriculum`` draws starts near each goal first (:mod:`common.env.curriculum`; off here, on in
+        the training config's defaults);
         ``info["curriculum"]`` then marks the ended episodes that started under a curriculum radius.
         """
         if not tasks:

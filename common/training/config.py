@@ -73,7 +73,10 @@ class TrainConfig:
     gamma: Annotated[float, Field(gt=0, le=1)] = 0.99
     t_max: AtLeastOne = 5  # steps per rollout before a gradient
     lr: Positive = DEFAULT_LR
-    lr_anneal_frames: AtLeastOne = 10_000_000  # lr decays linearly to 0 over this many frames
+    # lr decays linearly to 0 over this many frames. The reference anneals over 10 million (reference.toml);
+    # the successor-feature agents needed 8.5 to 10 million frames on the thesis preset, so the default
+    # leaves them most of the rate by then (docs/agents.md, "The defaults")
+    lr_anneal_frames: AtLeastOne = 30_000_000
     rmsprop_alpha: Annotated[float, Field(ge=0, lt=1)] = 0.99
     rmsprop_eps: Positive = 0.1
     grad_clip: Positive = 40.0  # per tensor
@@ -93,7 +96,10 @@ class TrainConfig:
     # opt-in, not in the thesis: each rollout also learns the states its envs reached as their goals (hindsight
     # relabelling, common/training/hindsight.py); needs goal_split = "heldout", whose training half they come from
     goal_relabelling: bool = False
-    start_curriculum: bool = False  # opt-in, not in the thesis: episodes start near their goals first
+    # not in the thesis: episodes start near their goals first, the radius growing as the agent copes; without
+    # it no agent learned the thesis preset's far goals within the hour (docs/agents.md, "A reverse
+    # curriculum of starts"); reference.toml turns it off
+    start_curriculum: bool = True
     value_coef: NonNegative | None = None  # None: the agent's default (0.5 for usf-hybrid, Algorithm 13, else 0.25)
     sf_coef: NonNegative | None = None  # None: the agent's default (0.005 sfdp, 0.1 usf-ma and usf-hybrid, else 0.0005)
     hybrid_lambda: NonNegative = 1e-8  # usf-hybrid's weight of A_psi in its advantage
@@ -110,7 +116,7 @@ class TrainConfig:
     tasks_per_worker: AtLeastZero = 0  # 0: every worker runs every task; 1: the reference's one task per worker
     max_episode_steps: AtLeastOne = 5000
     time_limit_terminal: bool = False  # the max_episode_steps cut is a truncation (bootstrapped); true: a terminal
-    frames: AtLeastOne = 10_000_000  # budget; the run stops at frames or minutes, whichever comes first
+    frames: AtLeastOne = 30_000_000  # budget; the run stops at frames or minutes, whichever comes first
     minutes: NonNegative = 0.0  # 0: no time limit
     target_ratio: Annotated[
         NonNegative, AfterValidator(_off_or_at_least_one), Field(description="0 (off), else at least 1")
@@ -285,9 +291,9 @@ def check_goal_relabelling(config: TrainConfig, source: str = "config") -> None:
 
 
 # Keys added after runs had saved their configs, with the value a saved config without the key meant then:
-# a checkpoint or run folder from before standardize_inputs existed trained on the stored features, and must
-# not be read with today's default.
-MEANING_WHEN_MISSING_FROM_A_SAVED_CONFIG: dict[str, Any] = {"standardize_inputs": False}
+# a checkpoint or run folder from before standardize_inputs existed trained on the stored features, and one
+# from before start_curriculum existed started its episodes anywhere: neither may be read with today's default.
+MEANING_WHEN_MISSING_FROM_A_SAVED_CONFIG: dict[str, Any] = {"standardize_inputs": False, "start_curriculum": False}
 
 
 def _read_toml(path: str | Path) -> dict[str, Any]:
