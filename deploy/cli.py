@@ -185,7 +185,7 @@ def cmd_train(args) -> int:
 
     config = _run_config(args)
     scenes = [load_scene(p) for p in scene_paths(args.scenes)]
-    tasks = training_tasks(args.goals, scenes, config.goal_split)
+    tasks = training_tasks(args.goals, scenes, config.goal_split, config.training_goals_per_scene)
     with console_log(RunFolder(args.out).console_log):
         HogwildTrainer(config, scenes, tasks, args.out, resume=args.resume).run()  # which prints the summary's lines
     return 0

@@ -684,7 +684,7 @@ def run_learner(spec: LearnerSpec) -> dict:
         raise ValueError("the learner needs at least one endpoint to listen on (--listen)")
     paths = scene_paths(spec.scenes)
     scenes = [load_scene(p) for p in paths]
-    tasks = training_tasks(spec.goals, scenes, spec.config.goal_split)
+    tasks = training_tasks(spec.goals, scenes, spec.config.goal_split, spec.config.training_goals_per_scene)
     with console_log(RunFolder(spec.out).console_log):
         for endpoint in plaintext_beyond_loopback(spec.listen):
             ParameterServer.log.warning(

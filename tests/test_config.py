@@ -86,7 +86,7 @@ CONFIGS = st.fixed_dictionaries({}, optional={key: value(key) for key in FIELDS}
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(CONFIGS)
 def test_any_allowed_config_round_trips_through_config_toml_and_set(values):
-    if values.get("goal_relabelling"):  # allowed only with the held-out split (check_goal_relabelling)
+    if values.get("goal_relabelling") or values.get("training_goals_per_scene"):  # held-out split only
         values = {**values, "goal_split": "heldout"}
     config = load_config(None, values)
     assert tomllib.loads(config.to_toml()) == {k: v for k, v in config.to_dict().items() if v is not None}

@@ -11,10 +11,19 @@ import numpy as np
 import pytest
 
 import common.env  # noqa: F401  (registers usfnav/Navigation-v0)
-from common.env.goal_split import HELDOUT, SPLIT_SEED, THESIS, goal_states, heldout_goals, training_split
+from common.env.goal_split import (
+    HELDOUT,
+    SPLIT_SEED,
+    THESIS,
+    goal_states,
+    heldout_goals,
+    training_goals,
+    training_split,
+)
 from common.evaluation.finetune import DISTANCES, pick_new_goal
 from common.evaluation.zero_shot import episode_plan, expert_policy, random_policy, run_episodes, summarise
 from common.scenes.format import load_scene
+from common.training.checkpoint import load_checkpoint
 from common.training.config import training_tasks
 from tests.service import usfnav
 
@@ -32,6 +41,16 @@ def test_the_expert_reaches_every_goal_on_a_shortest_path(tiny_path):
     assert summary["episodes"] == 10 * scene.num_states and summary["goals"] == scene.num_states
     assert summary["success_rate"] == 1.0 and summary["spl"] == 1.0 and summary["collisions_per_episode"] == 0.0
     assert all(e.length == e.shortest for e in episodes)
+
+
+def test_a_goal_is_evaluated_from_the_same_starts_whatever_other_goals_are_evaluated(tiny_path):
+    """Checkpoints trained on different goals are evaluated on different goal lists: their unseen goals must
+    still be played from the same starts."""
+    scene = load_scene(tiny_path)
+    alone = episode_plan([scene], [(0, 7)], 10, seed=0)
+    among = episode_plan([scene], [(0, 0), (0, 3), (0, 7), (0, 12)], 10, seed=0)
+    assert [episode for episode in among if episode[1] == 7] == alone and len(among) == 40
+    assert episode_plan([scene], [(0, 7)], 10, seed=1) != alone
 
 
 def test_a_random_policy_matches_an_independent_monte_carlo_estimate(tiny_path):
@@ -340,6 +359,64 @@ def test_a_run_keeping_the_split_refuses_a_heldout_goal_in_one_line(tiny_dir, ti
     assert training_tasks(f"{scene.name}:{trainable[0]}", [scene], HELDOUT) == [(0, trainable[0])]
     assert training_tasks(goals, [scene], THESIS) == [(0, trainable[0]), (0, held[0])]
     assert training_tasks(None, [scene], HELDOUT) == [(0, g) for g in scene.training_goals]
+
+
+def test_more_training_goals_come_from_the_training_split_and_are_the_goals_trained_on(tiny_dir, tiny_path, tmp_path):
+    """training_goals_per_scene = N: a run trains on N goals of each scene's training split, its stored goals
+    among them and never a held-out one, checked on the goals its episodes were sent to."""
+    scene = load_scene(tiny_path)
+    split = training_split(scene)
+    drawn = {count: training_goals(scene, count) for count in (3, 5, 12, len(split))}
+    assert drawn[3] == list(scene.training_goals[:3]) and drawn[5] == list(scene.training_goals)
+    assert set(drawn[len(split)]) == split and len(set(drawn[12])) == 12
+    assert all(drawn[a] == drawn[b][:a] for a, b in zip(drawn, list(drawn)[1:]))  # a larger count keeps the goals
+    out = tmp_path / "run"
+    done = usfnav(
+        "train", "--agent", "usf", "--scenes", str(tiny_dir), "--frames", "1200", "--out", str(out),
+        "--set", "goal_split=heldout", "--set", "training_goals_per_scene=12", "--set", "envs_per_worker=24",
+        "--set", "dashboard=false",
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    episodes = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    trained = {e["goal"] for e in episodes if e["kind"] == "episode"}
+    assert trained <= set(drawn[12]) and trained - set(scene.training_goals)  # drawn goals were sent episodes
+    assert not trained & heldout_goals(scene)
+    assert [tuple(task) for task in load_checkpoint(out / "checkpoint.pt")["tasks"]] == [(0, g) for g in drawn[12]]
+
+
+HELDOUT_SET = ("--set", "goal_split=heldout")
+
+
+@pytest.mark.parametrize(
+    ("arguments", "refusal"),
+    [
+        (("--set", "training_goals_per_scene=5"), 'training_goals_per_scene = 5 needs goal_split = "heldout"'),
+        ((*HELDOUT_SET, "--set", "training_goals_per_scene=999"), "goals in the training split of the held-out"),
+        ((*HELDOUT_SET, "--set", "training_goals_per_scene=5", "--goals", "tiny_living_room:0"), "both choose"),
+    ],
+)
+def test_more_training_goals_than_the_split_or_the_envs_hold_are_refused_in_one_line(
+    tiny_dir, tmp_path, arguments, refusal
+):
+    out = tmp_path / "run"
+    refused = usfnav(
+        "train", "--agent", "usf", "--scenes", str(tiny_dir), "--frames", "200", "--out", str(out), *arguments
+    )
+    assert refused.returncode == 2 and "Traceback" not in refused.stderr, refused.stderr
+    (line,) = refused.stderr.strip().splitlines()
+    assert refusal in line
+    assert not (out / "checkpoint.pt").exists()
+
+
+def test_a_run_with_more_goals_than_envs_says_which_share_is_never_trained_on(tiny_dir, tmp_path):
+    arguments = ("--set", "goal_split=heldout", "--set", "training_goals_per_scene=12", "--set", "envs_per_worker=8")
+    done = usfnav(
+        "train", "--agent", "usf", "--scenes", str(tiny_dir), "--frames", "80", "--out", str(tmp_path), *arguments
+    )
+    assert done.returncode == 0, done.stderr
+    assert "warning: 4 of the run's 12 goals get no env, so they are never trained on (1 workers x 8 envs)" in (
+        done.stdout + done.stderr
+    )
 
 
 def test_finetuning_a_run_that_keeps_the_split_never_picks_a_heldout_goal(tiny_path):

@@ -116,13 +116,14 @@ def random_policy(seed: int = 0) -> Policy:
 def episode_plan(
     scenes: Sequence[Scene], goals: Iterable[tuple[int, int]], episodes_per_goal: int, seed: int
 ) -> list[tuple[int, int, int]]:
-    """(scene, goal, start) triples: `episodes_per_goal` uniform starts per goal, fixed by `seed`, so every
-    agent is evaluated from the same starts. Goals nobody can reach are left out."""
-    rng = np.random.default_rng(seed)
+    """(scene, goal, start) triples: `episodes_per_goal` uniform starts per goal, fixed by `seed` and the goal
+    alone, so every agent is evaluated from the same starts of a goal, whatever other goals it is evaluated
+    on (checkpoints with different training goals among them). Goals nobody can reach are left out."""
     plan = []
     for s, g in goals:
         starts = valid_starts(scenes[s].distance[:, g])
         if len(starts):
+            rng = np.random.default_rng([seed, s, g])
             plan += [(s, g, int(start)) for start in rng.choice(starts, episodes_per_goal)]
     return plan
 

@@ -24,7 +24,7 @@ from pydantic import AfterValidator, BeforeValidator, Field
 from common.addresses import DEFAULT_ENDPOINT, check_endpoint
 from common.agents.losses import LossWeights
 from common.agents.registry import AGENTS, AgentSpec, agent_spec
-from common.env.goal_split import GOAL_SPLITS, HELDOUT, THESIS, refuse_heldout_tasks
+from common.env.goal_split import GOAL_SPLITS, HELDOUT, THESIS, refuse_heldout_tasks, training_goals
 from common.logs import shown
 from common.run_folder import RunFolder
 from common.scenes.format import Scene
@@ -96,6 +96,11 @@ class TrainConfig:
     # opt-in, not in the thesis: each rollout also learns the states its envs reached as their goals (hindsight
     # relabelling, common/training/hindsight.py); needs goal_split = "heldout", whose training half they come from
     goal_relabelling: bool = False
+    # opt-in, not in the thesis: 0 trains on the goals the scene files store (five per scene in the thesis);
+    # N trains on N goals per scene, those and a seeded draw from the held-out split's training half, so that
+    # the goal encoder has more goals to generalise from; needs goal_split = "heldout" (docs/evaluation.md,
+    # "More training goals")
+    training_goals_per_scene: AtLeastZero = 0
     # not in the thesis: episodes start near their goals first, the radius growing as the agent copes; without
     # it no agent learned the thesis preset's far goals within the hour (docs/agents.md, "A reverse
     # curriculum of starts"); reference.toml turns it off
@@ -277,17 +282,18 @@ def checked_config(values: dict[str, Any], source: str = "config") -> TrainConfi
             f"{source}: "
             + "; ".join(f"{key} = {shown(values[key])} is not allowed: {key} must be {allowed(key)}" for key in bad)
         ) from None
-    check_goal_relabelling(config, source)
+    check_goal_split_keys(config, source)
     return config
 
 
-def check_goal_relabelling(config: TrainConfig, source: str = "config") -> None:
-    """Relabelled goals come from the held-out split's training half, and nowhere else."""
-    if config.goal_relabelling and config.goal_split != HELDOUT:
-        raise ValueError(
-            f'{source}: goal_relabelling = true needs goal_split = "heldout": it trains on goals beyond the '
-            "training goals, which the thesis's protocol would report as unseen"
-        )
+def check_goal_split_keys(config: TrainConfig, source: str = "config") -> None:
+    """Relabelled and drawn training goals come from the held-out split's training half, and nowhere else."""
+    for key, value in (("goal_relabelling", "true"), ("training_goals_per_scene", config.training_goals_per_scene)):
+        if getattr(config, key) and config.goal_split != HELDOUT:
+            raise ValueError(
+                f'{source}: {key} = {value} needs goal_split = "heldout": it trains on goals beyond the '
+                "scenes' stored training goals, which the thesis's protocol would report as unseen"
+            )
 
 
 # Keys added after runs had saved their configs, with the value a saved config without the key meant then:
@@ -334,10 +340,22 @@ def parse_goals(text: str, scenes: list[Scene]) -> list[tuple[int, int]]:
     return tasks
 
 
-def training_tasks(goals: str | None, scenes: list[Scene], goal_split: str = THESIS) -> list[tuple[int, int]]:
-    """--goals when given, else every training goal the scene files store; under the "heldout" goal split,
-    never a held-out evaluation goal."""
-    tasks = parse_goals(goals, scenes) if goals else [(i, g) for i, s in enumerate(scenes) for g in s.training_goals]
+def training_tasks(
+    goals: str | None, scenes: list[Scene], goal_split: str = THESIS, goals_per_scene: int = 0
+) -> list[tuple[int, int]]:
+    """--goals when given, else `goals_per_scene` goals of each scene's training split when that is set, else
+    every training goal the scene files store; under the "heldout" goal split, never a held-out evaluation
+    goal."""
+    if goals and goals_per_scene:
+        raise ValueError(
+            f"--goals and training_goals_per_scene = {goals_per_scene} both choose the training goals; use one"
+        )
+    if goals:
+        tasks = parse_goals(goals, scenes)
+    elif goals_per_scene:
+        tasks = [(i, g) for i, s in enumerate(scenes) for g in training_goals(s, goals_per_scene)]
+    else:
+        tasks = [(i, g) for i, s in enumerate(scenes) for g in s.training_goals]
     if not tasks:
         raise ValueError("no training goals: the scenes store none, so pass --goals SCENE:STATE,...")
     if goal_split != THESIS:

@@ -19,7 +19,7 @@ import numpy as np
 from common.env.goal_split import training_split
 from common.env.rules import reward_scheme
 from common.scenes.format import Scene
-from common.training.config import TrainConfig, check_goal_relabelling
+from common.training.config import TrainConfig, check_goal_split_keys
 from common.training.rollout import Rollout
 
 
@@ -67,7 +67,7 @@ def hindsight_goals(scenes: Sequence[Scene], config: TrainConfig) -> HindsightGo
     global state id in the order the vector env concatenates the scenes."""
     if not config.goal_relabelling:
         return None
-    check_goal_relabelling(config)
+    check_goal_split_keys(config)
     allowed = [np.zeros(scene.num_states, dtype=bool) for scene in scenes]
     for scene, mask in zip(scenes, allowed):
         mask[sorted(training_split(scene))] = True

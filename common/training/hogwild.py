@@ -46,6 +46,19 @@ class HogwildTrainer(TrainingState):
             return [mine[k % len(mine)] for k in range(envs)]
         return [self.tasks[(index * envs + k) % len(self.tasks)] for k in range(envs)]
 
+    def warn_of_goals_without_envs(self) -> None:
+        """One warning line when some of the run's goals get no env, since they are never trained on."""
+        cfg = self.config
+        dealt = {task for index in range(cfg.workers) for task in self.worker_tasks(index)}
+        goals = set(self.tasks)
+        if len(dealt) < len(goals):
+            self.log.warning(
+                f"warning: {len(goals) - len(dealt)} of the run's {len(goals)} goals get no env, so they are never "
+                f"trained on ({cfg.workers} workers x {cfg.envs_per_worker} envs"
+                + (f", {cfg.tasks_per_worker} tasks per worker" if cfg.tasks_per_worker else "")
+                + "); raise envs_per_worker or workers, or train on fewer goals"
+            )
+
     def run_worker(self, index: int) -> None:
         try:
             self._work(index)
@@ -92,6 +105,7 @@ class HogwildTrainer(TrainingState):
             f"training {cfg.agent} on {len(self.tasks)} tasks in {len(self.scenes)} scenes with {cfg.workers} workers "
             f"x {cfg.envs_per_worker} envs; run folder {self.folder.path}"
         )
+        self.warn_of_goals_without_envs()
         torch.set_num_threads(max(1, (torch.get_num_threads() or 1) // cfg.workers))
         start_frames, start = self.frames, time.perf_counter()
         monitor = threading.Thread(target=self.monitor, args=(start,), name="monitor", daemon=True)
