@@ -17,24 +17,19 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import subprocess
 import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-import numpy as np
+# this folder's modules, and the repository's packages without an install
+sys.path[:0] = [str(Path(__file__).resolve().parent), str(Path(__file__).resolve().parent.parent)]
+
+from learning_study import run_on_one_thread  # noqa: E402
+
+from common.evaluation.report import mean_and_sd  # noqa: E402
 
 USFNAV = [sys.executable, "-m", "deploy.cli"]
-
-
-def _run(command: list[str], log: Path) -> None:
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
-    with open(log, "w") as out:
-        done = subprocess.run(command, stdout=out, stderr=subprocess.STDOUT, env=env)
-    if done.returncode != 0:
-        raise RuntimeError(f"{' '.join(command[2:4])} failed (exit {done.returncode}); see {log}")
 
 
 def one_point(args: argparse.Namespace, count: int, seed: int) -> dict:
@@ -47,11 +42,12 @@ def one_point(args: argparse.Namespace, count: int, seed: int) -> dict:
             overrides = [*args.set, "goal_split=heldout", f"training_goals_per_scene={count}", f"seed={seed}"]
             overrides += ["dashboard=false", "status_seconds=30"]
             train = [*USFNAV, "train", "--agent", args.agent, "--scenes", args.scenes, "--frames", str(args.frames)]
-            _run([*train, "--out", str(run), *[a for item in overrides for a in ("--set", item)]], folder / "train.log")
+            train += ["--out", str(run), *[a for item in overrides for a in ("--set", item)]]
+            run_on_one_thread(train, folder / "train.log", f"training at {count} goals, seed {seed}")
         zero_shot = [*USFNAV, "eval", "zero-shot", "--checkpoint", str(run / "checkpoint.pt")]
         zero_shot += ["--scenes", args.scenes, "--split", "heldout", "--out", str(evaluation), "--seed", "0"]
         zero_shot += ["--episodes", str(args.episodes), "--goals-per-scene", str(args.goals_per_scene)]
-        _run(zero_shot, folder / "zero-shot.log")
+        run_on_one_thread(zero_shot, folder / "zero-shot.log", f"zero-shot at {count} goals, seed {seed}")
     summary = json.loads((evaluation / "summary.json").read_text())
     unseen = summary["overall"]["unseen"]
     print(
@@ -63,12 +59,6 @@ def one_point(args: argparse.Namespace, count: int, seed: int) -> dict:
     return summary
 
 
-def _cell(values: list[float], percent: bool) -> str:
-    scale, digits, unit = (100, 1, "%") if percent else (1, 3, "")
-    mean = f"{np.mean(values) * scale:.{digits}f}{unit}"
-    return mean + (f" ± {np.std(values) * scale:.{digits}f}" if len(values) > 1 else "")
-
-
 def curve_table(summaries: dict[int, list[dict]]) -> str:
     """Per count and scene: held-out success and SPL, mean ± sd over seeds, agent then random walk."""
     first = next(iter(summaries.values()))[0]
@@ -78,9 +68,10 @@ def curve_table(summaries: dict[int, list[dict]]) -> str:
         "|---|---|---|" + "---|" * len(scenes),
     ]
     for count, runs in summaries.items():
-        for figure, key, percent in (("success", "success_rate", True), ("SPL", "spl", False)):
+        for figure, key, scale, digits, unit in (("success", "success_rate", 100, 1, "%"), ("SPL", "spl", 1, 3, "")):
             for who, pick in (("agent", lambda s: s), ("random walk", lambda s: s["random_walk"])):
-                cells = [_cell([pick(s)[scene]["unseen"][key] for s in runs], percent) for scene in scenes]
+                values = [[scale * pick(s)[scene]["unseen"][key] for s in runs] for scene in scenes]
+                cells = [mean_and_sd(per_scene, digits, unit) for per_scene in values]
                 lines.append(f"| {count} | {len(runs)} | {figure}, {who} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 

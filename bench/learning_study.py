@@ -28,6 +28,15 @@ from pathlib import Path
 TIME_TO_LEARN = Path(__file__).resolve().parent / "time_to_learn.py"
 
 
+def run_on_one_thread(command: list[str], log: Path, what: str) -> None:
+    """`command` with one torch thread, its output in `log`; a RuntimeError naming `what` if it fails."""
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    with open(log, "w") as out:
+        done = subprocess.run(command, stdout=out, stderr=subprocess.STDOUT, env=env)
+    if done.returncode != 0:
+        raise RuntimeError(f"{what} failed (exit {done.returncode}); see {log}")
+
+
 def point_label(point: str) -> str:
     return point.replace(",", "_").replace("=", "-") or "defaults"
 
@@ -42,11 +51,7 @@ def one_run(args: argparse.Namespace, point: str, seed: int) -> dict:
     command += ["--ratio", str(args.ratio), "--minutes", str(args.minutes), "--out", str(out)]
     command += [arg for item in overrides for arg in ("--set", item)]
     out.mkdir(parents=True, exist_ok=True)
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
-    with open(out / "study.log", "w") as log:
-        done = subprocess.run(command, stdout=log, stderr=subprocess.STDOUT, env=env)
-    if done.returncode != 0:
-        raise RuntimeError(f"{point_label(point)} seed {seed} failed (exit {done.returncode}); see {out / 'study.log'}")
+    run_on_one_thread(command, out / "study.log", f"{point_label(point)} seed {seed}")
     result = json.loads(result_file.read_text())
     print(f"[{time.strftime('%H:%M:%S')}] {point_label(point)} seed {seed}: {describe(result)}", flush=True)
     return result

@@ -119,7 +119,7 @@ def _by_agent(summaries: dict[str, dict], agents: dict[str, str]) -> dict[str, l
     return groups
 
 
-def _spread(values: list[float], digits: int, unit: str = "") -> str:
+def mean_and_sd(values: list[float], digits: int, unit: str = "") -> str:
     """mean +- standard deviation over checkpoints (just the value for one)."""
     if not values:
         return "-"
@@ -130,7 +130,7 @@ def agent_table(summaries: dict[str, dict], agents: dict[str, str]) -> str:
     """One row per agent: each zero-shot figure as the mean +- standard deviation over its checkpoints."""
 
     def figure(rows: list[dict], split: str, key: str, scale: float, digits: int, unit: str) -> str:
-        return _spread(
+        return mean_and_sd(
             [scale * r["overall"][split][key] for r in rows if r["overall"][split] is not None], digits, unit
         )
 
@@ -156,7 +156,7 @@ def scene_table(summaries: dict[str, dict], agents: dict[str, str]) -> str:
         lines.append(
             f"| {scene} | "
             + " | ".join(
-                _spread([100 * s[scene]["all"]["success_rate"] for s in group], 1, "%") for group in groups.values()
+                mean_and_sd([100 * s[scene]["all"]["success_rate"] for s in group], 1, "%") for group in groups.values()
             )
             + " |"
         )
