@@ -32,7 +32,7 @@ from common.dashboard.telemetry import actor_recorder
 from common.dashboard.trace import EnvTracer
 from common.env.episodes import Episode
 from common.env.vector import VectorNavigationEnv
-from common.logs import configure_logging, one_line, reason, shown
+from common.logs import configure_logging, one_line, print_stacks_on_signal, reason, shown
 from common.scenes.format import Scene, load_scene, scene_paths
 from common.training.config import GRADIENTS, ROLLOUTS, ActorSpec
 from common.training.hindsight import hindsight_goals
@@ -472,6 +472,7 @@ def run_actor(spec: ActorSpec) -> int:
     """Run one actor until the learner ends the run, SIGTERM or Ctrl-C; returns the frames it acted. The
     entry point of an actor process, in `usfnav actor` and in the processes `usfnav launch` spawns."""
     configure_logging()
+    print_stacks_on_signal()
     torch.set_num_threads(max(1, spec.threads))
     actor = Actor(spec)
 

@@ -14,6 +14,7 @@ import json
 import logging
 import math
 import multiprocessing
+import os
 import time
 from collections.abc import Collection
 from pathlib import Path
@@ -21,7 +22,7 @@ from pathlib import Path
 from actor.worker import run_actor
 from common.addresses import free_endpoint
 from common.dashboard.viewer import has_display, start_viewer, stop_process
-from common.logs import console_log
+from common.logs import STACKS_SIGNAL, console_log
 from common.run_folder import RunFolder
 from common.training.config import ActorSpec, LearnerSpec, TrainConfig
 from deploy.pki import add_actor, init_pki
@@ -32,6 +33,7 @@ from learner.parameter_server import run_learner
 # preset; 8 actors of 128 envs needed more frames to learn it (docs/scaling.md, "8 actors against 2")
 FLEET_ENVS = 256
 REAP_SECONDS = 30.0
+STACKS_SECONDS = 1.0  # for a stuck child to print its stacks before it is stopped
 DASHBOARD_WAIT_SECONDS = 60.0
 LOG = logging.getLogger("usfnav.launch")
 
@@ -57,6 +59,9 @@ def fleet_config(config: TrainConfig, actors: int, explicit: Collection[str]) ->
 def reap(process: multiprocessing.Process, seconds: float) -> None:
     process.join(seconds)
     if process.is_alive():
+        LOG.warning(f"launch: {process.name} still runs after {seconds:.0f} s; its threads' stacks follow; stopping it")
+        os.kill(process.pid, STACKS_SIGNAL)
+        process.join(STACKS_SECONDS)
         process.terminate()
         process.join(5)
     if process.is_alive():

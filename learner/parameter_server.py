@@ -48,7 +48,7 @@ from common.addresses import encrypted, endpoint_interface, plaintext_beyond_loo
 from common.dashboard.trace import view_entity
 from common.env.rules import REWARD_SCHEMES
 from common.env.vector import VectorNavigationEnv
-from common.logs import configure_logging, console_log, reason, shown
+from common.logs import configure_logging, console_log, print_stacks_on_signal, reason, shown
 from common.run_folder import RunFolder, write_json_atomically
 from common.scenes.format import load_scene, scene_paths
 from common.training.config import GRADIENTS, ROLLOUTS, LearnerSpec, training_tasks
@@ -680,6 +680,7 @@ def run_learner(spec: LearnerSpec) -> dict:
     SIGINT end it cleanly: the appliers stop, a checkpoint and summary.json are written. The entry point
     of a learner process, in `usfnav learner` and in the process `usfnav launch` spawns."""
     configure_logging()
+    print_stacks_on_signal()
     if not spec.listen:
         raise ValueError("the learner needs at least one endpoint to listen on (--listen)")
     paths = scene_paths(spec.scenes)

@@ -280,11 +280,24 @@ def test_ctrl_c_or_sigterm_stops_launch_cleanly_and_reaps_every_child(stop, tiny
         os.killpg(launch.pid, signal.SIGINT)
     else:
         launch.send_signal(signal.SIGTERM)
-    assert launch.wait(timeout=safety(5)) == 0, output(launch)[-2000:]  # a checkpoint, the summary, the children
+    assert launch.wait(timeout=safety(5)) == 0, output(launch)[-12000:]  # a checkpoint, the summary, the children
     assert not any(alive(pid) for pid in pids)
     summary = json.loads((run / "summary.json").read_text())
     assert summary["updates"] >= status.updates and (run / "checkpoint.pt").is_file()
     assert ("SIGINT" if stop == "ctrl-c" else "SIGTERM") + ": finishing" in output(launch)
+
+
+def test_sigusr1_prints_a_learners_thread_stacks_and_it_goes_on_serving(tiny_dir, tmp_path, processes):
+    run = tmp_path / "run"
+    learner = start_learner(processes, tiny_dir, run, free_endpoint())
+    ready = wait_for(lambda: read_json(run / "learner.json"), 5, "the learner")
+    learner.send_signal(signal.SIGUSR1)
+    wait_for(lambda: "in _publisher" in output(learner), 2, "the stacks of the learner's threads")
+    observer = connect_observer(ready["endpoints"][0], ready["run"])
+    try:
+        assert learner.poll() is None and observer.status().updates == 0  # still serving
+    finally:
+        observer.close()
 
 
 def test_actor_waits_for_a_learner_that_is_not_there_yet(tiny_dir, tmp_path, processes):
