@@ -14,7 +14,6 @@ import collections
 import itertools
 import logging
 import os
-import signal
 import socket
 import threading
 import time
@@ -32,8 +31,9 @@ from common.dashboard.telemetry import actor_recorder
 from common.dashboard.trace import EnvTracer
 from common.env.episodes import Episode
 from common.env.vector import VectorNavigationEnv
-from common.logs import configure_logging, one_line, print_stacks_on_signal, reason, shown
+from common.logs import configure_logging, one_line, reason, shown
 from common.scenes.format import Scene, load_scene, scene_paths
+from common.signals import print_stacks_on_signal, stop_on_sigterm_and_sigint
 from common.training.config import GRADIENTS, ROLLOUTS, ActorSpec
 from common.training.hindsight import hindsight_goals
 from common.training.rollout import RolloutCollector, compute_update
@@ -476,11 +476,7 @@ def run_actor(spec: ActorSpec) -> int:
     torch.set_num_threads(max(1, spec.threads))
     actor = Actor(spec)
 
-    def on_signal(signum, frame):
-        actor.stop.set()
-
-    signal.signal(signal.SIGTERM, on_signal)
-    signal.signal(signal.SIGINT, on_signal)
+    stop_on_sigterm_and_sigint(lambda name: actor.stop.set())
     try:
         return actor.run()
     except Stopped:

@@ -9,10 +9,8 @@ A leaf module: it imports nothing of the project.
 from __future__ import annotations
 
 import contextlib
-import faulthandler
 import logging
 import reprlib
-import signal
 import sys
 import time
 from collections.abc import Iterator
@@ -20,9 +18,6 @@ from pathlib import Path
 from typing import Any
 
 ROOT = "usfnav"
-# `kill -USR1 PID` prints the stacks of a learner's or an actor's threads to its stderr, and goes on;
-# `usfnav launch` sends it to a child that does not exit in time before stopping it
-STACKS_SIGNAL = signal.SIGUSR1
 REASON_CHARS = 200  # a reason is logged and kept in the status: it must not carry a sender's megabytes
 
 # A list nested a thousand deep made repr() raise RecursionError, and an 8 MB string made an 8 MB reason.
@@ -64,12 +59,6 @@ def configure_logging(prefix: str = "", level: int = logging.INFO) -> None:
     handler.setFormatter(logging.Formatter(prefix.replace("%", "%%") + "%(message)s"))
     logger.setLevel(level)
     logger.propagate = False  # the lines are the program's output, not records for the root logger
-
-
-def print_stacks_on_signal() -> None:
-    """From now on STACKS_SIGNAL prints every thread's stack to stderr instead of ending the process: what a
-    user sends a process that hangs, to see where."""
-    faulthandler.register(STACKS_SIGNAL, all_threads=True)
 
 
 class _ConsoleLogHandler(logging.FileHandler):

@@ -311,7 +311,7 @@ def cmd_launch(args) -> int:
 def cmd_dashboard(args) -> int:
     """Open the rerun viewer on a live run or a finished run's recording."""
     from common.dashboard.viewer import start_viewer, stop_process
-    from deploy.signals import interrupt_on_sigterm_and_sigint
+    from common.signals import interrupt_on_sigterm_and_sigint
 
     # as the learner and actors do: both signals stop it, and neither orphans the rerun viewer process
     with interrupt_on_sigterm_and_sigint():

@@ -22,11 +22,11 @@ from pathlib import Path
 from actor.worker import run_actor
 from common.addresses import free_endpoint
 from common.dashboard.viewer import has_display, start_viewer, stop_process
-from common.logs import STACKS_SIGNAL, console_log
+from common.logs import console_log
 from common.run_folder import RunFolder
+from common.signals import STACKS_SIGNAL, interrupt_on_sigterm_and_sigint
 from common.training.config import ActorSpec, LearnerSpec, TrainConfig
 from deploy.pki import add_actor, init_pki
-from deploy.signals import interrupt_on_sigterm_and_sigint
 from learner.parameter_server import run_learner
 
 # the envs of 2 actors at the default actor_envs, whose learner steps (1,280 frames at t_max 5) learn the thesis

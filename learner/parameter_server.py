@@ -33,7 +33,6 @@ import math
 import os
 import queue
 import secrets
-import signal
 import socket
 import threading
 import time
@@ -48,9 +47,10 @@ from common.addresses import encrypted, endpoint_interface, plaintext_beyond_loo
 from common.dashboard.trace import view_entity
 from common.env.rules import REWARD_SCHEMES
 from common.env.vector import VectorNavigationEnv
-from common.logs import configure_logging, console_log, print_stacks_on_signal, reason, shown
+from common.logs import configure_logging, console_log, reason, shown
 from common.run_folder import RunFolder, write_json_atomically
 from common.scenes.format import load_scene, scene_paths
+from common.signals import print_stacks_on_signal, stop_on_sigterm_and_sigint
 from common.training.config import GRADIENTS, ROLLOUTS, LearnerSpec, training_tasks
 from common.training.rollout import Rollout, Update, input_table
 from common.training.state import TrainingState
@@ -694,11 +694,10 @@ def run_learner(spec: LearnerSpec) -> dict:
             )
         server = ParameterServer(spec, scenes, tasks, [str(Path(p).resolve()) for p in paths])
 
-        def on_signal(signum, frame):
+        def on_signal(name: str) -> None:
             if not server.stop.is_set():
-                server.log.info(f"learner: {signal.Signals(signum).name}: finishing (checkpoint and summary)")
-            server.end(f"signal {signal.Signals(signum).name}")
+                server.log.info(f"learner: {name}: finishing (checkpoint and summary)")
+            server.end(f"signal {name}")
 
-        signal.signal(signal.SIGTERM, on_signal)
-        signal.signal(signal.SIGINT, on_signal)
+        stop_on_sigterm_and_sigint(on_signal)
         return server.serve()

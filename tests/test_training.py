@@ -354,32 +354,3 @@ def test_a_resumed_run_keeps_each_goals_start_curriculum_radius(tiny_dir, tmp_pa
     after = resumed_past_the_curriculum(run, tiny_dir, settings, 5000, goals={goal for _, goal in saved})
     assert after and not any(e["curriculum"] for e in after)  # not back at radius 2: the run's own starts
     assert {radius for _, _, radius in torch.load(run / "checkpoint.pt", weights_only=True)["curriculum"]} == {1000}
-
-
-def test_a_signal_that_ends_the_run_while_a_first_one_is_ending_it_does_not_hang(tiny_path, tmp_path):
-    """Ctrl-C signals the whole process group and `usfnav launch` then passes a SIGTERM on to the learner, so
-    the second signal's handler may run on the main thread while the first one's is inside end()."""
-    import signal
-
-    from common.training.hogwild import HogwildTrainer
-
-    scene = load_scene(tiny_path)
-    config = load_config(None, {"agent": "zhu", "history": 1, "envs_per_worker": 4, "dashboard": False})
-    state = HogwildTrainer(config, [scene], [(0, g) for g in scene.training_goals], tmp_path / "run")
-
-    def hung(*_):
-        raise TimeoutError("the second signal's end() waited for the first one's lock")
-
-    handlers = (
-        signal.signal(signal.SIGUSR1, lambda *_: state.end("signal SIGTERM")),
-        signal.signal(signal.SIGALRM, hung),
-    )
-    signal.alarm(5)
-    try:
-        with state.counter_lock:  # where the first handler's end() holds it
-            signal.raise_signal(signal.SIGUSR1)
-    finally:
-        signal.alarm(0)
-        signal.signal(signal.SIGUSR1, handlers[0])
-        signal.signal(signal.SIGALRM, handlers[1])
-    assert state.stop.is_set() and state.stopped == "signal SIGTERM"

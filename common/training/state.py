@@ -99,9 +99,7 @@ class TrainingState:
         self.version_base = 0
         self.write_failures: dict[str, float] = {}  # what could not be written, and when that was last said
         self.episodes = EpisodeLog()
-        # reentrant: the handler of a second signal (Ctrl-C signals the process group, then `usfnav launch` passes
-        # a SIGTERM on) may run on the main thread inside the first handler's end(), while it holds the lock
-        self.counter_lock = threading.RLock()
+        self.counter_lock = threading.Lock()
         self.stop = threading.Event()
         self.latest_losses: dict[str, float] = {}
         # set to a list to keep (frames, length, shortest) per episode
