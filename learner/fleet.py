@@ -314,6 +314,15 @@ class Fleet:
         with self.lock:
             return sum(r.alive for r in self.actors.values())
 
+    def goals_without_envs(self, tasks: list) -> tuple[int, int, int]:
+        """How many of the run's goals (`tasks`, as the welcome lists them) no live actor's env steps, as
+        actors deal them (actor i's envs take the tasks from i x envs on, wrapping); with the live actors and
+        their envs in all."""
+        with self.lock:
+            live = [(r.index, r.envs) for r in self.actors.values() if r.alive]
+        dealt = {tasks[(index * envs + k) % len(tasks)] for index, envs in live for k in range(min(envs, len(tasks)))}
+        return len(set(tasks)) - len(dealt), len(live), sum(envs for _, envs in live)
+
     def policy_lag(self) -> dict[str, float | None]:
         with self.lock:
             return spread(lag for r in self.actors.values() for lag in r.lags)

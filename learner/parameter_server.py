@@ -209,6 +209,7 @@ class ParameterServer(TrainingState):
             self.version_base = max(self.version_base, self.folder_reserved_versions() - self.updates)
         self.errors: list[BaseException] = []
         self.closing = False
+        self.goals_without_envs_said = 0
 
     # --- Zenoh callbacks: hand off, never block ------------------------------------------------
     def _hand_off(self, handoff: HandOff, kind: str, sample: zenoh.Sample, full: str) -> None:
@@ -451,6 +452,7 @@ class ParameterServer(TrainingState):
         while not self.stop.is_set() or not self.book_queue.empty():
             if time.monotonic() > next_expiry:
                 self.fleet.expire()
+                self.warn_of_goals_without_envs()
                 next_expiry = time.monotonic() + EXPIRY_CHECK_SECONDS
             if self.revocations is not None and time.monotonic() > next_revocation_check:
                 self.check_revocations()
@@ -463,6 +465,21 @@ class ParameterServer(TrainingState):
                 self.guarded("stats", key, self._take_stats, key, payload)
             else:
                 self.guarded("liveliness", key, self._actor_came_or_went, Keys.last_chunk(key), kind == "join")
+
+    def warn_of_goals_without_envs(self) -> None:
+        """One warning line when the live actors' envs leave some of the run's goals untrained, and again each
+        time that number changes (a line when every goal has an env again)."""
+        untrained, actors, envs = self.fleet.goals_without_envs(self.tasks)
+        if actors == 0 or untrained == self.goals_without_envs_said:
+            return
+        if untrained:
+            self.log.warning(
+                f"warning: {untrained} of the run's {len(self.task_set)} goals get no env of the {actors} live actors "
+                f"({envs} envs in all), so they are never trained on; add actors or raise actor_envs"
+            )
+        else:
+            self.log.info(f"learner: every one of the run's {len(self.task_set)} goals has an env again")
+        self.goals_without_envs_said = untrained
 
     def _take_stats(self, key: str, payload: bytes) -> None:
         stats = decode_stats(payload, self.keys.run, len(self.scenes))

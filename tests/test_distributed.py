@@ -300,6 +300,20 @@ def test_sigusr1_prints_a_learners_thread_stacks_and_it_goes_on_serving(tiny_dir
         observer.close()
 
 
+def test_the_learner_warns_while_its_actors_envs_leave_goals_untrained(tiny_dir, tmp_path, processes):
+    endpoint = free_endpoint()
+    learner = start_learner(processes, tiny_dir, tmp_path / "run", endpoint)  # the tiny preset's 5 goals
+    processes.start("a0", "actor", "--connect", endpoint, "--name", "a0", "--envs", "2")
+    wait_for(
+        lambda: "3 of the run's 5 goals get no env of the 1 live actors (2 envs in all)" in output(learner),
+        12,
+        "the learner's warning",
+    )
+    processes.start("a1", "actor", "--connect", endpoint, "--name", "a1", "--envs", "5")
+    wait_for(lambda: "every one of the run's 5 goals has an env again" in output(learner), 12, "the all-clear")
+    assert "get no env of the 2 live actors" not in output(learner)
+
+
 def test_actor_waits_for_a_learner_that_is_not_there_yet(tiny_dir, tmp_path, processes):
     endpoint = free_endpoint()
     # this actor also sends its rollouts by value (feature vectors), the path for envs the learner cannot look up
