@@ -1,4 +1,5 @@
-"""One learner step's gradients, summed as they arrive into one float32 buffer.
+"""One learner step's gradients, summed one at a time into one float32 buffer (an applier gathers a step's
+gradients, then admits each in turn while the other applier gathers the next step's).
 
 A gradient from the wire is a set of read-only bfloat16 (or float32) views of the received bytes. Each is
 widened into a preallocated float32 buffer laid out like the model's parameters, checked with one norm per
