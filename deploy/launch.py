@@ -9,6 +9,7 @@ for one that does not exit in time.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import logging
@@ -60,7 +61,8 @@ def reap(process: multiprocessing.Process, seconds: float) -> None:
     process.join(seconds)
     if process.is_alive():
         LOG.warning(f"launch: {process.name} still runs after {seconds:.0f} s; its threads' stacks follow; stopping it")
-        os.kill(process.pid, STACKS_SIGNAL)
+        with contextlib.suppress(ProcessLookupError):  # it may have exited since
+            os.kill(process.pid, STACKS_SIGNAL)
         process.join(STACKS_SECONDS)
         process.terminate()
         process.join(5)
