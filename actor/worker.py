@@ -34,7 +34,7 @@ from common.env.vector import VectorNavigationEnv
 from common.logs import configure_logging, one_line, reason, shown
 from common.scenes.format import Scene, load_scene, scene_paths
 from common.signals import print_stacks_on_signal, stop_on_sigterm_and_sigint
-from common.training.config import GRADIENTS, ROLLOUTS, ActorSpec
+from common.training.config import GRADIENTS, ROLLOUTS, ActorSpec, deal_tasks
 from common.training.hindsight import hindsight_goals
 from common.training.rollout import RolloutCollector, compute_update
 from common.training.state import build_agent, pick_device
@@ -254,8 +254,8 @@ class Actor:
         self.mode = self.mode or config.mode
         self.envs = self.envs or config.actor_envs
         self.scenes = self.locate_scenes(welcome.scenes)
-        first = welcome.actor_index * self.envs
-        mine = [welcome.tasks[(first + k) % len(welcome.tasks)] for k in range(self.envs)]
+        first = welcome.actor_index * self.envs  # its first task's place in the run's, which seeds its envs
+        mine = deal_tasks(list(welcome.tasks), welcome.actor_index, self.envs)
         self.device = pick_device(config.device)
         self.net, tables = build_agent(config, self.scenes, self.device)
         self.model = ModelSpec(self.net)

@@ -81,7 +81,14 @@ from zenoh.handlers import RingChannel  # noqa: E402
 from common.addresses import free_endpoint  # noqa: E402
 from common.env.vector import VectorNavigationEnv  # noqa: E402
 from common.scenes.format import load_scene  # noqa: E402
-from common.training.config import ACTOR_MODES, GRADIENTS, ROLLOUTS, load_config, parse_overrides  # noqa: E402
+from common.training.config import (  # noqa: E402
+    ACTOR_MODES,
+    GRADIENTS,
+    ROLLOUTS,
+    deal_tasks,
+    load_config,
+    parse_overrides,
+)
 from common.training.precision import WIRE_DTYPES  # noqa: E402
 from common.training.rollout import RolloutCollector, compute_update  # noqa: E402
 from common.training.state import build_agent  # noqa: E402
@@ -165,8 +172,7 @@ def build_update(
     net, tables = build_agent(config, scenes, device)
     weights = decode_weights(weights_payload, keys.run, ModelSpec(net))  # fully checked, as an actor does
     net.load_state_dict(weights.state)
-    first = welcome.actor_index * envs  # the actor's share of the tasks, as actor/worker.py picks it
-    tasks = [welcome.tasks[(first + k) % len(welcome.tasks)] for k in range(envs)]
+    tasks = deal_tasks(list(welcome.tasks), welcome.actor_index, envs)  # the actor's share, as actor/worker.py's
     env = VectorNavigationEnv(
         scenes,
         tasks,

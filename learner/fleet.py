@@ -24,6 +24,7 @@ from collections.abc import Iterable
 import numpy as np
 
 from common.logs import shown
+from common.training.config import deal_tasks
 from common.wire.keys import NAME
 from common.wire.messages import Gradient, Hello, ProtocolError, RolloutMessage, Stats
 
@@ -314,13 +315,12 @@ class Fleet:
         with self.lock:
             return sum(r.alive for r in self.actors.values())
 
-    def goals_without_envs(self, tasks: list) -> tuple[int, int, int]:
+    def goals_without_envs(self, tasks: list[tuple[int, int]]) -> tuple[int, int, int]:
         """How many of the run's goals (`tasks`, as the welcome lists them) no live actor's env steps, as
-        actors deal them (actor i's envs take the tasks from i x envs on, wrapping); with the live actors and
-        their envs in all."""
+        actors deal them (`deal_tasks`); with the live actors and their envs in all."""
         with self.lock:
             live = [(r.index, r.envs) for r in self.actors.values() if r.alive]
-        dealt = {tasks[(index * envs + k) % len(tasks)] for index, envs in live for k in range(min(envs, len(tasks)))}
+        dealt = {task for index, envs in live for task in deal_tasks(tasks, index, envs)}
         return len(set(tasks)) - len(dealt), len(live), sum(envs for _, envs in live)
 
     def policy_lag(self) -> dict[str, float | None]:

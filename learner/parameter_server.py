@@ -653,11 +653,7 @@ class ParameterServer(TrainingState):
                 f"{self.incarnation}"
             )
             start_frames, start = self.frames, time.perf_counter()
-            try:
-                self.monitor(start)
-            except KeyboardInterrupt:
-                self.log.info("learner: interrupted: saving a checkpoint")
-                self.end("interrupted")
+            self.monitor(start)  # until stop: SIGTERM and Ctrl-C set it (run_learner), never raise here
             self.stop.set()
             for t in threads:
                 t.join(timeout=30)

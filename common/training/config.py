@@ -340,6 +340,12 @@ def parse_goals(text: str, scenes: list[Scene]) -> list[tuple[int, int]]:
     return tasks
 
 
+def deal_tasks(tasks: list[tuple[int, int]], index: int, count: int) -> list[tuple[int, int]]:
+    """The `count` tasks of dealer `index` (a worker, or an actor's envs) when each dealer takes `count` of the
+    run's tasks in turn: from task index x count on, wrapping around."""
+    return [tasks[(index * count + k) % len(tasks)] for k in range(count)]
+
+
 def training_tasks(
     goals: str | None, scenes: list[Scene], goal_split: str = THESIS, goals_per_scene: int = 0
 ) -> list[tuple[int, int]]:

@@ -17,6 +17,7 @@ import torch
 from common.dashboard.trace import EnvTracer
 from common.env.vector import VectorNavigationEnv
 from common.logs import reason
+from common.training.config import deal_tasks
 from common.training.rollout import RolloutCollector
 from common.training.state import TrainingState
 
@@ -40,11 +41,9 @@ class HogwildTrainer(TrainingState):
         turn, so that every task has an env even when one worker has fewer envs than there are tasks."""
         cfg, envs = self.config, self.config.envs_per_worker  # the config holds it at 1 or more
         if cfg.tasks_per_worker:
-            mine = [
-                self.tasks[(index * cfg.tasks_per_worker + k) % len(self.tasks)] for k in range(cfg.tasks_per_worker)
-            ]
+            mine = deal_tasks(self.tasks, index, cfg.tasks_per_worker)
             return [mine[k % len(mine)] for k in range(envs)]
-        return [self.tasks[(index * envs + k) % len(self.tasks)] for k in range(envs)]
+        return deal_tasks(self.tasks, index, envs)
 
     def warn_of_goals_without_envs(self) -> None:
         """One warning line when some of the run's goals get no env, since they are never trained on."""
