@@ -70,6 +70,9 @@ MAX_WAIT_FOR_WEIGHTS_SECONDS = 2.0
 MAX_UPDATES_PER_SECOND = 10_000
 IGNORED_LOGGED = 5  # of each kind; then every 1000th
 BACKOFF_SECONDS = (0.2, 0.5, 1.0, 2.0, 5.0)
+# failed handshakes in a row, each on a port that accepts TCP, before the actor names a cause: a learner
+# still starting up on a busy machine has failed the first
+HANDSHAKE_TRIES_BEFORE_A_CAUSE = 3
 LOG = logging.getLogger("usfnav.actor")
 T = TypeVar("T")
 
@@ -125,6 +128,7 @@ class Actor:
 
     def open_session(self) -> zenoh.Session:
         listening: list[str] = []  # endpoints whose port accepts TCP, though Zenoh's handshake failed there
+        refused = [0]  # tries in a row that failed so on a port that accepts TCP
 
         def attempt() -> zenoh.Session | None:
             try:
@@ -132,13 +136,17 @@ class Actor:
             except zenoh.ZError:
                 ports = {e: endpoint_port(e) for e in self.spec.connect}
                 listening[:] = [e for e, port in ports.items() if port and reachable(endpoint_host(e), port)]
+                refused[0] = refused[0] + 1 if listening else 0
                 return None
 
         def waiting_for() -> str:
             # Zenoh says "Timeout" alike for a refused certificate and for nobody there: a port that accepts
-            # TCP tells the two apart
+            # TCP tells the two apart. A learner still starting up (loading its scenes on a busy machine)
+            # may accept TCP and complete no handshake within a try, so only failures that persist get a cause.
             if not listening:
                 return f"no learner at {', '.join(self.spec.connect)}"
+            if refused[0] < HANDSHAKE_TRIES_BEFORE_A_CAUSE:
+                return f"{', '.join(listening)} accepts connections; waiting for its Zenoh handshake"
             why = (
                 "the learner refused this actor's certificate (one its CA did not sign?), or the learner's own "
                 "does not name the host dialled (usfnav secure init --learner-host), or it does not speak TLS"

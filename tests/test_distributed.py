@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import os
 import signal
+import socket
 
 import pytest
 import torch
@@ -326,9 +327,38 @@ def test_actor_waits_for_a_learner_that_is_not_there_yet(tiny_dir, tmp_path, pro
         and "the learner ended the run" in output(actor)
         and "observations by value" in output(actor)
     )
+    # a learner that came up while the actor was dialling is no reason to suspect a secure one
+    assert "handshake failed" not in output(actor), output(actor)
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert summary["frames"] >= 3000 and summary["rejected"] == {}
     assert summary["bytes_per_frame"] > 4 * 2304  # feature vectors, not ids, crossed the wire
+
+
+def test_an_actor_names_a_cause_only_once_handshakes_keep_failing_on_a_port_that_accepts_tcp(processes):
+    """Something that accepts TCP but speaks no Zenoh there (as a tls/-only learner is to a tcp/ actor): the
+    first report only waits for the handshake, which a learner still starting up may not complete, and later
+    ones say why it usually fails."""
+    with socket.create_server(("127.0.0.1", 0)) as listener:
+        listener.settimeout(0.1)
+        held: list[socket.socket] = []
+        actor = processes.start("a0", "actor", "--connect", f"tcp/127.0.0.1:{listener.getsockname()[1]}")
+
+        def accept_and_report(*texts: str) -> bool:
+            try:
+                held.append(listener.accept()[0])  # held open, as a peer that never answers the handshake
+            except TimeoutError:
+                pass
+            return any(text in output(actor) for text in texts)
+
+        try:
+            wait_for(lambda: accept_and_report("waiting for its Zenoh handshake", "handshake failed"), 20, "a report")
+            assert "accepts connections; waiting for its Zenoh handshake" in output(actor), output(actor)
+            assert "handshake failed" not in output(actor), output(actor)
+            wait_for(lambda: accept_and_report("a secure learner speaks tls/ only"), 30, "the cause, later")
+        finally:
+            for connection in held:
+                connection.close()
+    assert "no learner at" not in output(actor)
 
 
 def test_bad_command_lines_fail_with_one_line(tiny_dir, tmp_path):
