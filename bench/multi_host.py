@@ -23,7 +23,8 @@ Per (link speed, relay, hosts) it prints one markdown row, measured over `--seco
 offered and absorbed frames/s (what the learner applied), absorbed over hosts x host fps, learner ingress and
 egress bytes per applied frame read from its card's counters (/sys/class/net, not from usfnav's own), the
 card's ingress and egress in Gbit/s, policy lag, drops and rejections, the learner's CPU and the hosts' (their
-relays and synthetic actors together), in cores.
+relays and synthetic actors together), in cores. A point that fails (a helper that never registers on an
+overloaded machine) is a row that says why, and the sweep goes on with the next point.
 
 It needs root (network namespaces and tc); it is a bench, not a test, because on one machine every host,
 the learner and the kernel's packet work share the same cores: the learner CPU column says when that, not
@@ -257,7 +258,12 @@ def inside_main(job: dict) -> None:
                 folder.mkdir(parents=True, exist_ok=True)
             else:
                 folder = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="multi-host-")))
-            result = measure_point(job, mode, hosts, relay, folder)
+            try:
+                result = measure_point(job, mode, hosts, relay, folder)
+            except Exception as exc:  # one point's failure (a helper that timed out under overload) ends no other
+                print(f"  {name}: failed: {exc}", file=sys.stderr, flush=True)
+                result = {"mode": mode, "link_gbit": job["gbit"], "relay": relay, "hosts": hosts}
+                result["failed"] = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         print(json.dumps(result), flush=True)
         print(f"  {row(result)}", file=sys.stderr, flush=True)
 
@@ -271,9 +277,11 @@ HEADER = (
 
 
 def row(r: dict) -> str:
+    point = f"| {r['mode']} | {r['link_gbit']:g} Gbit/s | {'yes' if r['relay'] else 'no'} | {r['hosts']} "
+    if "failed" in r:
+        return point + f"| failed: {r['failed'].replace('|', '/')} " + "| " * (HEADER.count("|") - 6) + "|"
     return (
-        f"| {r['mode']} | {r['link_gbit']:g} Gbit/s | {'yes' if r['relay'] else 'no'} | {r['hosts']} "
-        f"| {r['actors']} ({r['sessions']}) "
+        point + f"| {r['actors']} ({r['sessions']}) "
         f"| {r['offered']:,.0f} | {r['frames_per_second']:,.0f} | {r['frames_per_second'] / r['offered']:.2f} "
         f"| {r['ingress_per_frame']:,.0f} | {r['egress_per_frame']:,.0f} "
         f"| {r['ingress_gbit']:.2f} / {r['egress_gbit']:.2f} | {lag_cell(r['lag'])} | {r['dropped']:,} "
@@ -402,9 +410,8 @@ def main() -> int:
                 }
                 inside = measure_inside(net, job)
                 results += [json.loads(line) for line in inside.stdout.splitlines() if line.startswith("{")]
-                if inside.returncode != 0:
+                if inside.returncode != 0:  # its points measured so far are kept; the next speed is measured
                     print(f"the measurement at {gbit:g} Gbit/s failed (exit {inside.returncode}); see above")
-                    break
     except NamespacesUnavailable as exc:
         sys.exit(f"multi_host.py needs root to make network namespaces and rate limits: {exc}")
     except KeyboardInterrupt:
@@ -416,9 +423,12 @@ def main() -> int:
         print(row(r))
     if results:
         print()
-        for mode, r in {r["mode"]: r for r in results}.items():
+        measured = [r for r in results if "failed" not in r]
+        for mode, r in {r["mode"]: r for r in measured}.items():
             print(f"- one {mode} update: {r['frames_per_update']} frames, {r['bytes_per_update']:,} bytes on the wire")
-        print("- load average (1 min) at each point's end: " + ", ".join(f"{r['load_average']:.1f}" for r in results))
+        if measured:
+            ends = ", ".join(f"{r['load_average']:.1f}" for r in measured)
+            print(f"- load average (1 min) at each measured point's end: {ends}")
     print(f"\n{len(results)} points in {time.monotonic() - began:.0f} s")
     return 0
 
