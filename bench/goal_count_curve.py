@@ -4,13 +4,13 @@
         --frames 600000 [--set KEY=VALUE ...] [--jobs 2] [--episodes 10] [--goals-per-scene 0] [--out DIR]
 
 For each count and seed: `usfnav train` under the held-out goal split with `training_goals_per_scene` =
-count, for the same frame budget at every count (so that the curve compares goals, not training time), then
-`usfnav eval zero-shot --split heldout` of its checkpoint, with the random walk on the same episodes. The
-held-out goals are the same at every count, so every point is measured on the same unseen goals. Runs go to
-OUT/goals<count>/seed<S>, `--jobs` of them side by side on one thread each (keep jobs at or below the number
-of cores, and say so beside the figures). A finished run or evaluation is kept, so a stopped curve picks up
-where it left off. At the end it prints a markdown table: per count and scene, held-out success and SPL,
-mean ± sd over the seeds, beside the random walk's.
+count ("all": each scene's whole training split), for the same frame budget at every count (so that the curve
+compares goals, not training time), then `usfnav eval zero-shot --split heldout` of its checkpoint, with the
+random walk on the same episodes. The held-out goals are the same at every count, so every point is measured
+on the same unseen goals. Runs go to OUT/goals<count>/seed<S>, `--jobs` of them side by side on one thread
+each (keep jobs at or below the number of cores, and say so beside the figures). A finished run or evaluation
+is kept, so a stopped curve picks up where it left off. At the end it prints a markdown table: per count and
+scene, held-out success and SPL, mean ± sd over the seeds, beside the random walk's.
 """
 
 from __future__ import annotations
@@ -27,12 +27,13 @@ sys.path[:0] = [str(Path(__file__).resolve().parent), str(Path(__file__).resolve
 
 from learning_study import run_on_one_thread  # noqa: E402
 
+from common.env.goal_split import WHOLE_SPLIT  # noqa: E402
 from common.evaluation.report import mean_and_sd  # noqa: E402
 
 USFNAV = [sys.executable, "-m", "deploy.cli"]
 
 
-def one_point(args: argparse.Namespace, count: int, seed: int) -> dict:
+def one_point(args: argparse.Namespace, count: str, seed: int) -> dict:
     """The zero-shot summary of one (count, seed): trained and evaluated unless already done."""
     folder = Path(args.out) / f"goals{count}" / f"seed{seed}"
     run, evaluation = folder / "run", folder / "zero-shot"
@@ -59,7 +60,7 @@ def one_point(args: argparse.Namespace, count: int, seed: int) -> dict:
     return summary
 
 
-def curve_table(summaries: dict[int, list[dict]]) -> str:
+def curve_table(summaries: dict[str, list[dict]]) -> str:
     """Per count and scene: held-out success and SPL, mean ± sd over seeds, agent then random walk."""
     first = next(iter(summaries.values()))[0]
     scenes = [key for key in first["random_walk"] if key != "overall"] + ["overall"]
@@ -80,7 +81,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--scenes", required=True, help="folder of scene dumps")
     parser.add_argument("--agent", default="usf")
-    parser.add_argument("--counts", default="5,12,24", help="training goals per scene, comma-separated")
+    parser.add_argument(
+        "--counts", default="5,12,24", help='training goals per scene, comma-separated ("all": the whole split)'
+    )
     parser.add_argument("--seeds", default="0,1,2", help="comma-separated training seeds")
     parser.add_argument("--frames", type=int, default=600_000, help="training frames at every count")
     parser.add_argument("--episodes", type=int, default=10, help="zero-shot starts per goal")
@@ -89,7 +92,9 @@ def main() -> None:
     parser.add_argument("--set", action="append", default=[], help="KEY=VALUE for every run")
     parser.add_argument("--out", default="runs/goal-count-curve")
     args = parser.parse_args()
-    counts = [int(c) for c in args.counts.split(",")]
+    counts = args.counts.split(",")
+    if not all(c.isdigit() or c == WHOLE_SPLIT for c in counts):
+        parser.error(f'--counts: numbers of goals or "{WHOLE_SPLIT}", comma-separated, not {args.counts!r}')
     seeds = [int(s) for s in args.seeds.split(",")]
     points = [(count, seed) for count in counts for seed in seeds]
     with ThreadPoolExecutor(max_workers=args.jobs) as pool:

@@ -77,6 +77,7 @@ def value(key: str) -> st.SearchStrategy:
             values = st.floats(low, high, exclude_min=">" in bounds, exclude_max="<" in bounds)
         if key == "target_ratio":
             values = st.one_of(st.just(0.0), st.floats(1.0, 100.0))
+    values = st.one_of(values, st.sampled_from(rule.also)) if rule.also else values
     return st.one_of(st.none(), values) if rule.optional else values
 
 

@@ -363,25 +363,28 @@ def test_a_run_keeping_the_split_refuses_a_heldout_goal_in_one_line(tiny_dir, ti
 
 def test_more_training_goals_come_from_the_training_split_and_are_the_goals_trained_on(tiny_dir, tiny_path, tmp_path):
     """training_goals_per_scene = N: a run trains on N goals of each scene's training split, its stored goals
-    among them and never a held-out one, checked on the goals its episodes were sent to."""
+    among them and never a held-out one, checked on the goals its episodes were sent to; "all", on all of them."""
     scene = load_scene(tiny_path)
     split = training_split(scene)
     drawn = {count: training_goals(scene, count) for count in (3, 5, 12, len(split))}
     assert drawn[3] == list(scene.training_goals[:3]) and drawn[5] == list(scene.training_goals)
     assert set(drawn[len(split)]) == split and len(set(drawn[12])) == 12
     assert all(drawn[a] == drawn[b][:a] for a, b in zip(drawn, list(drawn)[1:]))  # a larger count keeps the goals
-    out = tmp_path / "run"
-    done = usfnav(
-        "train", "--agent", "usf", "--scenes", str(tiny_dir), "--frames", "1200", "--out", str(out),
-        "--set", "goal_split=heldout", "--set", "training_goals_per_scene=12", "--set", "envs_per_worker=24",
-        "--set", "dashboard=false",
-    )  # fmt: skip
-    assert done.returncode == 0, done.stderr
-    episodes = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
-    trained = {e["goal"] for e in episodes if e["kind"] == "episode"}
-    assert trained <= set(drawn[12]) and trained - set(scene.training_goals)  # drawn goals were sent episodes
-    assert not trained & heldout_goals(scene)
-    assert [tuple(task) for task in load_checkpoint(out / "checkpoint.pt")["tasks"]] == [(0, g) for g in drawn[12]]
+    assert training_goals(scene, "all") == drawn[len(split)]
+    for count in ("12", "all"):
+        out = tmp_path / f"run-{count}"
+        done = usfnav(
+            "train", "--agent", "usf", "--scenes", str(tiny_dir), "--frames", "1200", "--out", str(out),
+            "--set", "goal_split=heldout", "--set", f"training_goals_per_scene={count}",
+            "--set", "envs_per_worker=24", "--set", "dashboard=false",
+        )  # fmt: skip
+        assert done.returncode == 0, done.stderr
+        goals = drawn[len(split) if count == "all" else int(count)]
+        episodes = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+        trained = {e["goal"] for e in episodes if e["kind"] == "episode"}
+        assert trained <= set(goals) and trained - set(scene.training_goals)  # drawn goals were sent episodes
+        assert not trained & heldout_goals(scene)
+        assert [tuple(task) for task in load_checkpoint(out / "checkpoint.pt")["tasks"]] == [(0, g) for g in goals]
 
 
 HELDOUT_SET = ("--set", "goal_split=heldout")
@@ -391,6 +394,7 @@ HELDOUT_SET = ("--set", "goal_split=heldout")
     ("arguments", "refusal"),
     [
         (("--set", "training_goals_per_scene=5"), 'training_goals_per_scene = 5 needs goal_split = "heldout"'),
+        (("--set", "training_goals_per_scene=all"), 'training_goals_per_scene = all needs goal_split = "heldout"'),
         ((*HELDOUT_SET, "--set", "training_goals_per_scene=999"), "goals in the training split of the held-out"),
         ((*HELDOUT_SET, "--set", "training_goals_per_scene=5", "--goals", "tiny_living_room:0"), "both choose"),
     ],

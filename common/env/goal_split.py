@@ -18,6 +18,7 @@ from common.scenes.format import Scene
 THESIS, HELDOUT = GOAL_SPLITS = ("thesis", "heldout")
 SPLIT_SEED = 0  # the held-out split's seed: changing it names another split
 TRAINING_DRAW_SEED = 1  # the order in which training_goals_per_scene draws from the training split
+WHOLE_SPLIT = "all"  # training_goals_per_scene's value for every goal of each scene's training split
 
 
 def goal_states(scene: Scene) -> list[int]:
@@ -41,14 +42,18 @@ def training_split(scene: Scene, seed: int = SPLIT_SEED) -> set[int]:
     return set(goal_states(scene)) - heldout_goals(scene, seed)
 
 
-def training_goals(scene: Scene, count: int, seed: int = SPLIT_SEED) -> list[int]:
-    """`count` goals of the scene's training split: its stored training goals first, then a seeded draw from
-    the rest of the split, the same on every machine. Each larger count keeps the goals of the smaller ones."""
+def training_goals(scene: Scene, count: int | str, seed: int = SPLIT_SEED) -> list[int]:
+    """`count` goals of the scene's training split (WHOLE_SPLIT: all of them): its stored training goals first,
+    then a seeded draw from the rest of the split, the same on every machine. Each larger count keeps the goals
+    of the smaller ones."""
     split = training_split(scene, seed)
+    if count == WHOLE_SPLIT:
+        count = len(split)
     if count > len(split):
         raise ValueError(
             f"training_goals_per_scene = {count}: scene {scene.name} has {len(split)} goals in the training "
-            f"split of the held-out goal split; ask for at most {len(split)}"
+            f'split of the held-out goal split; ask for at most {len(split)}, or for "{WHOLE_SPLIT}" of each '
+            "scene's split"
         )
     stored = list(dict.fromkeys(scene.training_goals))
     rest = sorted(split - set(stored), key=lambda g: _rank(scene, g, TRAINING_DRAW_SEED))

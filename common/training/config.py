@@ -24,7 +24,7 @@ from pydantic import AfterValidator, BeforeValidator, Field
 from common.addresses import DEFAULT_ENDPOINT, check_endpoint
 from common.agents.losses import LossWeights
 from common.agents.registry import AGENTS, AgentSpec, agent_spec
-from common.env.goal_split import GOAL_SPLITS, HELDOUT, THESIS, refuse_heldout_tasks, training_goals
+from common.env.goal_split import GOAL_SPLITS, HELDOUT, THESIS, WHOLE_SPLIT, refuse_heldout_tasks, training_goals
 from common.logs import shown
 from common.run_folder import RunFolder
 from common.scenes.format import Scene
@@ -97,10 +97,10 @@ class TrainConfig:
     # relabelling, common/training/hindsight.py); needs goal_split = "heldout", whose training half they come from
     goal_relabelling: bool = False
     # opt-in, not in the thesis: 0 trains on the goals the scene files store (five per scene in the thesis);
-    # N trains on N goals per scene, those and a seeded draw from the held-out split's training half, so that
-    # the goal encoder has more goals to generalise from; needs goal_split = "heldout" (docs/evaluation.md,
-    # "More training goals")
-    training_goals_per_scene: AtLeastZero = 0
+    # N trains on N goals per scene, those and a seeded draw from the held-out split's training half, and "all"
+    # on the whole of each scene's half, so that the goal encoder has more goals to generalise from; needs
+    # goal_split = "heldout" (docs/evaluation.md, "More training goals")
+    training_goals_per_scene: AtLeastZero | Literal[WHOLE_SPLIT] = 0
     # not in the thesis: episodes start near their goals first, the radius growing as the agent copes; without
     # it no agent learned the thesis preset's far goals within the hour (docs/agents.md, "A reverse
     # curriculum of starts"); reference.toml turns it off
@@ -214,6 +214,7 @@ class KeyRule:
 
     kind: type  # bool, int, float or str
     choices: tuple[str, ...] = ()
+    also: tuple[str, ...] = ()  # words a number key accepts besides its numbers ("all")
     bounds: tuple[tuple[str, float], ...] = ()  # (">", 0), ("<=", 1), ...
     pattern: str | None = None
     words: str | None = None  # the pattern said for people
@@ -223,8 +224,13 @@ class KeyRule:
 def key_rule(key: str) -> KeyRule:
     info = TrainConfig.__pydantic_fields__[key]
     kind, optional, metadata = info.annotation, False, list(info.metadata)
+    also: tuple[str, ...] = ()
     if typing.get_origin(kind) in (typing.Union, types.UnionType):
-        kind, optional = next(a for a in typing.get_args(kind) if a is not type(None)), True
+        alternatives = typing.get_args(kind)
+        optional = type(None) in alternatives
+        words = [a for a in alternatives if typing.get_origin(a) is Literal]
+        also = tuple(word for literal in words for word in typing.get_args(literal))
+        kind = next(a for a in alternatives if a is not type(None) and a not in words)
     if typing.get_origin(kind) is Annotated:  # an optional key keeps its bounds inside its own Annotated
         kind, *inner = typing.get_args(kind)
         metadata += [m for i in inner for m in getattr(i, "metadata", [i])]
@@ -236,7 +242,7 @@ def key_rule(key: str) -> KeyRule:
         if isinstance(m, rule)
     )
     pattern = next((m.pattern for m in metadata if getattr(m, "pattern", None)), None)
-    return KeyRule(str if choices else kind, choices, bounds, pattern, info.description, optional)
+    return KeyRule(str if choices else kind, choices, also, bounds, pattern, info.description, optional)
 
 
 def allowed(key: str) -> str:
@@ -246,6 +252,7 @@ def allowed(key: str) -> str:
     return (
         ("one of " + ", ".join(rule.choices) if rule.choices else kinds[rule.kind])
         + (" " + " and ".join(f"{symbol} {value:g}" for symbol, value in rule.bounds) if rule.bounds else "")
+        + "".join(f', or "{word}"' for word in rule.also)
         + (f": {rule.words}" if rule.words else f" matching {rule.pattern}" if rule.pattern else "")
         + (" (leave it out for the agent's default)" if rule.optional else "")
     )
@@ -347,9 +354,10 @@ def deal_tasks(tasks: list[tuple[int, int]], index: int, count: int) -> list[tup
 
 
 def training_tasks(
-    goals: str | None, scenes: list[Scene], goal_split: str = THESIS, goals_per_scene: int = 0
+    goals: str | None, scenes: list[Scene], goal_split: str = THESIS, goals_per_scene: int | str = 0
 ) -> list[tuple[int, int]]:
-    """--goals when given, else `goals_per_scene` goals of each scene's training split when that is set, else
+    """--goals when given, else `goals_per_scene` goals of each scene's training split when that is set ("all":
+    the whole split), else
     every training goal the scene files store; under the "heldout" goal split, never a held-out evaluation
     goal."""
     if goals and goals_per_scene:
