@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import csv
 import json
+import tomllib
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -26,6 +28,8 @@ from common.scenes.format import load_scene
 from common.training.checkpoint import load_checkpoint
 from common.training.config import training_tasks
 from tests.service import usfnav
+
+GENERALISE = Path(__file__).resolve().parent.parent / "deploy" / "configs" / "generalise.toml"
 
 # one trained checkpoint (the module's fixture) serves every test
 pytestmark = pytest.mark.xdist_group("evaluation")
@@ -371,12 +375,13 @@ def test_more_training_goals_come_from_the_training_split_and_are_the_goals_trai
     assert set(drawn[len(split)]) == split and len(set(drawn[12])) == 12
     assert all(drawn[a] == drawn[b][:a] for a, b in zip(drawn, list(drawn)[1:]))  # a larger count keeps the goals
     assert training_goals(scene, "all") == drawn[len(split)]
-    for count in ("12", "all"):
+    # "all" as deploy/configs/generalise.toml sets it, with the split and relabelling beside it
+    for count, options in (("12", ("--set", "goal_split=heldout", "--set", "training_goals_per_scene=12")),
+                           ("all", ("--config", str(GENERALISE)))):  # fmt: skip
         out = tmp_path / f"run-{count}"
         done = usfnav(
             "train", "--agent", "usf", "--scenes", str(tiny_dir), "--frames", "1200", "--out", str(out),
-            "--set", "goal_split=heldout", "--set", f"training_goals_per_scene={count}",
-            "--set", "envs_per_worker=24", "--set", "dashboard=false",
+            *options, "--set", "envs_per_worker=24", "--set", "dashboard=false",
         )  # fmt: skip
         assert done.returncode == 0, done.stderr
         goals = drawn[len(split) if count == "all" else int(count)]
@@ -384,7 +389,9 @@ def test_more_training_goals_come_from_the_training_split_and_are_the_goals_trai
         trained = {e["goal"] for e in episodes if e["kind"] == "episode"}
         assert trained <= set(goals) and trained - set(scene.training_goals)  # drawn goals were sent episodes
         assert not trained & heldout_goals(scene)
-        assert [tuple(task) for task in load_checkpoint(out / "checkpoint.pt")["tasks"]] == [(0, g) for g in goals]
+        saved = load_checkpoint(out / "checkpoint.pt")
+        assert [tuple(task) for task in saved["tasks"]] == [(0, g) for g in goals]
+        assert tomllib.loads((out / "config.toml").read_text())["goal_relabelling"] == (count == "all")
 
 
 HELDOUT_SET = ("--set", "goal_split=heldout")
