@@ -26,7 +26,7 @@ from common.evaluation.finetune import DISTANCES, pick_new_goal
 from common.evaluation.zero_shot import episode_plan, expert_policy, random_policy, run_episodes, summarise
 from common.scenes.format import load_scene
 from common.training.checkpoint import load_checkpoint
-from common.training.config import training_tasks
+from common.training.config import deal_tasks, training_tasks
 from tests.service import usfnav
 
 GENERALISE = Path(__file__).resolve().parent.parent / "deploy" / "configs" / "generalise.toml"
@@ -392,6 +392,19 @@ def test_more_training_goals_come_from_the_training_split_and_are_the_goals_trai
         saved = load_checkpoint(out / "checkpoint.pt")
         assert [tuple(task) for task in saved["tasks"]] == [(0, g) for g in goals]
         assert tomllib.loads((out / "config.toml").read_text())["goal_relabelling"] == (count == "all")
+
+
+def test_more_goals_than_envs_are_dealt_across_every_scene(tiny_path):
+    """With more training goals than envs, the envs dealt the first goals train every scene, not the first
+    scenes alone (the thesis preset's 884 goals in 256 envs once left its kitchen and living room untrained)."""
+    scene = load_scene(tiny_path)
+    tasks = training_tasks(None, [scene, scene, scene], HELDOUT, "all")
+    assert sorted(tasks) == sorted((i, g) for i in range(3) for g in training_goals(scene, "all"))
+    for envs in (3, 16, 40):
+        dealt = deal_tasks(tasks, 0, envs)
+        counts = [sum(1 for i, _ in dealt if i == k) for k in range(3)]
+        assert max(counts) - min(counts) <= 1, counts
+    assert tasks[:15] == [(i, g) for g in scene.training_goals for i in range(3)]  # the stored goals come first
 
 
 HELDOUT_SET = ("--set", "goal_split=heldout")

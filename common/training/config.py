@@ -357,9 +357,8 @@ def training_tasks(
     goals: str | None, scenes: list[Scene], goal_split: str = THESIS, goals_per_scene: int | str = 0
 ) -> list[tuple[int, int]]:
     """--goals when given, else `goals_per_scene` goals of each scene's training split when that is set ("all":
-    the whole split), else
-    every training goal the scene files store; under the "heldout" goal split, never a held-out evaluation
-    goal."""
+    the whole split; the scenes taken in turn, goal by goal), else every training goal the scene files store;
+    under the "heldout" goal split, never a held-out evaluation goal."""
     if goals and goals_per_scene:
         raise ValueError(
             f"--goals and training_goals_per_scene = {goals_per_scene} both choose the training goals; use one"
@@ -367,7 +366,11 @@ def training_tasks(
     if goals:
         tasks = parse_goals(goals, scenes)
     elif goals_per_scene:
-        tasks = [(i, g) for i, s in enumerate(scenes) for g in training_goals(s, goals_per_scene)]
+        # the scenes in turn, goal by goal: where the envs are fewer than the goals, the goals dealt an env
+        # (deal_tasks, from the first on) then span every scene instead of filling the envs with the first scenes
+        per_scene = [training_goals(s, goals_per_scene) for s in scenes]
+        deepest = max(len(scene_goals) for scene_goals in per_scene)
+        tasks = [(i, g[k]) for k in range(deepest) for i, g in enumerate(per_scene) if k < len(g)]
     else:
         tasks = [(i, g) for i, s in enumerate(scenes) for g in s.training_goals]
     if not tasks:
