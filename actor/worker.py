@@ -128,15 +128,16 @@ class Actor:
 
     def open_session(self) -> zenoh.Session:
         listening: list[str] = []  # endpoints whose port accepts TCP, though Zenoh's handshake failed there
-        refused = [0]  # tries in a row that failed so on a port that accepts TCP
+        refused = 0  # tries in a row that failed so on a port that accepts TCP
 
         def attempt() -> zenoh.Session | None:
+            nonlocal refused
             try:
                 return zenoh.open(zenoh_config("client", connect=self.spec.connect, base=self.spec.zenoh_config))
             except zenoh.ZError:
                 ports = {e: endpoint_port(e) for e in self.spec.connect}
                 listening[:] = [e for e, port in ports.items() if port and reachable(endpoint_host(e), port)]
-                refused[0] = refused[0] + 1 if listening else 0
+                refused = refused + 1 if listening else 0
                 return None
 
         def waiting_for() -> str:
@@ -145,7 +146,7 @@ class Actor:
             # may accept TCP and complete no handshake within a try, so only failures that persist get a cause.
             if not listening:
                 return f"no learner at {', '.join(self.spec.connect)}"
-            if refused[0] < HANDSHAKE_TRIES_BEFORE_A_CAUSE:
+            if refused < HANDSHAKE_TRIES_BEFORE_A_CAUSE:
                 return f"{', '.join(listening)} accepts connections; waiting for its Zenoh handshake"
             why = (
                 "the learner refused this actor's certificate (one its CA did not sign?), or the learner's own "
