@@ -148,12 +148,18 @@ def test_behind_a_secure_relay_an_actor_may_do_only_what_it_may_at_the_learner(t
         )
         wait_for(lambda: spy.status().actors.get("a0", {}).get("frames", 0) > 0, 10, "a0 to act through the relay")
         assert hijacked == [] and overheard == []  # a0's hello reached the learner alone
-        for _ in range(3):
+        incarnation = spy.weights().incarnation
+        finished = pack("finished", run_name, incarnation=incarnation, version=1)
+
+        def spoof_until_the_learner_ends() -> bool:
             spy.put(spy.keys.weights, b"spoofed weights")
-            spy.put(spy.keys.control, pack("finished", run_name, incarnation=spy.weights().incarnation, version=1))
-        time.sleep(2)  # a finished that reached a0 would end it within a second, far before the run's 3,000 frames
-        assert actor.poll() is None, output(actor)[-2000:]
-        assert learner.wait(timeout=safety(20)) == 0, output(learner)[-3000:]  # 3,000 frames: about 15 s
+            spy.put(spy.keys.control, finished)
+            return learner.poll() is not None
+
+        # the spoofing starts while a0 acts and goes on to the run's end: a0 is the only actor, so a finished that
+        # reached it at any point would leave the learner short of its 3,000 frames, however fast the machine
+        wait_for(spoof_until_the_learner_ends, 20, "the learner to end its 3,000-frame run", interval=0.2)
+        assert learner.returncode == 0, output(learner)[-3000:]
         assert actor.wait(timeout=safety(2)) == 0, output(actor)[-2000:]
         assert overheard == [] and hijacked == []
     finally:
