@@ -447,7 +447,7 @@ def _add_zero_shot_options(parser: argparse.ArgumentParser) -> None:
         "--goals-per-scene",
         type=int,
         default=0,
-        help="evaluate a random sample of this many goal states per scene (0: all)",
+        help="evaluate a random sample of this many goal states per scene, and as many training goals at most (0: all)",
     )
     parser.add_argument("--episodes", type=int, default=10, help="random starts per goal")
     parser.add_argument("--max-steps", type=int, default=500, help="step cap; reaching the goal within it is a success")

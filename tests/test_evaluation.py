@@ -296,12 +296,13 @@ def test_report_runs_then_collects_several_checkpoints(checkpoint, tiny_dir, tmp
         and "(second-run)" in text
         and "![fine-tuning](finetune.png)" in text
     )
-    # a 4-goal sample still holds the 5 training goals, so both splits are reported
+    # a 4-goal sample holds 4 of the 5 training goals beside it (its sampled states may hold the fifth), so both
+    # training and unseen goals are reported
     training = [
         json.loads((out / label / "zero-shot" / "summary.json").read_text())["overall"]["training"]
         for label in (checkpoint.parent.name, "second-run")
     ]
-    assert all(t is not None and t["goals"] == 5 for t in training)
+    assert all(t is not None and 4 <= t["goals"] <= 5 for t in training)
     # the same weights twice: one agent row, over 2 checkpoints, with no spread; the random floor on the same episodes
     agent_row = next(line for line in text.splitlines() if line.startswith("| sfdp | 2 |"))
     assert agent_row.count("± 0.0") >= 4
@@ -392,6 +393,18 @@ def test_more_training_goals_come_from_the_training_split_and_are_the_goals_trai
         saved = load_checkpoint(out / "checkpoint.pt")
         assert [tuple(task) for task in saved["tasks"]] == [(0, g) for g in goals]
         assert tomllib.loads((out / "config.toml").read_text())["goal_relabelling"] == (count == "all")
+    # a sampled evaluation of the whole-split run samples its many training goals too, not only the unseen ones
+    sampled = tmp_path / "eval-all"
+    result = evaluate(
+        "zero-shot", out / "checkpoint.pt", tiny_dir, sampled, "--split", "heldout", "--goals-per-scene", "6",
+        "--episodes", "1", "--max-steps", "10",
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    with open(sampled / "goals.csv") as f:
+        evaluated = [(int(g["goal"]), g["training_goal"] == "1") for g in csv.DictReader(f)]
+    assert sum(training for _, training in evaluated) == 6 and {g for g, t in evaluated if t} <= split
+    unseen = {goal for goal, training in evaluated if not training}
+    assert len(unseen) == 6 and unseen <= heldout_goals(scene)
 
 
 def test_more_goals_than_envs_are_dealt_across_every_scene(tiny_path):
@@ -597,11 +610,21 @@ def test_report_on_the_heldout_split_names_it_per_table(checkpoint, tiny_dir, ti
     assert result.returncode == 0, result.stderr
     text = (out / "report.md").read_text()
     by_agent, by_checkpoint = text.split("## Zero-shot success by agent")[1].split("## Zero-shot success by checkpoint")
-    assert by_agent.count("held-out-goal split (seed 0)") == 2 and "heldout goal split" in by_checkpoint
+    assert by_agent.count("held-out-goal split (seed 0)") == 3 and "heldout goal split" in by_checkpoint
     held = len(heldout_goals(load_scene(tiny_path)))
-    for folder in (out / checkpoint.parent.name / "zero-shot", out / "random" / "zero-shot"):
-        summary = json.loads((folder / "summary.json").read_text())
+    agent, floor = (
+        json.loads((folder / "summary.json").read_text())
+        for folder in (out / checkpoint.parent.name / "zero-shot", out / "random" / "zero-shot")
+    )
+    for summary in (agent, floor):
         assert summary["split"] == "heldout" and summary["overall"]["unseen"]["goals"] == held
+    # unseen goals per scene: the agent's success and SPL beside the random policy's, and whether it beat both
+    mine, base = agent["tiny_living_room"]["unseen"], floor["tiny_living_room"]["unseen"]
+    row = f"| tiny_living_room | {100 * mine['success_rate']:.1f}% | {mine['spl']:.3f} | "
+    assert "| scene | sfdp success | sfdp SPL | random policy success | random policy SPL |" in by_agent
+    assert row + f"{100 * base['success_rate']:.1f}% | {base['spl']:.3f} |" in by_agent
+    above = mine["success_rate"] > base["success_rate"] and mine["spl"] > base["spl"]
+    assert f"- sfdp: {int(above)} of 1 checkpoints above the random policy" in by_agent
 
 
 def test_a_run_that_keeps_the_split_is_evaluated_on_it_without_a_warning(tiny_dir, tiny_path, tmp_path):

@@ -163,6 +163,41 @@ def scene_table(summaries: dict[str, dict], agents: dict[str, str]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def unseen_scene_table(summaries: dict[str, dict], agents: dict[str, str], floor: dict) -> str:
+    """Success and SPL on unseen goals, scenes as rows, each a mean +- standard deviation over the agent's
+    checkpoints beside the random policy's (`floor`) on the same episodes; below, per agent, how many of its
+    checkpoints beat the random policy on both in every scene."""
+    groups = _by_agent(summaries, agents)
+    scenes = [s for s in scene_figures(floor) if s != "overall"]
+
+    def figures(summary: dict, scene: str) -> tuple[float, float] | None:
+        unseen = summary[scene]["unseen"]
+        return None if unseen is None else (100 * unseen["success_rate"], unseen["spl"])
+
+    def cells(group: list[dict], scene: str) -> str:
+        values = [f for s in group if (f := figures(s, scene)) is not None]
+        return f"{mean_and_sd([v[0] for v in values], 1, '%')} | {mean_and_sd([v[1] for v in values], 3)}"
+
+    header = [f"{name} {figure}" for name in (*groups, RANDOM_LABEL) for figure in ("success", "SPL")]
+    lines = ["| scene | " + " | ".join(header) + " |", "|---|" + "---|" * len(header)]
+    for scene in (*scenes, "overall"):
+        lines.append(f"| {scene} | " + " | ".join(cells(group, scene) for group in (*groups.values(), [floor])) + " |")
+
+    def beats_floor(summary: dict) -> bool:
+        pairs = [(figures(summary, scene), figures(floor, scene)) for scene in scenes]
+        return all(
+            mine is not None and base is not None and mine[0] > base[0] and mine[1] > base[1] for mine, base in pairs
+        )
+
+    lines.append("")
+    for agent, group in groups.items():
+        lines.append(
+            f"- {agent}: {sum(beats_floor(s) for s in group)} of {len(group)} checkpoints above the random policy in "
+            f"both success and SPL in every scene"
+        )
+    return "\n".join(lines) + "\n"
+
+
 def finetune_table(rows: list[dict]) -> str:
     """Per agent and distance, mean +- standard deviation over trials: the episodes finished within the
     fine-tuning frames (more means shorter episodes) and their mean length over the shortest path."""
@@ -319,6 +354,9 @@ def report(
         f"Success on all goals per scene, laid out like the thesis's Tables 7.1 and 8.1; {split}:",
         "",
         scene_table(summaries_with_floor, agents_with_floor),
+        f"Unseen goals per scene, beside the random policy on the same episodes; {split}:",
+        "",
+        unseen_scene_table(summaries, agents, floor),
         "## Zero-shot success by checkpoint",
         "",
         f"Each on the {split}.",

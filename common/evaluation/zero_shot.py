@@ -340,15 +340,19 @@ def zero_shot_goals(
 ) -> list[tuple[int, int]]:
     """Every state of every scene (the thesis split) or its held-out evaluation goals (the held-out split),
     or a seeded sample of `goals_per_scene` of them per scene. The `keep` goals (the training goals) are
-    always held too, which a small sample would otherwise miss, so that training and unseen goals are both
-    reported."""
+    held too, which a small sample would otherwise miss, so that training and unseen goals are both
+    reported; where a scene has more of them than `goals_per_scene` (a run trained on a whole training
+    split), a seeded sample of that many."""
     rng = np.random.default_rng(seed)
     goals = []
     for index, scene in enumerate(scenes):
         states = np.array(sorted(heldout_goals(scene))) if split == HELDOUT else np.arange(scene.num_states)
         if goals_per_scene and goals_per_scene < len(states):
             states = rng.choice(states, goals_per_scene, replace=False)
-        goals += [(index, int(g)) for g in np.union1d(states, [g for s, g in keep if s == index])]
+        kept = np.array(sorted(g for s, g in keep if s == index), dtype=int)
+        if goals_per_scene and goals_per_scene < len(kept):
+            kept = rng.choice(kept, goals_per_scene, replace=False)
+        goals += [(index, int(g)) for g in np.union1d(states, kept)]
     return goals
 
 
