@@ -368,6 +368,7 @@ def cmd_report(args) -> int:
         [d.strip() for d in args.distances.split(",")],
         args.finetune_per_agent,
         args.jobs,
+        args.finetune_from_scratch,
     )
     print(f"wrote {path}")
     return 0
@@ -379,7 +380,10 @@ def cmd_eval_finetune(args) -> int:
 
     scenes = [load_scene(p) for p in scene_paths(args.scenes)]
     distances = [d.strip() for d in args.distances.split(",")]
-    path = finetune(args.checkpoint, scenes, args.frames, args.out, args.trials, distances, parse_overrides(args.set))
+    overrides = parse_overrides(args.set)
+    path = finetune(
+        args.checkpoint, scenes, args.frames, args.out, args.trials, distances, overrides, args.from_scratch
+    )
     plot = plot_curves(read_curves([path]), Path(args.out) / "finetune.png")
     print(f"wrote {path} and {plot}")
     return 0
@@ -820,8 +824,10 @@ def build_parser() -> argparse.ArgumentParser:
         description="For each of --trials fixed seeds (the same for every agent) and each distance, pick a new goal "
         "that many steps from a training goal (or any new goal for 'random'), fine-tune a copy of the "
         "checkpoint on it for --frames frames with the in-process trainer, and log episode length "
-        "against frames. Writes curves.csv and finetune.png (mean episode length against frames, one "
-        "standard deviation shaded, one panel per distance, like the thesis's Fig. 7.3).",
+        "against frames; each trial's log line says after how many frames its last 100 episodes came within "
+        "1.5x the shortest path. Writes curves.csv and finetune.png (mean episode length against frames, one "
+        "standard deviation shaded, one panel per distance, like the thesis's Fig. 7.3). --from-scratch runs the "
+        "same trials from a fresh initialisation of the checkpoint's config: the baseline transfer must beat.",
         func=cmd_eval_finetune,
     )
     tune.add_argument("--checkpoint", required=True, help="checkpoint.pt of a run")
@@ -830,6 +836,11 @@ def build_parser() -> argparse.ArgumentParser:
     tune.add_argument("--frames", type=int, default=200_000, help="fine-tuning frames per trial and distance")
     tune.add_argument("--trials", type=int, default=5, help="trials (fixed seeds)")
     tune.add_argument("--distances", default="1,2,4,random", help="comma-separated distances from the training goals")
+    tune.add_argument(
+        "--from-scratch",
+        action="store_true",
+        help="start each trial from a fresh initialisation of the checkpoint's config instead of its weights",
+    )
     tune.add_argument(
         "--set",
         action="append",
@@ -869,6 +880,12 @@ def build_parser() -> argparse.ArgumentParser:
         default=0,
         help="fine-tune only the first N checkpoints given of each agent (0: all); fine-tuning costs far more than "
         "zero-shot",
+    )
+    rep.add_argument(
+        "--finetune-from-scratch",
+        action="store_true",
+        help="also run each fine-tuned checkpoint's trials from a fresh initialisation of its config, the baseline "
+        "transfer must beat (twice the fine-tuning time)",
     )
     rep.add_argument(
         "--jobs",

@@ -11,6 +11,7 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import pytest
+import torch
 
 import common.env  # noqa: F401  (registers usfnav/Navigation-v0)
 from common.env.goal_split import (
@@ -22,7 +23,7 @@ from common.env.goal_split import (
     training_goals,
     training_split,
 )
-from common.evaluation.finetune import DISTANCES, pick_new_goal
+from common.evaluation.finetune import DISTANCES, frames_to_ratio, pick_new_goal
 from common.evaluation.zero_shot import episode_plan, expert_policy, random_policy, run_episodes, summarise
 from common.scenes.format import load_scene
 from common.training.checkpoint import load_checkpoint
@@ -252,8 +253,36 @@ def test_finetune_command_writes_curves_and_a_plot(checkpoint, tiny_dir, tmp_pat
     assert all(r["agent"] == "sfdp" for r in rows)
     with Image.open(out / "finetune.png") as image:
         assert image.width > 600
+    # --from-scratch: the same trial from a fresh model, labelled so; the fine-tuned copy stays near its source
+    scratch = tmp_path / "scratch"
+    fresh = evaluate(
+        "finetune", checkpoint, tiny_dir, scratch, "--frames", "300", "--trials", "1", "--distances", "1",
+        "--from-scratch", "--set", "envs_per_worker=4", "--set", "workers=1",
+    )  # fmt: skip
+    assert fresh.returncode == 0, fresh.stderr
+    with open(scratch / "curves.csv") as f:
+        assert {r["agent"] for r in csv.DictReader(f)} == {"sfdp from scratch"}
+
+    def parameters(path) -> torch.Tensor:
+        return torch.cat([t.flatten().float() for t in load_checkpoint(path)["model"].values()])
+
+    source = parameters(checkpoint)
+    tuned, started_afresh = (
+        (parameters(folder / "runs" / "trial0-d1" / "checkpoint.pt") - source).norm() for folder in (out, scratch)
+    )
+    assert started_afresh > 5 * tuned, (float(started_afresh), float(tuned))
     bad = evaluate("finetune", checkpoint, tiny_dir, out, "--distances", "3")
     assert bad.returncode == 2 and "--distances" in bad.stderr
+
+
+def test_frames_to_the_target_count_from_the_first_full_window_within_it():
+    """A goal 10 steps away: 120 episodes of 30 steps, then 90 of 12, one ending every 100 frames. The last 100
+    first average within 1.5x (15 steps) once 84 short ones are among them: 16 * 30 + 84 * 12 = 1,488 <= 1,500."""
+    episodes = [(30, 10, 100 * (i + 1)) for i in range(120)] + [(12, 10, 100 * (121 + i)) for i in range(90)]
+    short_needed = next(j for j in range(101) if (100 - j) * 30 + j * 12 <= 1500)
+    assert short_needed == 84 and frames_to_ratio(episodes) == 100 * (120 + short_needed)
+    assert frames_to_ratio(episodes[:150]) is None and frames_to_ratio(episodes[:99]) is None
+    assert frames_to_ratio([(10, 10, 5)] * 100) == 5 and frames_to_ratio(episodes, window=1) == 100 * 121
 
 
 def test_report_runs_then_collects_several_checkpoints(checkpoint, tiny_dir, tmp_path):
@@ -285,6 +314,7 @@ def test_report_runs_then_collects_several_checkpoints(checkpoint, tiny_dir, tmp
         "1",
         "--finetune-per-agent",
         "1",
+        "--finetune-from-scratch",
         "--jobs",
         "2",
     ]
@@ -316,13 +346,18 @@ def test_report_runs_then_collects_several_checkpoints(checkpoint, tiny_dir, tmp
     # the training table reads the summary.json beside a checkpoint; the copied one has none
     training = text.split("## Training")[1].split("## Zero-shot")[0]
     assert f"| {checkpoint.parent.name} | sfdp |" in training and "second-run" not in training
-    # --finetune-per-agent 1: only the first sfdp checkpoint is fine-tuned
+    # --finetune-per-agent 1: only the first sfdp checkpoint is fine-tuned, from it and from scratch
     assert (out / checkpoint.parent.name / "finetune" / "curves.csv").is_file() and not (
         out / "second-run" / "finetune"
     ).exists()
+    with open(out / checkpoint.parent.name / "finetune-scratch" / "curves.csv") as f:
+        assert {r["agent"] for r in csv.DictReader(f)} == {"sfdp from scratch"}
+    reached = text.split("Trials whose last 100 episodes came within 1.5x")[1]
+    assert "| sfdp | " in reached and "| sfdp from scratch | " in reached
+    assert "1 of 1: " in reached or "0 of 1 within 600 frames" in reached
     assert (out / "finetune.png").is_file() and (out / "zero_shot.png").is_file()
     again = usfnav(*args)
-    assert again.returncode == 0 and again.stdout.count("collecting the") == 3 and "protocol runs" not in again.stdout
+    assert again.returncode == 0 and again.stdout.count("collecting the") == 4 and "protocol runs" not in again.stdout
     assert (out / "report.md").read_text() == text
 
 

@@ -3,7 +3,9 @@ goals at shortest-path distance 1, 2 and 4 from its training goals, and to rando
 
 Each trial picks its new goals with a fixed seed, the same seeds for every agent, and fine-tunes a copy of
 the checkpoint (weights, optimiser statistics, beta) with the in-process trainer for a set number of
-frames, logging every episode's length against the frames trained so far.
+frames, logging every episode's length against the frames trained so far. The same trials from a freshly
+initialised model of the checkpoint's config are the baseline that transfer must beat: the frames each takes
+to reach 1.5x the shortest path (the training runs' target) compare the two.
 """
 
 from __future__ import annotations
@@ -20,10 +22,13 @@ from common.env.goal_split import HELDOUT, THESIS, heldout_goals
 from common.scenes.format import Scene
 from common.training.checkpoint import load_training_checkpoint
 from common.training.config import saved_config
+from common.training.episode_log import EPISODE_WINDOW
 from common.training.hogwild import HogwildTrainer
 
 DISTANCES = ("1", "2", "4", "random")
 TRIAL_SEEDS = (11, 23, 37, 41, 53)
+TARGET_RATIO = 1.5  # the training runs' target: the mean length of the last episodes over their shortest path
+FROM_SCRATCH = "from scratch"  # an agent's label, with this appended, for trials from a fresh initialisation
 LOG = logging.getLogger("usfnav.finetune")
 # a trial's own trainer says only what went wrong: its status lines would drown the trials' results
 TRIAL_LOG = logging.getLogger("usfnav.finetune.trial")
@@ -64,8 +69,10 @@ def finetune_trial(
     seed: int,
     out: Path,
     overrides: dict | None = None,
+    from_scratch: bool = False,
 ) -> list[tuple[int, int, int]]:
-    """Fine-tune from the checkpoint on one new goal; returns (frames so far, length, shortest) per episode."""
+    """Fine-tune from the checkpoint (or, `from_scratch`, from a fresh initialisation of its config) on one new
+    goal; returns (frames so far, length, shortest) per episode."""
     settings = {
         "frames": frames,
         "minutes": 0.0,
@@ -77,9 +84,10 @@ def finetune_trial(
         **(overrides or {}),
     }
     trainer = HogwildTrainer(saved_config(checkpoint["config"], settings), scenes, [task], out)
-    trainer.net.load_state_dict(checkpoint["model"])
-    trainer.optimizer.load_state_dict(checkpoint["optimizer"])
-    trainer.beta = checkpoint["beta"]
+    if not from_scratch:
+        trainer.net.load_state_dict(checkpoint["model"])
+        trainer.optimizer.load_state_dict(checkpoint["optimizer"])
+        trainer.beta = checkpoint["beta"]
     trainer.curve = []
     trainer.log = TRIAL_LOG
     trainer.run()
@@ -94,8 +102,10 @@ def finetune(
     trials: int = 5,
     distances: Sequence[str] = DISTANCES,
     overrides: dict | None = None,
+    from_scratch: bool = False,
 ) -> Path:
-    """Every (trial, distance) fine-tuning run; writes and returns curves.csv."""
+    """Every (trial, distance) fine-tuning run; writes and returns curves.csv. `from_scratch`: the same trials
+    from a fresh initialisation of the checkpoint's config, labelled "AGENT from scratch"."""
     checkpoint = load_training_checkpoint(checkpoint_path, scenes).state
     if trials > len(TRIAL_SEEDS):
         raise ValueError(f"--trials: at most {len(TRIAL_SEEDS)} (the fixed trial seeds)")
@@ -111,23 +121,25 @@ def finetune(
         if checkpoint["config"].get("goal_split", THESIS) == HELDOUT
         else []
     )
+    agent = f"{checkpoint['agent']} {FROM_SCRATCH}" if from_scratch else checkpoint["agent"]
     rows = []
     for trial, seed in enumerate(TRIAL_SEEDS[:trials]):
         for distance in distances:
             s, goal, near = pick_new_goal(
                 scenes, training, distance, np.random.default_rng([seed, DISTANCES.index(distance)]), forbidden
             )
-            curve = finetune_trial(
-                checkpoint, scenes, (s, goal), frames, seed, out / "runs" / f"trial{trial}-d{distance}", overrides
-            )
+            run = out / "runs" / f"trial{trial}-d{distance}"
+            curve = finetune_trial(checkpoint, scenes, (s, goal), frames, seed, run, overrides, from_scratch)
             rows += [
-                [checkpoint["agent"], trial, distance, scenes[s].name, goal, near, f, length, shortest]
+                [agent, trial, distance, scenes[s].name, goal, near, f, length, shortest]
                 for f, length, shortest in curve
             ]
             tail = [length / max(shortest, 1) for _, length, shortest in curve[-20:]]
+            reached = frames_to_ratio([(length, shortest, f) for f, length, shortest in curve])
             LOG.info(
                 f"trial {trial} distance {distance}: {scenes[s].name} goal {goal} (near training goal {near}), "
-                f"{len(curve)} episodes; last 20 at {np.mean(tail) if tail else float('nan'):.2f}x the shortest path"
+                f"{len(curve)} episodes; last 20 at {np.mean(tail) if tail else float('nan'):.2f}x the shortest path; "
+                + (f"{TARGET_RATIO}x after {reached:,} frames" if reached is not None else f"not {TARGET_RATIO}x")
             )
     path = out / "curves.csv"
     with open(path, "w", newline="") as f:
@@ -135,6 +147,20 @@ def finetune(
         writer.writerow(CURVE_COLUMNS)
         writer.writerows(rows)
     return path
+
+
+def frames_to_ratio(
+    episodes: Sequence[tuple[int, int, int]], ratio: float = TARGET_RATIO, window: int = EPISODE_WINDOW
+) -> int | None:
+    """The frames at the first episode (length, shortest, frames when it ended; in the order they ended) whose
+    last `window` episodes took at most `ratio` times their shortest paths on average, the training runs' own
+    target (`target_ratio`); None when none did."""
+    if len(episodes) < window:
+        return None
+    lengths, shortest = (np.cumsum([0] + [e[i] for e in episodes], dtype=float) for i in (0, 1))
+    windowed = lengths[window:] - lengths[:-window] <= ratio * (shortest[window:] - shortest[:-window])
+    first = np.flatnonzero(windowed)
+    return int(episodes[window - 1 + first[0]][2]) if first.size else None
 
 
 def read_curves(paths: Sequence[str | Path]) -> list[dict]:

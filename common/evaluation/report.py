@@ -1,8 +1,9 @@
 """`usfnav report`: zero-shot and fine-tuning results of several checkpoints in one markdown report.
 
-Each checkpoint's results go to OUT/<label>/zero-shot and OUT/<label>/finetune (label: the run folder's
-name). A protocol whose folder already holds results written with the same settings is collected instead
-of recomputed, so a report can be rebuilt, extended with one more checkpoint, or continued after an
+Each checkpoint's results go to OUT/<label>/zero-shot and OUT/<label>/finetune, and the baseline of the same
+fine-tuning from a fresh initialisation to OUT/<label>/finetune-scratch (label: the run folder's name). A
+protocol whose folder already holds results written with the same settings is collected instead of
+recomputed, so a report can be rebuilt, extended with one more checkpoint, or continued after an
 interruption cheaply. Checkpoints of the same agent (seeds) are also summarised together, next to a
 uniformly random policy evaluated on the same episodes.
 """
@@ -21,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from common.evaluation.finetune import finetune, plot_curves, read_curves
+from common.evaluation.finetune import TARGET_RATIO, finetune, frames_to_ratio, plot_curves, read_curves
 from common.evaluation.zero_shot import (
     SUMMARY,
     TABLE,
@@ -39,6 +40,7 @@ from common.training.checkpoint import load_training_checkpoint
 
 SETTINGS_FILE = "settings.json"  # what a protocol folder's results were made with
 RANDOM_LABEL = "random policy"
+FINETUNE, FINETUNE_SCRATCH = "finetune", "finetune-scratch"  # protocol folders: from the checkpoint, from scratch
 LOG = logging.getLogger("usfnav.report")
 
 
@@ -71,9 +73,12 @@ def _run_protocol(
             f"report: {label}: zero-shot done, success {100 * overall['success_rate']:.1f}% over "
             f"{overall['episodes']:,} episodes"
         )
-    finetune(checkpoint, scenes, settings["frames"], folder, settings["trials"], settings["distances"])
+    scratch = protocol == FINETUNE_SCRATCH
+    finetune(
+        checkpoint, scenes, settings["frames"], folder, settings["trials"], settings["distances"], from_scratch=scratch
+    )
     _mark_done(Path(folder), settings)
-    return f"report: {label}: fine-tuning done"
+    return f"report: {label}: fine-tuning{' from scratch' if scratch else ''} done"
 
 
 def _first_per_agent(labels: Sequence[str], agents: dict[str, str], count: int) -> set[str]:
@@ -225,6 +230,34 @@ def finetune_table(rows: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def frames_to_target_table(rows: list[dict], frames: int) -> str:
+    """Per agent and distance: how many trials reached TARGET_RATIO times the shortest path within the
+    fine-tuning frames, and the mean +- standard deviation of the frames it took those that did."""
+
+    def cell(mine: list[dict]) -> str:
+        trials = collections.defaultdict(list)
+        for r in mine:
+            trials[(r["source"], r["trial"])].append((r["length"], r["shortest"], r["frames"]))
+        if not trials:
+            return "-"
+        reached = [f for episodes in trials.values() if (f := frames_to_ratio(episodes)) is not None]
+        counted = f"{len(reached)} of {len(trials)}"
+        return f"{counted}: {mean_and_sd(reached, 0)} frames" if reached else f"{counted} within {frames:,} frames"
+
+    distances = sorted({r["distance"] for r in rows}, key=lambda d: (d == "random", d))
+    lines = [
+        "| agent | " + " | ".join(f"distance {d}" if d != "random" else "random goals" for d in distances) + " |",
+        "|---|" + "---|" * len(distances),
+    ]
+    for agent in sorted({r["agent"] for r in rows}):
+        lines.append(
+            f"| {agent} | "
+            + " | ".join(cell([r for r in rows if r["agent"] == agent and r["distance"] == d]) for d in distances)
+            + " |"
+        )
+    return "\n".join(lines) + "\n"
+
+
 def plot_zero_shot(summaries: dict[str, dict], agents: dict[str, str], floor: dict, out: Path) -> Path:
     """Success on training and unseen goals per agent: a bar at the mean over checkpoints, a dot per
     checkpoint, and the random policy's success (`floor`, a summary) as dashed lines."""
@@ -275,8 +308,10 @@ def report(
     distances: Sequence[str],
     finetune_per_agent: int = 0,
     jobs: int = 1,
+    finetune_from_scratch: bool = False,
 ) -> Path:
-    """Every checkpoint's protocols (up to `jobs` at a time, each in its own process), then OUT/report.md."""
+    """Every checkpoint's protocols (up to `jobs` at a time, each in its own process), then OUT/report.md.
+    `finetune_from_scratch`: each fine-tuned checkpoint's trials also from a fresh initialisation of its config."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     labels = [label_of(c) for c in checkpoints]
@@ -303,9 +338,8 @@ def report(
         }
         protocols = [("zero-shot", {**source, "options": dataclasses.asdict(zero_shot_options)})]
         if label in tuned:
-            protocols.append(
-                ("finetune", {**source, "frames": finetune_frames, "trials": trials, "distances": list(distances)})
-            )
+            tuning = {**source, "frames": finetune_frames, "trials": trials, "distances": list(distances)}
+            protocols += [(FINETUNE, tuning)] + ([(FINETUNE_SCRATCH, tuning)] if finetune_from_scratch else [])
         for protocol, settings in protocols:
             folder = out / label / protocol
             if _is_done(folder, settings):
@@ -313,7 +347,7 @@ def report(
             else:
                 work.append((protocol, str(checkpoint), [str(s.path) for s in scenes], str(folder), settings))
     if work:
-        work.sort(key=lambda item: item[0] != "finetune")  # the long runs first, so that the pool ends together
+        work.sort(key=lambda item: item[0] == "zero-shot")  # the long runs first, so that the pool ends together
         jobs = max(1, min(jobs, len(work)))
         threads = max(1, (os.cpu_count() or 1) // jobs)
         LOG.info(f"report: {len(work)} protocol runs, {jobs} at a time")
@@ -364,19 +398,22 @@ def report(
     ]
     lines += [(out / label / "zero-shot" / TABLE).read_text() + "\n" for label in labels]
     curve_files = [
-        out / label / "finetune" / "curves.csv"
+        out / label / protocol / "curves.csv"
         for label in labels
-        if label in tuned and (out / label / "finetune" / "curves.csv").is_file()
+        for protocol in (FINETUNE, FINETUNE_SCRATCH)[: 2 if finetune_from_scratch else 1]
+        if label in tuned and (out / label / protocol / "curves.csv").is_file()
     ]
     if curve_files:
         rows = read_curves(curve_files)
         plot = plot_curves(rows, out / "finetune.png")
-        tuned_labels = ", ".join(path.parent.parent.name for path in curve_files)
+        tuned_labels = ", ".join(dict.fromkeys(path.parent.parent.name for path in curve_files))
+        scratch = ' Rows "AGENT from scratch" ran the same trials from a fresh initialisation.' * finetune_from_scratch
         lines += [
             "## Fine-tuning on new goals",
             "",
             f"Fine-tuned: {tuned_labels}. {trials} trials with fixed seeds (the same for every agent), "
-            f"{finetune_frames:,} frames each; mean episode length against frames, one standard deviation shaded.",
+            f"{finetune_frames:,} frames each; mean episode length against frames, one standard deviation shaded."
+            + scratch,
             "",
             f"![fine-tuning]({plot.name})",
             "",
@@ -387,6 +424,10 @@ def report(
             "standard deviation over trials):",
             "",
             finetune_table(rows),
+            f"Trials whose last 100 episodes came within {TARGET_RATIO}x the shortest path on average, and the "
+            "frames that took (mean ± standard deviation over the trials that got there):",
+            "",
+            frames_to_target_table(rows, finetune_frames),
         ]
     path = out / "report.md"
     path.write_text("\n".join(lines))
