@@ -17,7 +17,7 @@ import json
 import logging
 import multiprocessing
 import os
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -203,6 +203,22 @@ def unseen_scene_table(summaries: dict[str, dict], agents: dict[str, str], floor
     return "\n".join(lines) + "\n"
 
 
+def _by_agent_and_distance(rows: list[dict], cell: Callable[[list[dict]], str]) -> str:
+    """A fine-tuning table: agents as rows, distances as columns, `cell` of each one's curve rows."""
+    distances = sorted({r["distance"] for r in rows}, key=lambda d: (d == "random", d))
+    lines = [
+        "| agent | " + " | ".join(f"distance {d}" if d != "random" else "random goals" for d in distances) + " |",
+        "|---|" + "---|" * len(distances),
+    ]
+    for agent in sorted({r["agent"] for r in rows}):
+        lines.append(
+            f"| {agent} | "
+            + " | ".join(cell([r for r in rows if r["agent"] == agent and r["distance"] == d]) for d in distances)
+            + " |"
+        )
+    return "\n".join(lines) + "\n"
+
+
 def finetune_table(rows: list[dict]) -> str:
     """Per agent and distance, mean +- standard deviation over trials: the episodes finished within the
     fine-tuning frames (more means shorter episodes) and their mean length over the shortest path."""
@@ -216,18 +232,7 @@ def finetune_table(rows: list[dict]) -> str:
         counts, ratios = [len(v) for v in per_trial.values()], [float(np.mean(v)) for v in per_trial.values()]
         return f"{np.mean(counts):.0f} ± {np.std(counts):.0f} episodes, {np.mean(ratios):.0f}x ± {np.std(ratios):.0f}"
 
-    distances = sorted({r["distance"] for r in rows}, key=lambda d: (d == "random", d))
-    lines = [
-        "| agent | " + " | ".join(f"distance {d}" if d != "random" else "random goals" for d in distances) + " |",
-        "|---|" + "---|" * len(distances),
-    ]
-    for agent in sorted({r["agent"] for r in rows}):
-        lines.append(
-            f"| {agent} | "
-            + " | ".join(cell([r for r in rows if r["agent"] == agent and r["distance"] == d]) for d in distances)
-            + " |"
-        )
-    return "\n".join(lines) + "\n"
+    return _by_agent_and_distance(rows, cell)
 
 
 def frames_to_target_table(rows: list[dict], frames: int) -> str:
@@ -244,18 +249,7 @@ def frames_to_target_table(rows: list[dict], frames: int) -> str:
         counted = f"{len(reached)} of {len(trials)}"
         return f"{counted}: {mean_and_sd(reached, 0)} frames" if reached else f"{counted} within {frames:,} frames"
 
-    distances = sorted({r["distance"] for r in rows}, key=lambda d: (d == "random", d))
-    lines = [
-        "| agent | " + " | ".join(f"distance {d}" if d != "random" else "random goals" for d in distances) + " |",
-        "|---|" + "---|" * len(distances),
-    ]
-    for agent in sorted({r["agent"] for r in rows}):
-        lines.append(
-            f"| {agent} | "
-            + " | ".join(cell([r for r in rows if r["agent"] == agent and r["distance"] == d]) for d in distances)
-            + " |"
-        )
-    return "\n".join(lines) + "\n"
+    return _by_agent_and_distance(rows, cell)
 
 
 def plot_zero_shot(summaries: dict[str, dict], agents: dict[str, str], floor: dict, out: Path) -> Path:
