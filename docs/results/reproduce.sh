@@ -9,7 +9,7 @@
 #   budget-500k         the earlier 500,000-frame budget without the curriculum (docs/results/budget-500k/):
 #                       the four agents with deploy/configs/thesis-reproduction.toml, 3 seeds each, then the report
 #   longer              budget-500k's zhu seed 0 continued to 3,000,000 frames (give the OUT of budget-500k)
-#   heldout             the held-out-goal report: sfdp and usf with deploy/configs/generalise.toml, 3 seeds each,
+#   heldout             the held-out-goal report: sfdp, usf and zhu with deploy/configs/generalise.toml, 3 seeds each,
 #                       4,000,000 frames, then the report on the held-out split and on the thesis's split
 # OUT: the folder for the runs, the reports and the figures; by default a new one, results-DATE-TIME. The
 # committed figures are only replaced when OUT is docs/results: the figures then go there and the runs to
@@ -95,13 +95,13 @@ if [ "$STAGE" = heldout ]; then
   # the recipe for unseen goals (docs/agents.md, "Generalising to unseen goals") with a frame budget, so that
   # runs sharing the machine train as far; lr anneals over the defaults' 30 M frames, as in a 30-minute run
   mkdir -p "$RUNS/heldout"
-  for seed in "${SEEDS[@]}"; do for agent in sfdp usf; do echo "$agent $seed"; done; done |
+  for seed in "${SEEDS[@]}"; do for agent in sfdp usf zhu; do echo "$agent $seed"; done; done |
     xargs -P "$JOBS" -L 1 sh -c 'run="$0/heldout/$2-seed$3"; [ -f "$run/summary.json" ] ||
       { usfnav train --agent "$2" --scenes "$1" --config deploy/configs/generalise.toml --frames 4000000 \
         --set lr_anneal_frames=30000000 --set seed="$3" --out "$run" > "$run.log" 2>&1 && echo "trained $2 seed $3"; }' \
       "$RUNS" "$SCENES"
   checkpoints=()
-  for agent in sfdp usf; do for seed in "${SEEDS[@]}"; do checkpoints+=("$RUNS/heldout/$agent-seed$seed/checkpoint.pt"); done; done
+  for agent in sfdp usf zhu; do for seed in "${SEEDS[@]}"; do checkpoints+=("$RUNS/heldout/$agent-seed$seed/checkpoint.pt"); done; done
   # 50 held-out (or, on the thesis's split, sampled) goal states per scene and 50 of each scene's training
   # goals, 10 starts each, 500-step cap, sampled actions; the random walk on the same episodes
   for split in heldout thesis; do
