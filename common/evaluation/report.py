@@ -203,19 +203,22 @@ def unseen_scene_table(summaries: dict[str, dict], agents: dict[str, str], floor
     return "\n".join(lines) + "\n"
 
 
-def _by_agent_and_distance(rows: list[dict], cell: Callable[[list[dict]], str]) -> str:
-    """A fine-tuning table: agents as rows, distances as columns, `cell` of each one's curve rows."""
-    distances = sorted({r["distance"] for r in rows}, key=lambda d: (d == "random", d))
+def _by_agent_and_distance(rows: list[dict], cell: Callable[[list[list[dict]]], str]) -> str:
+    """A fine-tuning table: agents as rows, distances as columns, each cell `cell` of its trials (each trial's
+    curve rows, in the order its episodes ended), or "-" where none ran."""
+    trials: dict[tuple[str, str], dict[tuple[str, int], list[dict]]] = collections.defaultdict(
+        lambda: collections.defaultdict(list)
+    )
+    for r in rows:
+        trials[(r["agent"], r["distance"])][(r["source"], r["trial"])].append(r)
+    distances = sorted({d for _, d in trials}, key=lambda d: (d == "random", d))
     lines = [
         "| agent | " + " | ".join(f"distance {d}" if d != "random" else "random goals" for d in distances) + " |",
         "|---|" + "---|" * len(distances),
     ]
-    for agent in sorted({r["agent"] for r in rows}):
-        lines.append(
-            f"| {agent} | "
-            + " | ".join(cell([r for r in rows if r["agent"] == agent and r["distance"] == d]) for d in distances)
-            + " |"
-        )
+    for agent in sorted({a for a, _ in trials}):
+        cells = [cell(list(mine.values())) if (mine := trials.get((agent, d))) else "-" for d in distances]
+        lines.append(f"| {agent} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -223,13 +226,9 @@ def finetune_table(rows: list[dict]) -> str:
     """Per agent and distance, mean +- standard deviation over trials: the episodes finished within the
     fine-tuning frames (more means shorter episodes) and their mean length over the shortest path."""
 
-    def cell(mine: list[dict]) -> str:
-        per_trial = collections.defaultdict(list)
-        for r in mine:
-            per_trial[(r["source"], r["trial"])].append(r["length"] / max(r["shortest"], 1))
-        if not per_trial:
-            return "-"
-        counts, ratios = [len(v) for v in per_trial.values()], [float(np.mean(v)) for v in per_trial.values()]
+    def cell(trials: list[list[dict]]) -> str:
+        counts = [len(trial) for trial in trials]
+        ratios = [float(np.mean([r["length"] / max(r["shortest"], 1) for r in trial])) for trial in trials]
         return f"{np.mean(counts):.0f} ± {np.std(counts):.0f} episodes, {np.mean(ratios):.0f}x ± {np.std(ratios):.0f}"
 
     return _by_agent_and_distance(rows, cell)
@@ -239,13 +238,9 @@ def frames_to_target_table(rows: list[dict], frames: int) -> str:
     """Per agent and distance: how many trials reached TARGET_RATIO times the shortest path within the
     fine-tuning frames, and the mean +- standard deviation of the frames it took those that did."""
 
-    def cell(mine: list[dict]) -> str:
-        trials = collections.defaultdict(list)
-        for r in mine:
-            trials[(r["source"], r["trial"])].append((r["length"], r["shortest"], r["frames"]))
-        if not trials:
-            return "-"
-        reached = [f for episodes in trials.values() if (f := frames_to_ratio(episodes)) is not None]
+    def cell(trials: list[list[dict]]) -> str:
+        episodes = ([(r["length"], r["shortest"], r["frames"]) for r in trial] for trial in trials)
+        reached = [f for trial in episodes if (f := frames_to_ratio(trial)) is not None]
         counted = f"{len(reached)} of {len(trials)}"
         return f"{counted}: {mean_and_sd(reached, 0)} frames" if reached else f"{counted} within {frames:,} frames"
 
@@ -322,6 +317,7 @@ def report(
     }
     agents = {label: states[label]["agent"] for label in labels}
     tuned = _first_per_agent(labels, agents, finetune_per_agent) if finetune_frames else set()
+    tunings = [FINETUNE, FINETUNE_SCRATCH] if finetune_from_scratch else [FINETUNE]
     work = []
     for checkpoint, label in zip(checkpoints, labels):
         # the checkpoint's frame and update counters tell a retrained run from the one evaluated before
@@ -333,7 +329,7 @@ def report(
         protocols = [("zero-shot", {**source, "options": dataclasses.asdict(zero_shot_options)})]
         if label in tuned:
             tuning = {**source, "frames": finetune_frames, "trials": trials, "distances": list(distances)}
-            protocols += [(FINETUNE, tuning)] + ([(FINETUNE_SCRATCH, tuning)] if finetune_from_scratch else [])
+            protocols += [(protocol, tuning) for protocol in tunings]
         for protocol, settings in protocols:
             folder = out / label / protocol
             if _is_done(folder, settings):
@@ -394,14 +390,18 @@ def report(
     curve_files = [
         out / label / protocol / "curves.csv"
         for label in labels
-        for protocol in (FINETUNE, FINETUNE_SCRATCH)[: 2 if finetune_from_scratch else 1]
+        for protocol in tunings
         if label in tuned and (out / label / protocol / "curves.csv").is_file()
     ]
     if curve_files:
         rows = read_curves(curve_files)
         plot = plot_curves(rows, out / "finetune.png")
         tuned_labels = ", ".join(dict.fromkeys(path.parent.parent.name for path in curve_files))
-        scratch = ' Rows "AGENT from scratch" ran the same trials from a fresh initialisation.' * finetune_from_scratch
+        scratch = (
+            ' Rows "AGENT from scratch" ran the same trials from a fresh initialisation.'
+            if finetune_from_scratch
+            else ""
+        )
         lines += [
             "## Fine-tuning on new goals",
             "",
