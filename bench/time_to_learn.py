@@ -13,7 +13,6 @@ against frames and against wall time; the target dashed) and OUT/time_to_learn.j
 from __future__ import annotations
 
 import argparse
-import collections
 import json
 import subprocess
 import sys
@@ -21,50 +20,10 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from common.convergence import CONVERGED_RATIO, first_within, worst_goal_curve  # noqa: E402
 from common.dashboard.plot import episode_rows  # noqa: E402
 from common.run_folder import RunFolder, write_json_atomically  # noqa: E402
 from common.training.episode_log import EPISODE_WINDOW  # noqa: E402
-
-
-def worst_goal_curve(rows: list[dict], goals: int, ratio: float) -> dict[str, list]:
-    """The worst goal's mean length / mean shortest path over its last EPISODE_WINDOW episodes, at every
-    episode: "frames", "seconds" (since the first episode), "worst_ratio", "goals_counted", and
-    "goals_within" (the goals with EPISODE_WINDOW episodes whose window is within `ratio`).
-
-    Episodes started under a start curriculum are left out, as the stopping rule leaves them out. Without a
-    curriculum, the curve begins once each of the `goals` training goals has finished an episode. With one,
-    it begins at the first episode from a goal's own starts, over the goals past the curriculum so far.
-    """
-    windows: dict[tuple[str, int], collections.deque] = collections.defaultdict(
-        lambda: collections.deque(maxlen=EPISODE_WINDOW)
-    )
-    needed = 1 if any(row.get("curriculum") for row in rows) else goals
-    curve: dict[str, list] = {"frames": [], "seconds": [], "worst_ratio": [], "goals_counted": [], "goals_within": []}
-    start = rows[0]["wall"]
-    for row in rows:
-        if row.get("curriculum"):  # started near its goal: not the run's own start distribution
-            continue
-        windows[(row["scene"], row["goal"])].append((row["length"], row["shortest"]))
-        if len(windows) < needed:
-            continue
-        curve["frames"].append(row["frames"])
-        curve["seconds"].append(row["wall"] - start)
-        ratios = [sum(e[0] for e in w) / max(sum(e[1] for e in w), 1) for w in windows.values()]
-        curve["worst_ratio"].append(max(ratios))
-        curve["goals_counted"].append(len(windows))
-        full = (len(w) == EPISODE_WINDOW for w in windows.values())
-        curve["goals_within"].append(sum(r <= ratio and f for r, f in zip(ratios, full)))
-    return curve
-
-
-def first_within(curve: dict[str, list], goals: int) -> dict[str, dict[str, float]]:
-    """For each number of goals, the frames and seconds at which that many first had their last
-    EPISODE_WINDOW episodes within the ratio (absent: never)."""
-    first: dict[str, dict[str, float]] = {}
-    for frames, seconds, within in zip(curve["frames"], curve["seconds"], curve["goals_within"]):
-        for k in range(1, min(within, goals) + 1):
-            first.setdefault(str(k), {"frames": frames, "seconds": round(seconds, 1)})
-    return first
 
 
 def past_curriculum(rows: list[dict]) -> dict[str, int]:
@@ -118,7 +77,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--scenes", required=True, help="folder of scene dumps")
     parser.add_argument("--agent", default="zhu")
-    parser.add_argument("--ratio", type=float, default=1.5, help="target: every goal within this of its shortest")
+    parser.add_argument(
+        "--ratio", type=float, default=CONVERGED_RATIO, help="target: every goal within this of its shortest"
+    )
     parser.add_argument("--minutes", type=float, default=60.0, help="give up after this long")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a config override")
     parser.add_argument("--launch", action="store_true", help="train with usfnav launch instead of usfnav train")

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from common.convergence import CONVERGED_RATIO  # drawn for runs that set no target_ratio
 from common.run_folder import RunFolder
 
 ROWS = (
@@ -24,9 +25,6 @@ ROWS = (
     ("max_value", "max value per episode"),
 )
 X_AXES = {"frames": "frames", "minutes": "minutes of training"}
-# every goal's mean length within 1.5x its shortest path: the convergence criterion of docs/results.md and
-# bench/time_to_learn.py, drawn for runs that set no target_ratio
-CONVERGED_RATIO = 1.5
 # metrics.jsonl gets a learner row every metrics_seconds (1 s) while a run trains, waiting for actors too: a
 # longer silence is the time between a run's end (or kill) and its --resume, which "minutes of training" leaves
 # out; a restart takes longer than this (imports, scenes, the network)

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from common.convergence import CONVERGED_RATIO, first_within, worst_goal_curve
 from common.env.goal_split import HELDOUT, THESIS, heldout_goals
 from common.scenes.format import Scene
 from common.training.checkpoint import load_training_checkpoint
@@ -27,7 +28,6 @@ from common.training.hogwild import HogwildTrainer
 
 DISTANCES = ("1", "2", "4", "random")
 TRIAL_SEEDS = (11, 23, 37, 41, 53)
-TARGET_RATIO = 1.5  # the training runs' target: the mean length of the last episodes over their shortest path
 FROM_SCRATCH = "from scratch"  # an agent's label, with this appended, for trials from a fresh initialisation
 LOG = logging.getLogger("usfnav.finetune")
 # a trial's own trainer says only what went wrong: its status lines would drown the trials' results
@@ -139,7 +139,7 @@ def finetune(
             LOG.info(
                 f"trial {trial} distance {distance}: {scenes[s].name} goal {goal} (near training goal {near}), "
                 f"{len(curve)} episodes; last 20 at {np.mean(tail) if tail else float('nan'):.2f}x the shortest path; "
-                + (f"{TARGET_RATIO}x after {reached:,} frames" if reached is not None else f"not {TARGET_RATIO}x")
+                + (f"{CONVERGED_RATIO}x after {reached:,} frames" if reached is not None else f"not {CONVERGED_RATIO}x")
             )
     path = out / "curves.csv"
     with open(path, "w", newline="") as f:
@@ -150,17 +150,15 @@ def finetune(
 
 
 def frames_to_ratio(
-    episodes: Sequence[tuple[int, int, int]], ratio: float = TARGET_RATIO, window: int = EPISODE_WINDOW
+    episodes: Sequence[tuple[int, int, int]], ratio: float = CONVERGED_RATIO, window: int = EPISODE_WINDOW
 ) -> int | None:
     """The frames at the first episode (length, shortest, frames when it ended; in the order they ended) whose
-    last `window` episodes took at most `ratio` times their shortest paths on average, the training runs' own
-    target (`target_ratio`); None when none did."""
-    if len(episodes) < window:
+    last `window` episodes took at most `ratio` times their shortest paths on average, the rule by which a
+    training run counts as learned (common/convergence.py); None when none did."""
+    if not episodes:
         return None
-    lengths, shortest = (np.cumsum([0] + [e[i] for e in episodes], dtype=float) for i in (0, 1))
-    windowed = lengths[window:] - lengths[:-window] <= ratio * (shortest[window:] - shortest[:-window])
-    first = np.flatnonzero(windowed)
-    return int(episodes[window - 1 + first[0]][2]) if first.size else None
+    rows = [{"scene": "", "goal": 0, "length": n, "shortest": s, "frames": f, "wall": 0.0} for n, s, f in episodes]
+    return first_within(worst_goal_curve(rows, 1, ratio, window), 1).get("1", {}).get("frames")
 
 
 def read_curves(paths: Sequence[str | Path]) -> list[dict]:

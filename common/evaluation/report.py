@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from common.evaluation.finetune import TARGET_RATIO, finetune, frames_to_ratio, plot_curves, read_curves
+from common.evaluation.finetune import CONVERGED_RATIO, finetune, frames_to_ratio, plot_curves, read_curves
 from common.evaluation.zero_shot import (
     SUMMARY,
     TABLE,
@@ -235,7 +235,7 @@ def finetune_table(rows: list[dict]) -> str:
 
 
 def frames_to_target_table(rows: list[dict], frames: int) -> str:
-    """Per agent and distance: how many trials reached TARGET_RATIO times the shortest path within the
+    """Per agent and distance: how many trials reached CONVERGED_RATIO times the shortest path within the
     fine-tuning frames, and the mean +- standard deviation of the frames it took those that did."""
 
     def cell(trials: list[list[dict]]) -> str:
@@ -418,7 +418,7 @@ def report(
             "standard deviation over trials):",
             "",
             finetune_table(rows),
-            f"Trials whose last 100 episodes came within {TARGET_RATIO}x the shortest path on average, and the "
+            f"Trials whose last 100 episodes came within {CONVERGED_RATIO}x the shortest path on average, and the "
             "frames that took (mean ± standard deviation over the trials that got there):",
             "",
             frames_to_target_table(rows, finetune_frames),

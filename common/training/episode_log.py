@@ -9,9 +9,9 @@ from collections.abc import Callable
 
 import numpy as np
 
+from common.convergence import EPISODE_WINDOW
 from common.env.episodes import Episode
 
-EPISODE_WINDOW = 100
 # (scene name, goal) -> (episodes in window, mean length, mean shortest path from the same starts, mean episode
 # reward, mean of each episode's max value)
 PerTask = dict[tuple[str, int], tuple[int, float, float, float, float]]
