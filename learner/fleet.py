@@ -315,6 +315,10 @@ class Fleet:
         with self.lock:
             return sum(r.alive for r in self.actors.values())
 
+    def alive_in_mode(self, mode: str) -> int:
+        with self.lock:
+            return sum(r.alive and r.mode == mode for r in self.actors.values())
+
     def goals_without_envs(self, tasks: list[tuple[int, int]]) -> tuple[int, int, int]:
         """How many of the run's goals (`tasks`, as the welcome lists them) no live actor's env steps, as
         actors deal them (`deal_tasks`); with the live actors and their envs in all."""

@@ -52,6 +52,7 @@ from common.run_folder import RunFolder, write_json_atomically
 from common.scenes.format import load_scene, scene_paths
 from common.signals import print_stacks_on_signal, stop_on_sigterm_and_sigint
 from common.training.config import GRADIENTS, ROLLOUTS, LearnerSpec, training_tasks
+from common.training.precision import WIRE_DTYPES
 from common.training.rollout import Rollout, Update, input_table
 from common.training.state import TrainingState
 from common.wire.identity import IdentityError, Nonces, RevocationList, is_nonce_request, load_ca, verify
@@ -198,6 +199,16 @@ class ParameterServer(TrainingState):
         self.gathering = threading.Lock()
         self.stepped = threading.Event()  # a step on gradients was taken: their actors wait for its weights
         self.update_queue = HandOff(cfg.queue_size, cfg.queue_megabytes * 1024 * 1024)
+        # a gradient on the wire, the largest update: the queue must hold one, and should hold all that the
+        # live gradient actors may have in flight
+        self.gradient_bytes = self.model.parameter_bytes * WIRE_DTYPES[cfg.wire_precision].itemsize // 4
+        if cfg.mode == GRADIENTS and self.gradient_bytes > self.update_queue.max_bytes:
+            raise ValueError(
+                f"queue_megabytes = {cfg.queue_megabytes} cannot hold one of this model's gradients "
+                f"({self.gradient_bytes / 2**20:,.1f} MB), so every gradient would be dropped: set it to at least "
+                f"{math.ceil(self.gradient_bytes / 2**20)}"
+            )
+        self.queue_short_for = 0  # the live gradient actors when the queue was last said to be too small for them
         self.book_queue = HandOff(4096, STATS_QUEUE_BYTES)
         self.bytes_received = collections.Counter()
         self.weight_latencies: collections.deque[float] = collections.deque(maxlen=10_000)
@@ -453,6 +464,7 @@ class ParameterServer(TrainingState):
             if time.monotonic() > next_expiry:
                 self.fleet.expire()
                 self.warn_of_goals_without_envs()
+                self.warn_of_a_queue_short_of_the_credit()
                 next_expiry = time.monotonic() + EXPIRY_CHECK_SECONDS
             if self.revocations is not None and time.monotonic() > next_revocation_check:
                 self.check_revocations()
@@ -480,6 +492,28 @@ class ParameterServer(TrainingState):
         else:
             self.log.info(f"learner: every one of the run's {len(self.task_set)} goals has an env again")
         self.goals_without_envs_said = untrained
+
+    def warn_of_a_queue_short_of_the_credit(self) -> None:
+        """One warning line when the live gradient actors may together have more gradients in flight than the
+        update queue holds, and again each time their number doubles: credit then no longer keeps the queue
+        from filling, and a learner that falls behind drops gradients ("queue full")."""
+        actors = self.fleet.alive_in_mode(GRADIENTS)
+        in_flight = actors * self.config.updates_in_flight(GRADIENTS)
+        needed = in_flight * self.gradient_bytes
+        raise_to = []
+        if needed > self.update_queue.max_bytes:
+            raise_to.append(f"queue_megabytes to at least {math.ceil(needed / 2**20):,}")
+        if in_flight > self.config.queue_size:
+            raise_to.append(f"queue_size to at least {in_flight:,}")
+        if not raise_to or actors < 2 * self.queue_short_for:
+            return
+        self.log.warning(
+            f"warning: the {actors} live gradient actors may have {in_flight:,} gradients of "
+            f"{self.gradient_bytes / 2**20:,.1f} MB in flight, more than the learner's queue holds "
+            f"(queue_megabytes = {self.config.queue_megabytes:,}, queue_size = {self.config.queue_size:,}): when the "
+            f"learner falls behind it drops some and their actors wait out their credit; raise {' and '.join(raise_to)}"
+        )
+        self.queue_short_for = actors
 
     def _take_stats(self, key: str, payload: bytes) -> None:
         stats = decode_stats(payload, self.keys.run, len(self.scenes))

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import socket
 
@@ -313,6 +314,28 @@ def test_the_learner_warns_while_its_actors_envs_leave_goals_untrained(tiny_dir,
     processes.start("a1", "actor", "--connect", endpoint, "--name", "a1", "--envs", "5")
     wait_for(lambda: "every one of the run's 5 goals has an env again" in output(learner), 12, "the all-clear")
     assert "get no env of the 2 live actors" not in output(learner)
+
+
+def test_a_learner_whose_queue_cannot_hold_its_fleets_gradients_says_what_to_raise(tiny_dir, tmp_path, processes):
+    endpoint = free_endpoint()
+    refused = start_learner(processes, tiny_dir, tmp_path / "refused", endpoint, "--set", "queue_megabytes=1")
+    assert refused.wait(timeout=safety(5)) == 2
+    line = re.search(r"queue_megabytes = 1 cannot hold one of this model's gradients .*at least (\d+)", output(refused))
+    assert line, output(refused)[-2000:]
+    one_gradient = line.group(1)  # holds one gradient, not the two in flight that the actor below may send
+    learner = start_learner(
+        processes,
+        tiny_dir,
+        tmp_path / "run",
+        endpoint,
+        *("--set", f"queue_megabytes={one_gradient}", "--set", "max_updates_in_flight=2"),
+    )
+    processes.start("a0", "actor", "--connect", endpoint, "--name", "a0", "--envs", "2")
+    wait_for(
+        lambda: "the 1 live gradient actors may have 2 gradients of" in output(learner), 12, "the learner's warning"
+    )
+    assert f"(queue_megabytes = {one_gradient}, queue_size = " in output(learner)
+    assert "raise queue_megabytes to at least" in output(learner)
 
 
 def test_actor_waits_for_a_learner_that_is_not_there_yet(tiny_dir, tmp_path, processes):

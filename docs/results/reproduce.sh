@@ -11,6 +11,9 @@
 #   longer              budget-500k's zhu seed 0 continued to 3,000,000 frames (give the OUT of budget-500k)
 #   heldout             the held-out-goal report: sfdp, usf and zhu with deploy/configs/generalise.toml, 3 seeds each,
 #                       4,000,000 frames, then the report on the held-out split and on the thesis's split
+#   seeds               the thesis-preset table with 3 seeds: zhu, usf, sfdp and vusfa with usfnav train's defaults,
+#                       3 seeds each, each until 1.5x on all 20 goals or 16,000,000 frames, then the report (the thesis's
+#                       protocols, fine-tuning from every checkpoint and from scratch)
 # OUT: the folder for the runs, the reports and the figures; by default a new one, results-DATE-TIME. The
 # committed figures are only replaced when OUT is docs/results: the figures then go there and the runs to
 # runs/ (RUNS=... names another folder).
@@ -34,8 +37,8 @@ SEEDS=(0 1 2)
 export OMP_NUM_THREADS=1
 
 case "$STAGE" in
-  headline | converged | budget-500k | longer | heldout) ;;
-  *) echo "reproduce.sh: unknown stage $STAGE (headline, budget-500k, longer or heldout)" >&2; exit 2 ;;
+  headline | converged | budget-500k | longer | heldout | seeds) ;;
+  *) echo "reproduce.sh: unknown stage $STAGE (headline, budget-500k, longer, heldout or seeds)" >&2; exit 2 ;;
 esac
 [ -d "$SCENES" ] || usfnav scenes build --preset thesis --out "$SCENES"
 mkdir -p "$RUNS" "$FIGURES"
@@ -110,4 +113,17 @@ if [ "$STAGE" = heldout ]; then
     mkdir -p "$FIGURES/heldout/$split-split"
     cp "$RUNS/heldout-report-$split"/{report.md,zero_shot.png} "$FIGURES/heldout/$split-split/"
   done
+fi
+
+if [ "$STAGE" = seeds ]; then
+  # usfnav train's defaults (the start curriculum, 256 envs, lr 0.002 annealed over 30 M frames) with a frame
+  # budget rather than a wall-clock one, so that runs sharing the machine train as far; a run that was
+  # interrupted continues from its last checkpoint
+  mkdir -p "$RUNS/seeds"
+  for seed in "${SEEDS[@]}"; do for agent in "${AGENTS[@]}"; do echo "$agent $seed"; done; done |
+    xargs -P "$JOBS" -L 1 sh -c 'run="$0/seeds/$2-seed$3"; [ -f "$run/summary.json" ] ||
+      { resume=""; [ -f "$run/checkpoint.pt" ] && resume=--resume
+        usfnav train --agent "$2" --scenes "$1" --set seed="$3" --set target_ratio=1.5 --frames 16000000 \
+          --set status_seconds=60 --out "$run" $resume >> "$run.log" 2>&1 && echo "trained $2 seed $3"; }' \
+      "$RUNS" "$SCENES"
 fi
