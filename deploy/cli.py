@@ -884,8 +884,8 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument(
         "--finetune-from-scratch",
         action="store_true",
-        help="also run each fine-tuned checkpoint's trials from a fresh initialisation of its config, the baseline "
-        "transfer must beat (twice the fine-tuning time)",
+        help="also run the fine-tuning trials from a fresh initialisation, the baseline transfer must beat: once for "
+        "each agent's settings (checkpoints that differ only in their seed share them)",
     )
     rep.add_argument(
         "--jobs",

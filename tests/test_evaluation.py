@@ -291,6 +291,10 @@ def test_report_runs_then_collects_several_checkpoints(checkpoint, tiny_dir, tmp
     second = tmp_path / "second-run" / "checkpoint.pt"
     second.parent.mkdir()
     shutil.copy(checkpoint, second)
+    other_seed = tmp_path / "other-seed" / "checkpoint.pt"  # the same settings but for the seed
+    other_seed.parent.mkdir()
+    state = torch.load(checkpoint, weights_only=False)
+    torch.save({**state, "config": {**state["config"], "seed": state["config"]["seed"] + 1}}, other_seed)
     out = tmp_path / "report"
     args = [
         "report",
@@ -359,6 +363,13 @@ def test_report_runs_then_collects_several_checkpoints(checkpoint, tiny_dir, tmp
     again = usfnav(*args)
     assert again.returncode == 0 and again.stdout.count("collecting the") == 4 and "protocol runs" not in again.stdout
     assert (out / "report.md").read_text() == text
+    # every checkpoint fine-tuned: another seed of the same settings shares the first one's trials from scratch
+    every = usfnav(*args[:3], str(other_seed), *args[3:-4], "0", *args[-3:])
+    assert every.returncode == 0, every.stderr
+    assert (out / "other-seed" / "finetune" / "curves.csv").is_file()
+    assert not (out / "other-seed" / "finetune-scratch").exists()
+    assert not (out / "second-run" / "finetune-scratch").exists()
+    assert "once for the seeds of one agent's settings" in (out / "report.md").read_text()
 
 
 def test_a_finetuning_bin_that_no_trial_reached_is_a_gap_without_a_warning(recwarn):

@@ -92,6 +92,21 @@ def _first_per_agent(labels: Sequence[str], agents: dict[str, str], count: int) 
     return chosen
 
 
+def _first_per_setting(labels: Sequence[str], states: dict[str, dict]) -> set[str]:
+    """The first checkpoint (in the given order) of each agent, config but its seed, and training goals. A trial
+    from scratch depends on nothing else (the trial's seed replaces the run's), so the seeds of one agent's
+    settings share one set of trials from scratch."""
+    seen, chosen = set(), set()
+    for label in labels:
+        state = states[label]
+        config = {key: value for key, value in state["config"].items() if key != "seed"}
+        setting = json.dumps([state["agent"], sorted(map(list, state["tasks"])), config], sort_keys=True, default=str)
+        if setting not in seen:
+            seen.add(setting)
+            chosen.add(label)
+    return chosen
+
+
 def training_table(checkpoints: Sequence[str | Path], labels: Sequence[str]) -> str | None:
     """How far each run trained: from the summary.json `usfnav train` wrote beside its checkpoint."""
     lines = [
@@ -311,13 +326,18 @@ def report(
         label: {
             key: value
             for key, value in load_training_checkpoint(c, scenes).state.items()
-            if key in ("agent", "tasks", "frames", "updates")
+            if key in ("agent", "tasks", "frames", "updates", "config")
         }
         for label, c in zip(labels, checkpoints)
     }
     agents = {label: states[label]["agent"] for label in labels}
     tuned = _first_per_agent(labels, agents, finetune_per_agent) if finetune_frames else set()
     tunings = [FINETUNE, FINETUNE_SCRATCH] if finetune_from_scratch else [FINETUNE]
+    from_scratch = _first_per_setting([label for label in labels if label in tuned], states)
+    protocols_of = {
+        label: [p for p in tunings if p == FINETUNE or label in from_scratch] if label in tuned else []
+        for label in labels
+    }
     work = []
     for checkpoint, label in zip(checkpoints, labels):
         # the checkpoint's frame and update counters tell a retrained run from the one evaluated before
@@ -329,7 +349,7 @@ def report(
         protocols = [("zero-shot", {**source, "options": dataclasses.asdict(zero_shot_options)})]
         if label in tuned:
             tuning = {**source, "frames": finetune_frames, "trials": trials, "distances": list(distances)}
-            protocols += [(protocol, tuning) for protocol in tunings]
+            protocols += [(protocol, tuning) for protocol in protocols_of[label]]
         for protocol, settings in protocols:
             folder = out / label / protocol
             if _is_done(folder, settings):
@@ -390,15 +410,16 @@ def report(
     curve_files = [
         out / label / protocol / "curves.csv"
         for label in labels
-        for protocol in tunings
-        if label in tuned and (out / label / protocol / "curves.csv").is_file()
+        for protocol in protocols_of[label]
+        if (out / label / protocol / "curves.csv").is_file()
     ]
     if curve_files:
         rows = read_curves(curve_files)
         plot = plot_curves(rows, out / "finetune.png")
         tuned_labels = ", ".join(dict.fromkeys(path.parent.parent.name for path in curve_files))
         scratch = (
-            ' Rows "AGENT from scratch" ran the same trials from a fresh initialisation.'
+            ' Rows "AGENT from scratch" ran the same trials from a fresh initialisation, once for the seeds of one '
+            "agent's settings (only the trials' seeds set a fresh model's weights)."
             if finetune_from_scratch
             else ""
         )
