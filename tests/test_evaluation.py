@@ -253,6 +253,8 @@ def test_finetune_command_writes_curves_and_a_plot(checkpoint, tiny_dir, tmp_pat
     assert all(r["agent"] == "sfdp" for r in rows)
     with Image.open(out / "finetune.png") as image:
         assert image.width > 600
+    # a trial is a point of the plot, not a run to watch: no live dashboard, no recording
+    assert (out / "runs" / "trial0-d1" / "summary.json").is_file() and not list((out / "runs").glob("*/dashboard.*"))
     # --from-scratch: the same trial from a fresh model, labelled so; the fine-tuned copy stays near its source
     scratch = tmp_path / "scratch"
     fresh = evaluate(

@@ -81,6 +81,7 @@ def finetune_trial(
         "status_seconds": 1e9,
         "checkpoint_seconds": 1e9,
         "start_curriculum": False,  # the protocol's episodes start as the thesis's do, whatever trained the agent
+        "dashboard": False,  # a trial is one point of the protocol's plot, not a run to watch
         **(overrides or {}),
     }
     trainer = HogwildTrainer(saved_config(checkpoint["config"], settings), scenes, [task], out)
