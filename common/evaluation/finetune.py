@@ -33,6 +33,9 @@ LOG = logging.getLogger("usfnav.finetune")
 # a trial's own trainer says only what went wrong: its status lines would drown the trials' results
 TRIAL_LOG = logging.getLogger("usfnav.finetune.trial")
 TRIAL_LOG.setLevel(logging.WARNING)
+# A trial trains one goal, which needs no run's 256 envs: a step over fewer frames learns more per frame. With
+# 32 an sfdp checkpoint came within 1.5x of new goals in 2.4x fewer frames than with 256 (docs/evaluation.md).
+TRIAL_ENVS = 32
 CURVE_COLUMNS = ["agent", "trial", "distance", "scene", "goal", "from_goal", "frames", "length", "shortest"]
 
 
@@ -82,6 +85,7 @@ def finetune_trial(
         "checkpoint_seconds": 1e9,
         "start_curriculum": False,  # the protocol's episodes start as the thesis's do, whatever trained the agent
         "dashboard": False,  # a trial is one point of the protocol's plot, not a run to watch
+        "envs_per_worker": TRIAL_ENVS,
         **(overrides or {}),
     }
     trainer = HogwildTrainer(saved_config(checkpoint["config"], settings), scenes, [task], out)
