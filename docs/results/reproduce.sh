@@ -13,7 +13,7 @@
 #                       4,000,000 frames, then the report on the held-out split and on the thesis's split
 #   seeds               the thesis-preset table with 3 seeds: zhu, usf, sfdp and vusfa with usfnav train's defaults,
 #                       3 seeds each, each until 1.5x on all 20 goals or 16,000,000 frames, then the report (the thesis's
-#                       protocols, fine-tuning from every checkpoint and from scratch)
+#                       protocols, fine-tuning from every checkpoint and from scratch once per agent)
 # OUT: the folder for the runs, the reports and the figures; by default a new one, results-DATE-TIME. The
 # committed figures are only replaced when OUT is docs/results: the figures then go there and the runs to
 # runs/ (RUNS=... names another folder).
@@ -126,4 +126,12 @@ if [ "$STAGE" = seeds ]; then
         usfnav train --agent "$2" --scenes "$1" --set seed="$3" --set target_ratio=1.5 --frames 16000000 \
           --set status_seconds=60 --out "$run" $resume >> "$run.log" 2>&1 && echo "trained $2 seed $3"; }' \
       "$RUNS" "$SCENES"
+  checkpoints=()
+  for agent in zhu usf sfdp vusfa; do for seed in "${SEEDS[@]}"; do checkpoints+=("$RUNS/seeds/$agent-seed$seed/checkpoint.pt"); done; done
+  # zero-shot as the headline report; fine-tuning from every checkpoint, 2 trials x 4 distances x 300,000
+  # frames, and the same trials from scratch once per agent
+  usfnav report "${checkpoints[@]}" --scenes "$SCENES" --out "$RUNS/seeds-report" --goals-per-scene 100 \
+    --finetune-frames 300000 --trials 2 --finetune-from-scratch --jobs "$JOBS"
+  mkdir -p "$FIGURES/seeds"
+  cp "$RUNS"/seeds-report/{report.md,zero_shot.png,finetune.png} "$FIGURES/seeds/"
 fi
