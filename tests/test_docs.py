@@ -29,6 +29,7 @@ INLINE_CODE = re.compile(r"(?<!`)`([^`\n]+(?:\n[^`\n]+)*?)`(?!`)")
 # a placeholder of usage syntax or of a recipe: DIR, CKPT..., <run>, $RUN, "${OUT}", ...; my-agent is the
 # agent docs/agents.md shows how to add
 PLACEHOLDER = re.compile(r"^(?:[A-Z][A-Z0-9_]*(?:\.\.\.)?|<[^>]+>|.*\$.*|\.\.\.|my-agent)$")
+SHELL_WORDS = re.compile(r"\$\{?[A-Za-z_]\w*(\[@\])?\}?")  # a shell variable, outside an option's value
 # what a code span in prose may leave out: the required options of the command it names, an option's value
 INCOMPLETE = ("the following arguments are required", "expected one argument", "one of the arguments")
 ENV_ASSIGNMENT = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*=")
@@ -250,6 +251,8 @@ def check_command(argv: list[str], inline: bool) -> str | None:
         if takes_value and PLACEHOLDER.match(token):
             token = _placeholder_value(previous) or token
         elif token in ("...", "…"):  # "and so on" in usage syntax
+            continue
+        elif not takes_value and SHELL_WORDS.fullmatch(token):  # a script's optional flags: zero or more words
             continue
         concrete.append(token)
     for key in _override_keys(concrete):
