@@ -374,6 +374,25 @@ def test_report_runs_then_collects_several_checkpoints(checkpoint, tiny_dir, tmp
     assert "once for the seeds of one agent's settings" in (out / "report.md").read_text()
 
 
+def test_the_report_counts_the_runs_that_reached_their_target_and_their_frames_per_agent():
+    from common.evaluation.report import frames_to_learn_table
+
+    def run(agent: str, frames: int, reached: bool | None) -> dict:
+        return {"agent": agent, "frames": frames, "reached_target": reached}
+
+    runs = {
+        "zhu-seed0": run("zhu", 6_000_000, True),
+        "zhu-seed1": run("zhu", 8_000_000, True),
+        "zhu-seed2": run("zhu", 16_000_000, False),  # stopped at its frame budget: not in the mean
+        "usf-seed0": run("usf", 7_000_000, True),
+        "vusfa-no-target": run("vusfa", 500_000, None),  # trained without a target: not in the table
+    }
+    table = frames_to_learn_table(runs)
+    assert "| zhu | 3 | 2 | 7,000,000 ± 1,000,000 |" in table and "| usf | 1 | 1 | 7,000,000 |" in table
+    assert "vusfa" not in table
+    assert frames_to_learn_table({"a": run("zhu", 1, None)}) is None
+
+
 def test_a_finetuning_bin_that_no_trial_reached_is_a_gap_without_a_warning(recwarn):
     from common.evaluation.finetune import binned_mean_lengths
 

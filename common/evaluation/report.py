@@ -107,20 +107,21 @@ def _first_per_setting(labels: Sequence[str], states: dict[str, dict]) -> set[st
     return chosen
 
 
-def training_table(checkpoints: Sequence[str | Path], labels: Sequence[str]) -> str | None:
-    """How far each run trained: from the summary.json `usfnav train` wrote beside its checkpoint."""
+def run_summaries(checkpoints: Sequence[str | Path], labels: Sequence[str]) -> dict[str, dict]:
+    """The summary.json `usfnav train` (or the learner) wrote beside each checkpoint, by label; runs without one
+    are left out."""
+    paths = {label: RunFolder(Path(c).parent).summary for c, label in zip(checkpoints, labels)}
+    return {label: json.loads(path.read_text()) for label, path in paths.items() if path.is_file()}
+
+
+def training_table(runs: dict[str, dict]) -> str:
+    """How far each run trained."""
     lines = [
         "| run | agent | frames | wall time | frames/s | training goals: mean length (last 100 episodes) / shortest "
         "path |",
         "|---|---|---|---|---|---|",
     ]
-    found = False
-    for checkpoint, label in zip(checkpoints, labels):
-        path = RunFolder(Path(checkpoint).parent).summary
-        if not path.is_file():
-            continue
-        found = True
-        summary = json.loads(path.read_text())
+    for label, summary in runs.items():
         tasks = [t for t in summary["tasks"] if t["episodes"]]
         length = np.mean([t["mean_length_last_100"] for t in tasks]) if tasks else float("nan")
         shortest = np.mean([t["mean_shortest_last_100"] for t in tasks]) if tasks else float("nan")
@@ -128,7 +129,24 @@ def training_table(checkpoints: Sequence[str | Path], labels: Sequence[str]) -> 
             f"| {label} | {summary['agent']} | {summary['frames']:,} | {summary['wall_seconds'] / 60:.1f} min | "
             f"{summary['frames_per_second']:,.0f} | {length:.0f} / {shortest:.1f} ({length / shortest:.1f}x) |"
         )
-    return "\n".join(lines) + "\n" if found else None
+    return "\n".join(lines) + "\n"
+
+
+def frames_to_learn_table(runs: dict[str, dict]) -> str | None:
+    """Per agent, over its runs that stopped at a target (`target_ratio`): how many reached it, and the frames
+    that took as mean +- standard deviation over those that did; None when no run had a target."""
+    groups: dict[str, list[dict]] = {}
+    for summary in runs.values():
+        if summary.get("reached_target") is not None:
+            groups.setdefault(summary["agent"], []).append(summary)
+    if not groups:
+        return None
+    lines = ["| agent | runs | reached the target | frames to the target |", "|---|---|---|---|"]
+    for agent, group in groups.items():
+        reached = [s["frames"] for s in group if s["reached_target"]]
+        frames = f"{np.mean(reached):,.0f}" + (f" ± {np.std(reached):,.0f}" if len(reached) > 1 else "")
+        lines.append(f"| {agent} | {len(group)} | {len(reached)} | {frames if reached else '-'} |")
+    return "\n".join(lines) + "\n"
 
 
 def _by_agent(summaries: dict[str, dict], agents: dict[str, str]) -> dict[str, list[dict]]:
@@ -386,7 +404,19 @@ def report(
         f"Checkpoints: {', '.join(f'`{c}`' for c in checkpoints)}",
         f"Scenes: {', '.join(s.name for s in scenes)}",
         "",
-        *(["## Training", "", training, ""] if (training := training_table(checkpoints, labels)) else []),
+        *(["## Training", "", training_table(runs), ""] if (runs := run_summaries(checkpoints, labels)) else []),
+        *(
+            [
+                "Runs that stopped once every training goal's last 100 episodes came within their target of the "
+                "shortest path (`target_ratio`), by agent; frames to the target as mean ± standard deviation over "
+                "the runs that reached it:",
+                "",
+                learned,
+                "",
+            ]
+            if (learned := frames_to_learn_table(runs))
+            else []
+        ),
         "## Zero-shot success by agent",
         "",
         f"Mean ± standard deviation over each agent's checkpoints; the random policy acts on the same episodes; "
