@@ -34,7 +34,8 @@ LOG = logging.getLogger("usfnav.finetune")
 TRIAL_LOG = logging.getLogger("usfnav.finetune.trial")
 TRIAL_LOG.setLevel(logging.WARNING)
 # A trial trains one goal, which needs no run's 256 envs: a step over fewer frames learns more per frame. With
-# 32 an sfdp checkpoint came within 1.5x of new goals in 2.4x fewer frames than with 256 (docs/evaluation.md).
+# 32 an sfdp checkpoint came within 1.5x of a random new goal in 2.4x fewer frames than with 256, and of one at
+# distance 1 that 256 had not reached in 300,000 frames (docs/evaluation.md).
 TRIAL_ENVS = 32
 CURVE_COLUMNS = ["agent", "trial", "distance", "scene", "goal", "from_goal", "frames", "length", "shortest"]
 
