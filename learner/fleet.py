@@ -311,13 +311,10 @@ class Fleet:
             return sender if self.unregistered_logged <= REJECTIONS_LOGGED_PER_SENDER else None
 
     # --- reporting ---------------------------------------------------------------------------------
-    def alive(self) -> int:
+    def alive(self, mode: str | None = None) -> int:
+        """The live actors (pushing `mode`, if given)."""
         with self.lock:
-            return sum(r.alive for r in self.actors.values())
-
-    def alive_in_mode(self, mode: str) -> int:
-        with self.lock:
-            return sum(r.alive and r.mode == mode for r in self.actors.values())
+            return sum(r.alive and mode in (None, r.mode) for r in self.actors.values())
 
     def goals_without_envs(self, tasks: list[tuple[int, int]]) -> tuple[int, int, int]:
         """How many of the run's goals (`tasks`, as the welcome lists them) no live actor's env steps, as

@@ -497,7 +497,7 @@ class ParameterServer(TrainingState):
         """One warning line when the live gradient actors may together have more gradients in flight than the
         update queue holds, and again each time their number doubles: credit then no longer keeps the queue
         from filling, and a learner that falls behind drops gradients ("queue full")."""
-        actors = self.fleet.alive_in_mode(GRADIENTS)
+        actors = self.fleet.alive(GRADIENTS)
         in_flight = actors * self.config.updates_in_flight(GRADIENTS)
         needed = in_flight * self.gradient_bytes
         raise_to = []

@@ -144,8 +144,7 @@ def frames_to_learn_table(runs: dict[str, dict]) -> str | None:
     lines = ["| agent | runs | reached the target | frames to the target |", "|---|---|---|---|"]
     for agent, group in groups.items():
         reached = [s["frames"] for s in group if s["reached_target"]]
-        frames = f"{np.mean(reached):,.0f}" + (f" ± {np.std(reached):,.0f}" if len(reached) > 1 else "")
-        lines.append(f"| {agent} | {len(group)} | {len(reached)} | {frames if reached else '-'} |")
+        lines.append(f"| {agent} | {len(group)} | {len(reached)} | {mean_and_sd(reached, 0)} |")
     return "\n".join(lines) + "\n"
 
 
@@ -158,10 +157,10 @@ def _by_agent(summaries: dict[str, dict], agents: dict[str, str]) -> dict[str, l
 
 
 def mean_and_sd(values: list[float], digits: int, unit: str = "") -> str:
-    """mean +- standard deviation over checkpoints (just the value for one)."""
+    """mean +- standard deviation (over checkpoints, runs or trials; just the value for one), thousands separated."""
     if not values:
         return "-"
-    return f"{np.mean(values):.{digits}f}{unit}" + (f" ± {np.std(values):.{digits}f}" if len(values) > 1 else "")
+    return f"{np.mean(values):,.{digits}f}{unit}" + (f" ± {np.std(values):,.{digits}f}" if len(values) > 1 else "")
 
 
 def agent_table(summaries: dict[str, dict], agents: dict[str, str]) -> str:
