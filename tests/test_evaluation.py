@@ -293,10 +293,11 @@ def test_report_runs_then_collects_several_checkpoints(checkpoint, tiny_dir, tmp
     second = tmp_path / "second-run" / "checkpoint.pt"
     second.parent.mkdir()
     shutil.copy(checkpoint, second)
-    other_seed = tmp_path / "other-seed" / "checkpoint.pt"  # the same settings but for the seed
+    other_seed = tmp_path / "other-seed" / "checkpoint.pt"  # the same settings but for the seed and the budget
     other_seed.parent.mkdir()
     state = torch.load(checkpoint, weights_only=False)
-    torch.save({**state, "config": {**state["config"], "seed": state["config"]["seed"] + 1}}, other_seed)
+    config = {**state["config"], "seed": state["config"]["seed"] + 1, "frames": state["config"]["frames"] + 1}
+    torch.save({**state, "config": config}, other_seed)
     out = tmp_path / "report"
     args = [
         "report",
@@ -329,6 +330,7 @@ def test_report_runs_then_collects_several_checkpoints(checkpoint, tiny_dir, tmp
     text = (out / "report.md").read_text()
     assert (
         text.count("\n| success, training goals |") == 2
+        and "| agent | checkpoints | success, training goals | SPL, training goals | success, unseen goals |" in text
         and "(second-run)" in text
         and "![fine-tuning](finetune.png)" in text
     )

@@ -65,6 +65,22 @@ def pick_new_goal(
     raise ValueError(f"no state{where} is {distance} steps from any training goal")
 
 
+def trial_settings(frames: int, seed: int) -> dict:
+    """What a trial sets over its checkpoint's config: a trial from scratch depends on nothing of the config
+    these keys name."""
+    return {
+        "frames": frames,
+        "minutes": 0.0,
+        "target_ratio": 0.0,
+        "seed": seed,
+        "status_seconds": 1e9,
+        "checkpoint_seconds": 1e9,
+        "start_curriculum": False,  # the protocol's episodes start as the thesis's do, whatever trained the agent
+        "dashboard": False,  # a trial is one point of the protocol's plot, not a run to watch
+        "envs_per_worker": TRIAL_ENVS,
+    }
+
+
 def finetune_trial(
     checkpoint: dict,
     scenes: Sequence[Scene],
@@ -77,18 +93,7 @@ def finetune_trial(
 ) -> list[tuple[int, int, int]]:
     """Fine-tune from the checkpoint (or, `from_scratch`, from a fresh initialisation of its config) on one new
     goal; returns (frames so far, length, shortest) per episode."""
-    settings = {
-        "frames": frames,
-        "minutes": 0.0,
-        "target_ratio": 0.0,
-        "seed": seed,
-        "status_seconds": 1e9,
-        "checkpoint_seconds": 1e9,
-        "start_curriculum": False,  # the protocol's episodes start as the thesis's do, whatever trained the agent
-        "dashboard": False,  # a trial is one point of the protocol's plot, not a run to watch
-        "envs_per_worker": TRIAL_ENVS,
-        **(overrides or {}),
-    }
+    settings = {**trial_settings(frames, seed), **(overrides or {})}
     trainer = HogwildTrainer(saved_config(checkpoint["config"], settings), scenes, [task], out)
     if not from_scratch:
         trainer.net.load_state_dict(checkpoint["model"])

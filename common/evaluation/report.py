@@ -22,7 +22,14 @@ from pathlib import Path
 
 import numpy as np
 
-from common.evaluation.finetune import CONVERGED_RATIO, finetune, frames_to_ratio, plot_curves, read_curves
+from common.evaluation.finetune import (
+    CONVERGED_RATIO,
+    finetune,
+    frames_to_ratio,
+    plot_curves,
+    read_curves,
+    trial_settings,
+)
 from common.evaluation.zero_shot import (
     SUMMARY,
     TABLE,
@@ -93,13 +100,14 @@ def _first_per_agent(labels: Sequence[str], agents: dict[str, str], count: int) 
 
 
 def _first_per_setting(labels: Sequence[str], states: dict[str, dict]) -> set[str]:
-    """The first checkpoint (in the given order) of each agent, config but its seed, and training goals. A trial
-    from scratch depends on nothing else (the trial's seed replaces the run's), so the seeds of one agent's
-    settings share one set of trials from scratch."""
+    """The first checkpoint (in the given order) of each agent, config but what a trial sets over it (its seed and
+    budgets among them), and training goals. A trial from scratch depends on nothing else, so the seeds of one
+    agent's settings, and runs of it that differed only in their budgets, share one set of trials from scratch."""
     seen, chosen = set(), set()
+    overridden = trial_settings(1, 0)
     for label in labels:
         state = states[label]
-        config = {key: value for key, value in state["config"].items() if key != "seed"}
+        config = {key: value for key, value in state["config"].items() if key not in overridden}
         setting = json.dumps([state["agent"], sorted(map(list, state["tasks"])), config], sort_keys=True, default=str)
         if setting not in seen:
             seen.add(setting)
@@ -173,6 +181,7 @@ def agent_table(summaries: dict[str, dict], agents: dict[str, str]) -> str:
 
     columns = [
         ("success, training goals", "training", "success_rate", 100, 1, "%"),
+        ("SPL, training goals", "training", "spl", 1, 3, ""),
         ("success, unseen goals", "unseen", "success_rate", 100, 1, "%"),
         ("SPL, unseen goals", "unseen", "spl", 1, 3, ""),
         ("mean length, unseen goals", "unseen", "mean_length", 1, 1, ""),
