@@ -747,3 +747,37 @@ def test_a_run_trained_without_the_split_cannot_resume_keeping_it(checkpoint, ti
     )  # fmt: skip
     assert resumed.returncode == 2 and "trained without the held-out goal split" in resumed.stderr, resumed.stderr
     assert "Traceback" not in resumed.stderr and (run / "checkpoint.pt").read_bytes() == before
+
+
+def test_a_killed_finetune_keeps_the_trials_it_finished(checkpoint, tiny_dir, tmp_path, processes):
+    """SIGKILL during the second trial: the rerun collects the first, runs the second again, and a rerun with
+    other settings collects nothing."""
+    import signal
+
+    from tests.service import wait_for
+
+    out = tmp_path / "tune"
+    options = ["--trials", "2", "--distances", "1", "--set", "envs_per_worker=4", "--set", "workers=1"]
+    command = ["eval", "finetune", "--checkpoint", str(checkpoint), "--scenes", str(tiny_dir), "--out", str(out)]
+    first = processes.start("finetune", *command, "--frames", "3000", *options)
+    runs = out / "runs"
+    wait_for(lambda: (runs / "trial1-d1").is_dir() or first.poll() is not None, 30, "the second trial to start")
+    first.send_signal(signal.SIGKILL)
+    first.wait()
+    assert first.returncode == -signal.SIGKILL, first.log_path.read_text()
+    assert not (out / "curves.csv").exists() and not (runs / "trial1-d1" / "trial.json").exists()
+    finished = json.loads((runs / "trial0-d1" / "trial.json").read_text())["curve"]
+
+    again = evaluate("finetune", checkpoint, tiny_dir, out, "--frames", "3000", *options)
+    assert again.returncode == 0, again.stderr
+    assert (again.stdout + again.stderr).count("collecting the trial that finished") == 1
+    with open(out / "curves.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert [[int(r["frames"]), int(r["length"]), int(r["shortest"])] for r in rows if r["trial"] == "0"] == finished
+    assert {r["trial"] for r in rows} == {"0", "1"}
+
+    other = evaluate("finetune", checkpoint, tiny_dir, out, "--frames", "2000", *options)
+    assert other.returncode == 0, other.stderr
+    assert "collecting the trial" not in other.stdout + other.stderr
+    with open(out / "curves.csv") as f:
+        assert max(int(r["frames"]) for r in csv.DictReader(f)) <= 2000 + 4 * 5  # one more step of 4 envs at most

@@ -11,6 +11,7 @@ to reach 1.5x the shortest path (the training runs' target) compare the two.
 from __future__ import annotations
 
 import csv
+import json
 import logging
 import warnings
 from collections.abc import Collection, Sequence
@@ -20,6 +21,7 @@ import numpy as np
 
 from common.convergence import CONVERGED_RATIO, first_within, worst_goal_curve
 from common.env.goal_split import HELDOUT, THESIS, heldout_goals
+from common.run_folder import write_json_atomically
 from common.scenes.format import Scene
 from common.training.checkpoint import load_training_checkpoint
 from common.training.config import saved_config
@@ -37,6 +39,7 @@ TRIAL_LOG.setLevel(logging.WARNING)
 # 32 an sfdp checkpoint came within 1.5x of a random new goal in 2.4x fewer frames than with 256, and of one at
 # distance 1 that 256 had not reached in 300,000 frames (docs/evaluation.md).
 TRIAL_ENVS = 32
+TRIAL_RESULT = "trial.json"  # in a trial's folder once it finished: a rerun of the protocol collects it
 CURVE_COLUMNS = ["agent", "trial", "distance", "scene", "goal", "from_goal", "frames", "length", "shortest"]
 
 
@@ -105,6 +108,19 @@ def finetune_trial(
     return trainer.curve
 
 
+def finished_trial(run: Path, settings: dict) -> list[tuple[int, int, int]] | None:
+    """The curve of a trial that already finished in `run` with these settings (so that a protocol stopped part
+    way, a killed `usfnav report` among them, loses only the trial it was in), else None."""
+    path = run / TRIAL_RESULT
+    if not path.is_file():
+        return None
+    saved = json.loads(path.read_text())
+    if saved.get("settings") != json.loads(json.dumps(settings)):  # as JSON reads them back
+        return None
+    LOG.info(f"{run.name}: collecting the trial that finished in {run}")
+    return [tuple(episode) for episode in saved["curve"]]
+
+
 def finetune(
     checkpoint_path: str | Path,
     scenes: Sequence[Scene],
@@ -140,7 +156,20 @@ def finetune(
                 scenes, training, distance, np.random.default_rng([seed, DISTANCES.index(distance)]), forbidden
             )
             run = out / "runs" / f"trial{trial}-d{distance}"
-            curve = finetune_trial(checkpoint, scenes, (s, goal), frames, seed, run, overrides, from_scratch)
+            settings = {
+                "checkpoint": str(Path(checkpoint_path).resolve()),
+                "trained_frames": int(checkpoint["frames"]),
+                "updates": int(checkpoint["updates"]),
+                "task": [int(s), int(goal)],
+                "frames": frames,
+                "seed": seed,
+                "from_scratch": from_scratch,
+                "overrides": overrides or {},
+            }
+            curve = finished_trial(run, settings)
+            if curve is None:
+                curve = finetune_trial(checkpoint, scenes, (s, goal), frames, seed, run, overrides, from_scratch)
+                write_json_atomically(run / TRIAL_RESULT, {"settings": settings, "curve": curve})
             rows += [
                 [agent, trial, distance, scenes[s].name, goal, near, f, length, shortest]
                 for f, length, shortest in curve
