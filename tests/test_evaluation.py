@@ -376,6 +376,33 @@ def test_report_runs_then_collects_several_checkpoints(checkpoint, tiny_dir, tmp
     assert "once for the seeds of one agent's settings" in (out / "report.md").read_text()
 
 
+def test_a_report_is_rebuilt_from_its_folder_once_the_checkpoints_are_gone(checkpoint, tiny_dir, tmp_path):
+    """A reproduction spread over machines keeps only the report's folder: its results, what it read of each
+    checkpoint and a copy of the run's summary.json rebuild the same report without the run folders."""
+    import shutil
+
+    run = tmp_path / "moved-run"
+    shutil.copytree(checkpoint.parent, run)
+    out = tmp_path / "report"
+    options = ["--scenes", str(tiny_dir), "--out", str(out), "--goals-per-scene", "3", "--episodes", "2"]
+    options += ["--max-steps", "30"]
+    first = usfnav("report", str(run / "checkpoint.pt"), *options, "--finetune-frames", "0")
+    assert first.returncode == 0, first.stderr
+    text = (out / "report.md").read_text()
+    assert "| moved-run | sfdp |" in text.split("## Training")[1]
+    shutil.rmtree(run)
+    again = usfnav("report", str(run / "checkpoint.pt"), *options, "--finetune-frames", "0")
+    assert again.returncode == 0, again.stderr
+    assert "is gone; using what" in again.stdout and "protocol runs" not in again.stdout
+    assert (out / "report.md").read_text() == text
+    # what the kept results cannot answer is refused in one line, before any protocol runs
+    more = usfnav("report", str(run / "checkpoint.pt"), *options, "--finetune-frames", "300", "--trials", "1")
+    assert more.returncode != 0 and not (out / "moved-run" / "finetune").exists()
+    assert more.stderr.strip().splitlines()[-1].endswith("holds no finetune results of it"), more.stderr
+    never = usfnav("report", str(tmp_path / "never" / "checkpoint.pt"), *options, "--finetune-frames", "0")
+    assert never.returncode != 0 and "does not exist" in never.stderr.strip().splitlines()[-1]
+
+
 def test_the_report_counts_the_runs_that_reached_their_target_and_their_frames_per_agent():
     from common.evaluation.report import frames_to_learn_table
 

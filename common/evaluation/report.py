@@ -4,8 +4,10 @@ Each checkpoint's results go to OUT/<label>/zero-shot and OUT/<label>/finetune, 
 fine-tuning from a fresh initialisation to OUT/<label>/finetune-scratch (label: the run folder's name). A
 protocol whose folder already holds results written with the same settings is collected instead of
 recomputed, so a report can be rebuilt, extended with one more checkpoint, or continued after an
-interruption cheaply. Checkpoints of the same agent (seeds) are also summarised together, next to a
-uniformly random policy evaluated on the same episodes.
+interruption cheaply. OUT/<label> also keeps what the report reads of the checkpoint and of its run's
+summary.json, so that a report over checkpoints whose results are all in OUT is rebuilt without them (a
+reproduction spread over machines keeps only its report folder). Checkpoints of the same agent (seeds) are
+also summarised together, next to a uniformly random policy evaluated on the same episodes.
 """
 
 from __future__ import annotations
@@ -16,11 +18,11 @@ import dataclasses
 import json
 import logging
 import multiprocessing
-import os
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from common.evaluation.finetune import (
     CONVERGED_RATIO,
@@ -41,11 +43,14 @@ from common.evaluation.zero_shot import (
     zero_shot,
 )
 from common.logs import configure_logging
-from common.run_folder import RunFolder
+from common.run_folder import RunFolder, write_json_atomically, write_text_atomically
 from common.scenes.format import Scene, load_scene
 from common.training.checkpoint import load_training_checkpoint
 
 SETTINGS_FILE = "settings.json"  # what a protocol folder's results were made with
+CHECKPOINT_FILE = "checkpoint.json"  # in OUT/<label>: what the report reads of the checkpoint, and its path
+RUN_SUMMARY_FILE = "run-summary.json"  # in OUT/<label>: a copy of the training run's summary.json
+CHECKPOINT_KEYS = ("agent", "tasks", "frames", "updates", "config")  # all the report needs of a checkpoint
 RANDOM_LABEL = "random policy"
 FINETUNE, FINETUNE_SCRATCH = "finetune", "finetune-scratch"  # protocol folders: from the checkpoint, from scratch
 LOG = logging.getLogger("usfnav.report")
@@ -115,10 +120,30 @@ def _first_per_setting(labels: Sequence[str], states: dict[str, dict]) -> set[st
     return chosen
 
 
-def run_summaries(checkpoints: Sequence[str | Path], labels: Sequence[str]) -> dict[str, dict]:
-    """The summary.json `usfnav train` (or the learner) wrote beside each checkpoint, by label; runs without one
-    are left out."""
-    paths = {label: RunFolder(Path(c).parent).summary for c, label in zip(checkpoints, labels)}
+def checkpoint_state(checkpoint: str | Path, folder: Path, scenes: Sequence[Scene]) -> dict:
+    """What the report reads of a checkpoint (CHECKPOINT_KEYS), kept in `folder` (OUT/<label>) beside a copy of
+    its run's summary.json; read back from there when the checkpoint is gone."""
+    path = str(Path(checkpoint).resolve())
+    kept = folder / CHECKPOINT_FILE
+    if Path(checkpoint).is_file():
+        state = {k: v for k, v in load_training_checkpoint(checkpoint, scenes).state.items() if k in CHECKPOINT_KEYS}
+        # as JSON reads it back, so that a kept state and a loaded one compare alike
+        state = json.loads(json.dumps(state, default=str))
+        write_json_atomically(kept, {"checkpoint": path, "state": state})
+        summary = RunFolder(Path(checkpoint).parent).summary
+        if summary.is_file():
+            write_text_atomically(folder / RUN_SUMMARY_FILE, summary.read_text())
+        return state
+    if kept.is_file() and (saved := json.loads(kept.read_text()))["checkpoint"] == path:
+        LOG.info(f"report: {checkpoint} is gone; using what {kept} keeps of it")
+        return saved["state"]
+    raise ValueError(f"report: {checkpoint} does not exist, and {kept} keeps no earlier report's copy of it")
+
+
+def run_summaries(out: Path, labels: Sequence[str]) -> dict[str, dict]:
+    """The summary.json `usfnav train` (or the learner) wrote beside each checkpoint, as kept in OUT/<label>, by
+    label; runs without one are left out."""
+    paths = {label: out / label / RUN_SUMMARY_FILE for label in labels}
     return {label: json.loads(path.read_text()) for label, path in paths.items() if path.is_file()}
 
 
@@ -347,15 +372,7 @@ def report(
     labels = [label_of(c) for c in checkpoints]
     if len(set(labels)) != len(labels):
         raise ValueError(f"report: checkpoints must come from differently named run folders (got {', '.join(labels)})")
-    # only what the report needs from each checkpoint, not its weights and optimiser statistics
-    states = {
-        label: {
-            key: value
-            for key, value in load_training_checkpoint(c, scenes).state.items()
-            if key in ("agent", "tasks", "frames", "updates", "config")
-        }
-        for label, c in zip(labels, checkpoints)
-    }
+    states = {label: checkpoint_state(c, out / label, scenes) for label, c in zip(labels, checkpoints)}
     agents = {label: states[label]["agent"] for label in labels}
     tuned = _first_per_agent(labels, agents, finetune_per_agent) if finetune_frames else set()
     tunings = [FINETUNE, FINETUNE_SCRATCH] if finetune_from_scratch else [FINETUNE]
@@ -380,12 +397,15 @@ def report(
             folder = out / label / protocol
             if _is_done(folder, settings):
                 LOG.info(f"report: {label}: collecting the {protocol} results already in {folder}")
+            elif not Path(checkpoint).is_file():
+                raise ValueError(f"report: {checkpoint} is gone and {folder} holds no {protocol} results of it")
             else:
                 work.append((protocol, str(checkpoint), [str(s.path) for s in scenes], str(folder), settings))
     if work:
         work.sort(key=lambda item: item[0] == "zero-shot")  # the long runs first, so that the pool ends together
         jobs = max(1, min(jobs, len(work)))
-        threads = max(1, (os.cpu_count() or 1) // jobs)
+        # torch's own count follows OMP_NUM_THREADS and the CPUs this process may use, as a training run's does
+        threads = max(1, torch.get_num_threads() // jobs)
         LOG.info(f"report: {len(work)} protocol runs, {jobs} at a time")
         with concurrent.futures.ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
             for done in concurrent.futures.as_completed([pool.submit(_run_protocol, *item, threads) for item in work]):
@@ -412,7 +432,7 @@ def report(
         f"Checkpoints: {', '.join(f'`{c}`' for c in checkpoints)}",
         f"Scenes: {', '.join(s.name for s in scenes)}",
         "",
-        *(["## Training", "", training_table(runs), ""] if (runs := run_summaries(checkpoints, labels)) else []),
+        *(["## Training", "", training_table(runs), ""] if (runs := run_summaries(out, labels)) else []),
         *(
             [
                 "Runs that stopped once every training goal's last 100 episodes came within their target of the "

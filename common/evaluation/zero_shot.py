@@ -11,7 +11,6 @@ from __future__ import annotations
 import collections
 import csv
 import dataclasses
-import json
 import logging
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
@@ -23,7 +22,7 @@ from tqdm import tqdm
 from common.env.goal_split import HELDOUT, SPLIT_SEED, THESIS, check_split, heldout_goals, heldout_tasks
 from common.env.rules import valid_starts
 from common.env.vector import VectorNavigationEnv
-from common.run_folder import CHECKPOINT
+from common.run_folder import CHECKPOINT, write_json_atomically, write_text_atomically
 from common.scenes.format import NUM_ACTIONS, Scene
 from common.training.checkpoint import load_training_checkpoint
 from common.training.state import build_agent, pick_device
@@ -310,8 +309,9 @@ def write_outputs(episodes: Sequence[Episode], summary: dict, out: Path, title: 
                     f"{np.mean([e.collisions for e in group]):.2f}",
                 ]
             )
-    (out / SUMMARY).write_text(json.dumps(summary, indent=2))
-    (out / TABLE).write_text(markdown_table(summary, title))
+    # whole or not at all, for a report that reads them while another one writes the same folder
+    write_text_atomically(out / TABLE, markdown_table(summary, title))
+    write_json_atomically(out / SUMMARY, summary)
 
 
 def load_policy(

@@ -12,8 +12,10 @@
 #   heldout             the held-out-goal report: sfdp, usf and zhu with deploy/configs/generalise.toml, 3 seeds each,
 #                       4,000,000 frames, then the report on the held-out split and on the thesis's split
 #   seeds               the thesis-preset table with 3 seeds: zhu, usf, sfdp and vusfa with usfnav train's defaults,
-#                       3 seeds each, each until 1.5x on all 20 goals or 16,000,000 frames, then the report (the thesis's
-#                       protocols, fine-tuning from every checkpoint and from scratch once per agent)
+#                       3 seeds each, each until 1.5x on all 20 goals or 16,000,000 frames and then evaluated (the
+#                       thesis's protocols, fine-tuning from every checkpoint and from scratch once per agent), then the
+#                       report over all 12 from the results kept in OUT/seeds; run again with the same OUT, it goes on
+#                       with the runs whose results are not there yet
 # OUT: the folder for the runs, the reports and the figures; by default a new one, results-DATE-TIME. The
 # committed figures are only replaced when OUT is docs/results: the figures then go there and the runs to
 # runs/ (RUNS=... names another folder).
@@ -118,20 +120,37 @@ fi
 if [ "$STAGE" = seeds ]; then
   # usfnav train's defaults (the start curriculum, 256 envs, lr 0.002 annealed over 30 M frames) with a frame
   # budget rather than a wall-clock one, so that runs sharing the machine train as far; a run that was
-  # interrupted continues from its last checkpoint
-  mkdir -p "$RUNS/seeds"
+  # interrupted continues from its last checkpoint. Each run is evaluated as soon as it has trained, into the
+  # report's folder, which keeps its results and what it read of the run: a reproduction spread over several
+  # machines, whose runs folder is lost in between, goes on from what that folder holds.
+  # Zero-shot as the headline report; fine-tuning from every checkpoint, 2 trials x 4 distances x 300,000
+  # frames, and the same trials from scratch once per agent (on its seed-0 run).
+  REPORT="$FIGURES/seeds"
+  mkdir -p "$RUNS/seeds" "$REPORT"
+  export RUNS SCENES REPORT
+  evaluate_run() {
+    local agent=$1 seed=$2 label="$1-seed$2" run="$RUNS/seeds/$1-seed$2" scratch=()
+    [ "$seed" = 0 ] && scratch=(--finetune-from-scratch)
+    [ -f "$REPORT/$label/zero-shot/settings.json" ] && [ -f "$REPORT/$label/finetune/settings.json" ] &&
+      { [ "$seed" != 0 ] || [ -f "$REPORT/$label/finetune-scratch/settings.json" ]; } && return 0
+    if [ ! -f "$run/summary.json" ]; then
+      local resume=""
+      [ -f "$run/checkpoint.pt" ] && resume=--resume
+      usfnav train --agent "$agent" --scenes "$SCENES" --set seed="$seed" --set target_ratio=1.5 --frames 16000000 \
+        --set status_seconds=60 --out "$run" $resume >> "$run.log" 2>&1 || { echo "$label: training failed, see $run.log"; return 1; }
+      echo "trained $label"
+    fi
+    usfnav report "$run/checkpoint.pt" --scenes "$SCENES" --out "$REPORT" --goals-per-scene 100 \
+      --finetune-frames 300000 --trials 2 "${scratch[@]}" >> "$run-report.log" 2>&1 ||
+      { echo "$label: evaluation failed, see $run-report.log"; return 1; }
+    echo "evaluated $label"
+  }
+  export -f evaluate_run
   for seed in "${SEEDS[@]}"; do for agent in "${AGENTS[@]}"; do echo "$agent $seed"; done; done |
-    xargs -P "$JOBS" -L 1 sh -c 'run="$0/seeds/$2-seed$3"; [ -f "$run/summary.json" ] ||
-      { resume=""; [ -f "$run/checkpoint.pt" ] && resume=--resume
-        usfnav train --agent "$2" --scenes "$1" --set seed="$3" --set target_ratio=1.5 --frames 16000000 \
-          --set status_seconds=60 --out "$run" $resume >> "$run.log" 2>&1 && echo "trained $2 seed $3"; }' \
-      "$RUNS" "$SCENES"
+    xargs -P "$JOBS" -L 1 bash -c 'evaluate_run "$@"' _
   checkpoints=()
   for agent in zhu usf sfdp vusfa; do for seed in "${SEEDS[@]}"; do checkpoints+=("$RUNS/seeds/$agent-seed$seed/checkpoint.pt"); done; done
-  # zero-shot as the headline report; fine-tuning from every checkpoint, 2 trials x 4 distances x 300,000
-  # frames, and the same trials from scratch once per agent
-  usfnav report "${checkpoints[@]}" --scenes "$SCENES" --out "$RUNS/seeds-report" --goals-per-scene 100 \
+  # the report over all 12, from the results in its folder
+  usfnav report "${checkpoints[@]}" --scenes "$SCENES" --out "$REPORT" --goals-per-scene 100 \
     --finetune-frames 300000 --trials 2 --finetune-from-scratch --jobs "$JOBS"
-  mkdir -p "$FIGURES/seeds"
-  cp "$RUNS"/seeds-report/{report.md,zero_shot.png,finetune.png} "$FIGURES/seeds/"
 fi
