@@ -825,7 +825,7 @@ def build_parser() -> argparse.ArgumentParser:
         "that many steps from a training goal (or any new goal for 'random'), fine-tune a copy of the "
         "checkpoint on it for --frames frames with the in-process trainer, and log episode length "
         "against frames; each trial's log line says after how many frames its last 100 episodes came within "
-        "1.5x the shortest path. Writes curves.csv and finetune.png (mean episode length against frames, one "
+        "1.5x the shortest path. Writes curves.csv.gz and finetune.png (mean episode length against frames, one "
         "standard deviation shaded, one panel per distance, like the thesis's Fig. 7.3). --from-scratch runs the "
         "same trials from a fresh initialisation of the checkpoint's config: the baseline transfer must beat.",
         func=cmd_eval_finetune,
@@ -857,7 +857,9 @@ def build_parser() -> argparse.ArgumentParser:
         "the zero-shot protocol and the fine-tuning protocol for each checkpoint, then write "
         "OUT/report.md: per agent, the zero-shot figures as mean +- standard deviation over its "
         "checkpoints (seeds) next to a uniformly random policy on the same episodes, a success plot, "
-        "each checkpoint's table, and the fine-tuning plot and table of all of them.",
+        "each checkpoint's table, and the fine-tuning plot and table of all of them. OUT/<run>/ keeps what the "
+        "report read of the checkpoint, so a checkpoint that is gone is served from there when OUT holds all "
+        "its results.",
         func=cmd_report,
     )
     rep.add_argument(

@@ -4,6 +4,7 @@ Monte-Carlo estimate, and `usfnav eval zero-shot` on a real checkpoint writes it
 from __future__ import annotations
 
 import csv
+import gzip
 import json
 import tomllib
 from pathlib import Path
@@ -23,7 +24,7 @@ from common.env.goal_split import (
     training_goals,
     training_split,
 )
-from common.evaluation.finetune import DISTANCES, frames_to_ratio, pick_new_goal
+from common.evaluation.finetune import CURVES, DISTANCES, frames_to_ratio, pick_new_goal
 from common.evaluation.zero_shot import episode_plan, expert_policy, random_policy, run_episodes, summarise
 from common.scenes.format import load_scene
 from common.training.checkpoint import load_checkpoint
@@ -247,7 +248,7 @@ def test_finetune_command_writes_curves_and_a_plot(checkpoint, tiny_dir, tmp_pat
         "workers=1",
     )
     assert result.returncode == 0, result.stderr
-    with open(out / "curves.csv") as f:
+    with gzip.open(out / CURVES, "rt") as f:
         rows = list(csv.DictReader(f))
     assert {(r["trial"], r["distance"]) for r in rows} == {("0", "1"), ("0", "random"), ("1", "1"), ("1", "random")}
     assert all(r["agent"] == "sfdp" for r in rows)
@@ -262,7 +263,7 @@ def test_finetune_command_writes_curves_and_a_plot(checkpoint, tiny_dir, tmp_pat
         "--from-scratch", "--set", "envs_per_worker=4", "--set", "workers=1",
     )  # fmt: skip
     assert fresh.returncode == 0, fresh.stderr
-    with open(scratch / "curves.csv") as f:
+    with gzip.open(scratch / CURVES, "rt") as f:
         assert {r["agent"] for r in csv.DictReader(f)} == {"sfdp from scratch"}
 
     def parameters(path) -> torch.Tensor:
@@ -355,10 +356,10 @@ def test_report_runs_then_collects_several_checkpoints(checkpoint, tiny_dir, tmp
     training = text.split("## Training")[1].split("## Zero-shot")[0]
     assert f"| {checkpoint.parent.name} | sfdp |" in training and "second-run" not in training
     # --finetune-per-agent 1: only the first sfdp checkpoint is fine-tuned, from it and from scratch
-    assert (out / checkpoint.parent.name / "finetune" / "curves.csv").is_file() and not (
+    assert (out / checkpoint.parent.name / "finetune" / CURVES).is_file() and not (
         out / "second-run" / "finetune"
     ).exists()
-    with open(out / checkpoint.parent.name / "finetune-scratch" / "curves.csv") as f:
+    with gzip.open(out / checkpoint.parent.name / "finetune-scratch" / CURVES, "rt") as f:
         assert {r["agent"] for r in csv.DictReader(f)} == {"sfdp from scratch"}
     reached = text.split("Trials whose last 100 episodes came within 1.5x")[1]
     assert "| sfdp | " in reached and "| sfdp from scratch | " in reached
@@ -370,7 +371,7 @@ def test_report_runs_then_collects_several_checkpoints(checkpoint, tiny_dir, tmp
     # every checkpoint fine-tuned: another seed of the same settings shares the first one's trials from scratch
     every = usfnav(*args[:3], str(other_seed), *args[3:-4], "0", *args[-3:])
     assert every.returncode == 0, every.stderr
-    assert (out / "other-seed" / "finetune" / "curves.csv").is_file()
+    assert (out / "other-seed" / "finetune" / CURVES).is_file()
     assert not (out / "other-seed" / "finetune-scratch").exists()
     assert not (out / "second-run" / "finetune-scratch").exists()
     assert "once for the seeds of one agent's settings" in (out / "report.md").read_text()
@@ -792,13 +793,13 @@ def test_a_killed_finetune_keeps_the_trials_it_finished(checkpoint, tiny_dir, tm
     first.send_signal(signal.SIGKILL)
     first.wait()
     assert first.returncode == -signal.SIGKILL, first.log_path.read_text()
-    assert not (out / "curves.csv").exists() and not (runs / "trial1-d1" / "trial.json").exists()
+    assert not (out / CURVES).exists() and not (runs / "trial1-d1" / "trial.json").exists()
     finished = json.loads((runs / "trial0-d1" / "trial.json").read_text())["curve"]
 
     again = evaluate("finetune", checkpoint, tiny_dir, out, "--frames", "3000", *options)
     assert again.returncode == 0, again.stderr
     assert (again.stdout + again.stderr).count("collecting the trial that finished") == 1
-    with open(out / "curves.csv") as f:
+    with gzip.open(out / CURVES, "rt") as f:
         rows = list(csv.DictReader(f))
     assert [[int(r["frames"]), int(r["length"]), int(r["shortest"])] for r in rows if r["trial"] == "0"] == finished
     assert {r["trial"] for r in rows} == {"0", "1"}
@@ -806,5 +807,5 @@ def test_a_killed_finetune_keeps_the_trials_it_finished(checkpoint, tiny_dir, tm
     other = evaluate("finetune", checkpoint, tiny_dir, out, "--frames", "2000", *options)
     assert other.returncode == 0, other.stderr
     assert "collecting the trial" not in other.stdout + other.stderr
-    with open(out / "curves.csv") as f:
+    with gzip.open(out / CURVES, "rt") as f:
         assert max(int(r["frames"]) for r in csv.DictReader(f)) <= 2000 + 4 * 5  # one more step of 4 envs at most

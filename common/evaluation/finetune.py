@@ -11,6 +11,8 @@ to reach 1.5x the shortest path (the training runs' target) compare the two.
 from __future__ import annotations
 
 import csv
+import gzip
+import io
 import json
 import logging
 import warnings
@@ -40,6 +42,9 @@ TRIAL_LOG.setLevel(logging.WARNING)
 # distance 1 that 256 had not reached in 300,000 frames (docs/evaluation.md).
 TRIAL_ENVS = 32
 TRIAL_RESULT = "trial.json"  # in a trial's folder once it finished: a rerun of the protocol collects it
+# one row per fine-tuning episode, compressed: a trial that learns a near goal ends tens of thousands of episodes
+# (2 MB of CSV), which gzip shrinks about 14x
+CURVES = "curves.csv.gz"
 CURVE_COLUMNS = ["agent", "trial", "distance", "scene", "goal", "from_goal", "frames", "length", "shortest"]
 
 
@@ -131,7 +136,7 @@ def finetune(
     overrides: dict | None = None,
     from_scratch: bool = False,
 ) -> Path:
-    """Every (trial, distance) fine-tuning run; writes and returns curves.csv. `from_scratch`: the same trials
+    """Every (trial, distance) fine-tuning run; writes and returns OUT/curves.csv.gz. `from_scratch`: the same trials
     from a fresh initialisation of the checkpoint's config, labelled "AGENT from scratch"."""
     checkpoint = load_training_checkpoint(checkpoint_path, scenes).state
     if trials > len(TRIAL_SEEDS):
@@ -181,8 +186,9 @@ def finetune(
                 f"{len(curve)} episodes; last 20 at {np.mean(tail) if tail else float('nan'):.2f}x the shortest path; "
                 + (f"{CONVERGED_RATIO}x after {reached:,} frames" if reached is not None else f"not {CONVERGED_RATIO}x")
             )
-    path = out / "curves.csv"
-    with open(path, "w", newline="") as f:
+    path = out / CURVES
+    # no timestamp in the gzip header: the same curves give the same bytes, so a rebuilt report changes no file
+    with io.TextIOWrapper(gzip.GzipFile(path, "wb", mtime=0), newline="") as f:
         writer = csv.writer(f)
         writer.writerow(CURVE_COLUMNS)
         writer.writerows(rows)
@@ -205,7 +211,7 @@ def read_curves(paths: Sequence[str | Path]) -> list[dict]:
     """Every curve row; "source" (the file) keeps trial k of one checkpoint apart from trial k of another."""
     rows = []
     for path in paths:
-        with open(path) as f:
+        with gzip.open(path, "rt", newline="") as f:
             rows += [
                 {
                     **r,

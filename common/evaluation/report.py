@@ -26,6 +26,7 @@ import torch
 
 from common.evaluation.finetune import (
     CONVERGED_RATIO,
+    CURVES,
     finetune,
     frames_to_ratio,
     plot_curves,
@@ -56,9 +57,10 @@ FINETUNE, FINETUNE_SCRATCH = "finetune", "finetune-scratch"  # protocol folders:
 LOG = logging.getLogger("usfnav.report")
 
 
-def _is_done(folder: Path, settings: dict) -> bool:
+def _is_done(folder: Path, settings: dict, result: str) -> bool:
+    """Whether `folder` holds the protocol's `result` file, made with these settings."""
     path = folder / SETTINGS_FILE
-    return path.is_file() and json.loads(path.read_text()) == settings
+    return (folder / result).is_file() and path.is_file() and json.loads(path.read_text()) == settings
 
 
 def _mark_done(folder: Path, settings: dict) -> None:
@@ -395,7 +397,7 @@ def report(
             protocols += [(protocol, tuning) for protocol in protocols_of[label]]
         for protocol, settings in protocols:
             folder = out / label / protocol
-            if _is_done(folder, settings):
+            if _is_done(folder, settings, SUMMARY if protocol == "zero-shot" else CURVES):
                 LOG.info(f"report: {label}: collecting the {protocol} results already in {folder}")
             elif not Path(checkpoint).is_file():
                 raise ValueError(f"report: {checkpoint} is gone and {folder} holds no {protocol} results of it")
@@ -417,7 +419,7 @@ def report(
         "options": {k: v for k, v in dataclasses.asdict(zero_shot_options).items() if k != "greedy"},
     }
     baseline = out / "random" / "zero-shot"
-    if not _is_done(baseline, baseline_settings):
+    if not _is_done(baseline, baseline_settings, SUMMARY):
         training = [tuple(t) for t in baseline_settings["training"]]
         random_zero_shot(scenes, training, baseline, ZeroShotOptions(**baseline_settings["options"]))
         _mark_done(baseline, baseline_settings)
@@ -465,12 +467,7 @@ def report(
         "",
     ]
     lines += [(out / label / "zero-shot" / TABLE).read_text() + "\n" for label in labels]
-    curve_files = [
-        out / label / protocol / "curves.csv"
-        for label in labels
-        for protocol in protocols_of[label]
-        if (out / label / protocol / "curves.csv").is_file()
-    ]
+    curve_files = [out / label / protocol / CURVES for label in labels for protocol in protocols_of[label]]
     if curve_files:
         rows = read_curves(curve_files)
         plot = plot_curves(rows, out / "finetune.png")

@@ -15,7 +15,7 @@
 #                       3 seeds each, each until 1.5x on all 20 goals or 16,000,000 frames and then evaluated (the
 #                       thesis's protocols, fine-tuning from every checkpoint and from scratch once per agent), then the
 #                       report over all 12 from the results kept in OUT/seeds; run again with the same OUT, it goes on
-#                       with the runs whose results are not there yet
+#                       with the runs whose results are not there yet (LABELS="zhu-seed1 zhu-seed2" runs only those)
 # OUT: the folder for the runs, the reports and the figures; by default a new one, results-DATE-TIME. The
 # committed figures are only replaced when OUT is docs/results: the figures then go there and the runs to
 # runs/ (RUNS=... names another folder).
@@ -128,11 +128,18 @@ if [ "$STAGE" = seeds ]; then
   REPORT="$FIGURES/seeds"
   mkdir -p "$RUNS/seeds" "$REPORT"
   export RUNS SCENES REPORT
+  evaluated() {  # whether the report's folder holds every result of run $1 (seed $2)
+    local label=$1 protocols=(finetune)
+    [ "$2" = 0 ] && protocols+=(finetune-scratch)
+    [ -f "$REPORT/$label/zero-shot/settings.json" ] && [ -f "$REPORT/$label/zero-shot/summary.json" ] || return 1
+    for protocol in "${protocols[@]}"; do
+      [ -f "$REPORT/$label/$protocol/settings.json" ] && [ -f "$REPORT/$label/$protocol/curves.csv.gz" ] || return 1
+    done
+  }
   evaluate_run() {
-    local agent=$1 seed=$2 label="$1-seed$2" run="$RUNS/seeds/$1-seed$2" scratch=()
-    [ "$seed" = 0 ] && scratch=(--finetune-from-scratch)
-    [ -f "$REPORT/$label/zero-shot/settings.json" ] && [ -f "$REPORT/$label/finetune/settings.json" ] &&
-      { [ "$seed" != 0 ] || [ -f "$REPORT/$label/finetune-scratch/settings.json" ]; } && return 0
+    local agent=$1 seed=$2 label="$1-seed$2" run="$RUNS/seeds/$1-seed$2" scratch=""
+    [ "$seed" = 0 ] && scratch=--finetune-from-scratch
+    evaluated "$label" "$seed" && return 0
     if [ ! -f "$run/summary.json" ]; then
       local resume=""
       [ -f "$run/checkpoint.pt" ] && resume=--resume
@@ -141,16 +148,28 @@ if [ "$STAGE" = seeds ]; then
       echo "trained $label"
     fi
     usfnav report "$run/checkpoint.pt" --scenes "$SCENES" --out "$REPORT" --goals-per-scene 100 \
-      --finetune-frames 300000 --trials 2 "${scratch[@]}" >> "$run-report.log" 2>&1 ||
+      --finetune-frames 300000 --trials 2 $scratch >> "$run-report.log" 2>&1 ||
       { echo "$label: evaluation failed, see $run-report.log"; return 1; }
     echo "evaluated $label"
   }
-  export -f evaluate_run
-  for seed in "${SEEDS[@]}"; do for agent in "${AGENTS[@]}"; do echo "$agent $seed"; done; done |
-    xargs -P "$JOBS" -L 1 bash -c 'evaluate_run "$@"' _
-  checkpoints=()
-  for agent in zhu usf sfdp vusfa; do for seed in "${SEEDS[@]}"; do checkpoints+=("$RUNS/seeds/$agent-seed$seed/checkpoint.pt"); done; done
-  # the report over all 12, from the results in its folder
-  usfnav report "${checkpoints[@]}" --scenes "$SCENES" --out "$REPORT" --goals-per-scene 100 \
-    --finetune-frames 300000 --trials 2 --finetune-from-scratch --jobs "$JOBS"
+  export -f evaluated evaluate_run
+  # LABELS="zhu-seed1 zhu-seed2" runs only those, so that machines can share the stage (each then commits or
+  # copies back OUT/seeds)
+  if [ -n "${LABELS:-}" ]; then
+    for label in $LABELS; do echo "${label%-seed*} ${label##*-seed}"; done
+  else
+    for seed in "${SEEDS[@]}"; do for agent in "${AGENTS[@]}"; do echo "$agent $seed"; done; done
+  fi | xargs -P "$JOBS" -L 1 bash -c 'evaluate_run "$@"' _ || echo "some runs failed (above); the others went on"
+  checkpoints=() missing=()
+  for agent in zhu usf sfdp vusfa; do for seed in "${SEEDS[@]}"; do
+    checkpoints+=("$RUNS/seeds/$agent-seed$seed/checkpoint.pt")
+    evaluated "$agent-seed$seed" "$seed" || missing+=("$agent-seed$seed")
+  done; done
+  if [ "${#missing[@]}" -gt 0 ]; then
+    echo "the report over all 12 waits for: ${missing[*]}"
+  else
+    # the report over all 12, from the results in its folder
+    usfnav report "${checkpoints[@]}" --scenes "$SCENES" --out "$REPORT" --goals-per-scene 100 \
+      --finetune-frames 300000 --trials 2 --finetune-from-scratch --jobs "$JOBS"
+  fi
 fi
