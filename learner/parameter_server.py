@@ -640,10 +640,11 @@ class ParameterServer(TrainingState):
         self.versions_reserved = reserved
 
     def tick(self) -> None:
+        attempted_at = time.perf_counter()
         try:
             self.reserve_versions()
         except OSError as exc:
-            self.report_write_failure("version reservation", exc)
+            self.report_write_failure("version reservation", exc, attempted_at)
 
     # --- the run --------------------------------------------------------------------------------------
     def serve(self) -> dict:

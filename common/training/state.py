@@ -295,11 +295,12 @@ class TrainingState:
             atomic_write(copy, lambda partial: shutil.copyfile(path, partial))
         return path
 
-    def report_write_failure(self, what: str, error: OSError) -> None:
-        """Once per checkpoint interval, whatever keeps failing (a full disk): training goes on."""
-        now = time.monotonic()
-        if now - self.write_failures.get(what, -math.inf) >= self.config.checkpoint_seconds:
-            self.write_failures[what] = now
+    def report_write_failure(self, what: str, error: OSError, attempted_at: float) -> None:
+        """Once per checkpoint interval, whatever keeps failing (a full disk): training goes on. The interval
+        is counted between attempts (time.perf_counter() when each began), not failures: checkpoints are
+        attempted once per interval, and a write that fails sooner than the one before must still be said."""
+        if attempted_at - self.write_failures.get(what, -math.inf) >= self.config.checkpoint_seconds:
+            self.write_failures[what] = attempted_at
             self.log.error(f"{what} not written: {reason(error)}; training goes on, the previous one stays valid")
 
     def tick(self) -> None:
@@ -373,7 +374,7 @@ class TrainingState:
                 try:
                     self.checkpoint()
                 except OSError as exc:
-                    self.report_write_failure("checkpoint", exc)
+                    self.report_write_failure("checkpoint", exc, now)
                 last_checkpoint = now
             self.tick()
         self.episodes.freeze()
