@@ -404,6 +404,33 @@ def test_a_report_is_rebuilt_from_its_folder_once_the_checkpoints_are_gone(check
     assert never.returncode != 0 and "does not exist" in never.stderr.strip().splitlines()[-1]
 
 
+def test_a_report_folder_moved_with_its_runs_collects_its_results(checkpoint, tiny_dir, tmp_path):
+    """Results name their checkpoint by its path from OUT: a checkout at another place (or another machine's,
+    the same layout) collects them instead of recomputing, and so do records that hold the absolute path."""
+    import shutil
+
+    here = tmp_path / "here"
+    shutil.copytree(checkpoint.parent, here / "runs" / "sfdp-seed0")
+    options = ["--scenes", str(tiny_dir), "--goals-per-scene", "3", "--episodes", "2", "--max-steps", "30"]
+    options += ["--finetune-frames", "0"]
+    first = usfnav("report", str(here / "runs/sfdp-seed0/checkpoint.pt"), "--out", str(here / "report"), *options)
+    assert first.returncode == 0, first.stderr
+    settings = here / "report/sfdp-seed0/zero-shot/settings.json"
+    assert json.loads(settings.read_text())["checkpoint"] == "../runs/sfdp-seed0/checkpoint.pt"
+    there = tmp_path / "there"
+    shutil.move(here, there)
+    moved = usfnav("report", str(there / "runs/sfdp-seed0/checkpoint.pt"), "--out", str(there / "report"), *options)
+    assert moved.returncode == 0, moved.stderr
+    assert "collecting the zero-shot results" in moved.stdout and "protocol runs" not in moved.stdout
+    # a record from before the path was relative: the absolute path of the same checkpoint
+    settings = there / "report/sfdp-seed0/zero-shot/settings.json"
+    record = json.loads(settings.read_text())
+    settings.write_text(json.dumps({**record, "checkpoint": str(there / "runs/sfdp-seed0/checkpoint.pt")}))
+    older = usfnav("report", str(there / "runs/sfdp-seed0/checkpoint.pt"), "--out", str(there / "report"), *options)
+    assert older.returncode == 0, older.stderr
+    assert "collecting the zero-shot results" in older.stdout and "protocol runs" not in older.stdout
+
+
 def test_the_report_counts_the_runs_that_reached_their_target_and_their_frames_per_agent():
     from common.evaluation.report import frames_to_learn_table
 

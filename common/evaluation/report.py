@@ -18,6 +18,7 @@ import dataclasses
 import json
 import logging
 import multiprocessing
+import os
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -57,10 +58,25 @@ FINETUNE, FINETUNE_SCRATCH = "finetune", "finetune-scratch"  # protocol folders:
 LOG = logging.getLogger("usfnav.report")
 
 
+def recorded_path(checkpoint: str | Path, out: Path) -> str:
+    """A checkpoint as OUT's results name it: its path from OUT, so that OUT and the runs beside it can move
+    together (another checkout, another machine) and still be collected."""
+    return os.path.relpath(Path(checkpoint).resolve(), out.resolve())
+
+
+def _read_record(path: Path, out: Path) -> dict:
+    """A settings.json or checkpoint.json under OUT, its checkpoint named as recorded_path names it (records
+    written before 2026-12-25 hold the absolute path)."""
+    record = json.loads(path.read_text())
+    if os.path.isabs(record.get("checkpoint", "")):
+        record["checkpoint"] = os.path.relpath(record["checkpoint"], out.resolve())
+    return record
+
+
 def _is_done(folder: Path, settings: dict, result: str) -> bool:
-    """Whether `folder` holds the protocol's `result` file, made with these settings."""
+    """Whether `folder` (OUT/<label>/<protocol>) holds the protocol's `result` file, made with these settings."""
     path = folder / SETTINGS_FILE
-    return (folder / result).is_file() and path.is_file() and json.loads(path.read_text()) == settings
+    return (folder / result).is_file() and path.is_file() and _read_record(path, folder.parent.parent) == settings
 
 
 def _mark_done(folder: Path, settings: dict) -> None:
@@ -125,7 +141,7 @@ def _first_per_setting(labels: Sequence[str], states: dict[str, dict]) -> set[st
 def checkpoint_state(checkpoint: str | Path, folder: Path, scenes: Sequence[Scene]) -> dict:
     """What the report reads of a checkpoint (CHECKPOINT_KEYS), kept in `folder` (OUT/<label>) beside a copy of
     its run's summary.json; read back from there when the checkpoint is gone."""
-    path = str(Path(checkpoint).resolve())
+    path = recorded_path(checkpoint, folder.parent)
     kept = folder / CHECKPOINT_FILE
     if Path(checkpoint).is_file():
         state = {k: v for k, v in load_training_checkpoint(checkpoint, scenes).state.items() if k in CHECKPOINT_KEYS}
@@ -136,7 +152,7 @@ def checkpoint_state(checkpoint: str | Path, folder: Path, scenes: Sequence[Scen
         if summary.is_file():
             write_text_atomically(folder / RUN_SUMMARY_FILE, summary.read_text())
         return state
-    if kept.is_file() and (saved := json.loads(kept.read_text()))["checkpoint"] == path:
+    if kept.is_file() and (saved := _read_record(kept, folder.parent))["checkpoint"] == path:
         LOG.info(f"report: {checkpoint} is gone; using what {kept} keeps of it")
         return saved["state"]
     raise ValueError(f"report: {checkpoint} does not exist, and {kept} keeps no earlier report's copy of it")
@@ -387,7 +403,7 @@ def report(
     for checkpoint, label in zip(checkpoints, labels):
         # the checkpoint's frame and update counters tell a retrained run from the one evaluated before
         source = {
-            "checkpoint": str(Path(checkpoint).resolve()),
+            "checkpoint": recorded_path(checkpoint, out),
             "trained_frames": int(states[label]["frames"]),
             "updates": int(states[label]["updates"]),
         }
