@@ -825,9 +825,10 @@ def build_parser() -> argparse.ArgumentParser:
         "that many steps from a training goal (or any new goal for 'random'), fine-tune a copy of the "
         "checkpoint on it for --frames frames with the in-process trainer, and log episode length "
         "against frames; each trial's log line says after how many frames its last 100 episodes came within "
-        "1.5x the shortest path. Writes curves.csv.gz and finetune.png (mean episode length against frames, one "
-        "standard deviation shaded, one panel per distance, like the thesis's Fig. 7.3). --from-scratch runs the "
-        "same trials from a fresh initialisation of the checkpoint's config: the baseline transfer must beat.",
+        "1.5x the shortest path. Writes curves.csv.gz and finetune.png (episode length over the shortest path "
+        "against frames, one standard deviation shaded, one panel per distance, like the thesis's Fig. 7.3). "
+        "--from-scratch runs the same trials from a fresh initialisation of the checkpoint's config: the "
+        "baseline transfer must beat.",
         func=cmd_eval_finetune,
     )
     tune.add_argument("--checkpoint", required=True, help="checkpoint.pt of a run")

@@ -16,7 +16,7 @@ import io
 import json
 import logging
 import warnings
-from collections.abc import Collection, Sequence
+from collections.abc import Callable, Collection, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -226,19 +226,21 @@ def read_curves(paths: Sequence[str | Path]) -> list[dict]:
     return rows
 
 
-def binned_mean_lengths(rows: list[dict], frames: int, bins: int = 20) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def binned_means(
+    rows: list[dict], frames: int, value: Callable[[dict], float], bins: int = 20
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Bin centres, and the mean and standard deviation over trials (of every source) of each trial's mean
-    episode length per bin of frames (bins without an episode in a trial are skipped for that trial)."""
+    `value` of its episodes per bin of frames (bins without an episode in a trial are skipped for that trial)."""
     edges = np.linspace(0, frames, bins + 1)
     trials = sorted({(r["source"], r["trial"]) for r in rows})
     per_trial = np.full((len(trials), bins), np.nan)
     for t_index, trial in enumerate(trials):
         mine = [r for r in rows if (r["source"], r["trial"]) == trial]
         positions = np.clip(np.digitize([r["frames"] for r in mine], edges) - 1, 0, bins - 1)
-        lengths = np.array([r["length"] for r in mine], dtype=float)
+        values = np.array([value(r) for r in mine], dtype=float)
         for b in range(bins):
             if (positions == b).any():
-                per_trial[t_index, b] = lengths[positions == b].mean()
+                per_trial[t_index, b] = values[positions == b].mean()
     # a bin that no trial reached (short fine-tuning, long episodes) is NaN on purpose: the plot leaves a gap
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
@@ -246,12 +248,14 @@ def binned_mean_lengths(rows: list[dict], frames: int, bins: int = 20) -> tuple[
 
 
 def plot_curves(rows: list[dict], out: str | Path, title: str = "Fine-tuning on new goals") -> Path:
-    """Mean episode length against frames per agent, one standard deviation shaded, one panel per distance
-    (the thesis's Fig. 7.3)."""
+    """Episode length over the new goal's shortest path against frames per agent, one standard deviation
+    shaded, one panel per distance (the thesis's Fig. 7.3, with lengths as ratios so that trials on goals at
+    different distances average, on a log scale beside the 1.5x that the tables count)."""
     import matplotlib
 
     matplotlib.use("Agg")
     from matplotlib import pyplot as plt
+    from matplotlib.ticker import FuncFormatter, MaxNLocator
 
     distances = [d for d in DISTANCES if any(r["distance"] == d for r in rows)]
     frames = max(r["frames"] for r in rows)
@@ -261,16 +265,21 @@ def plot_curves(rows: list[dict], out: str | Path, title: str = "Fine-tuning on 
             mine = [r for r in rows if r["agent"] == agent and r["distance"] == distance]
             if not mine:
                 continue
-            x, mean, std = binned_mean_lengths(mine, frames)
+            x, mean, std = binned_means(mine, frames, lambda r: r["length"] / max(r["shortest"], 1))
             axis.plot(x, mean, label=agent)
-            axis.fill_between(x, mean - std, mean + std, alpha=0.25)
+            axis.fill_between(x, np.maximum(mean - std, 1.0), mean + std, alpha=0.25)
+        axis.axhline(CONVERGED_RATIO, color="black", linestyle="--", linewidth=0.8, label=f"{CONVERGED_RATIO:g}x")
+        axis.set_yscale("log")
         axis.set_title(f"distance {distance}" if distance != "random" else "random goals")
         axis.set_xlabel("fine-tuning frames")
+        axis.xaxis.set_major_locator(MaxNLocator(nbins=4, steps=[1, 2, 2.5, 5, 10]))
+        axis.xaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v / 1000:,.0f}k" if v else "0"))
         axis.grid(alpha=0.3)
-    axes[0][0].set_ylabel("mean episode length")
-    axes[0][0].legend()
+    axes[0][0].set_ylabel("episode length / shortest path")
+    # beside the panels, where no curve runs under it
+    figure.legend(*axes[0][0].get_legend_handles_labels(), loc="center right")
     figure.suptitle(title)
-    figure.tight_layout()
+    figure.tight_layout(rect=(0, 0, 0.86, 1))
     out = Path(out)
     figure.savefig(out, dpi=120)
     plt.close(figure)

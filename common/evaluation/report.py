@@ -498,8 +498,8 @@ def report(
             "## Fine-tuning on new goals",
             "",
             f"Fine-tuned: {tuned_labels}. {trials} trials with fixed seeds (the same for every agent), "
-            f"{finetune_frames:,} frames each; mean episode length against frames, one standard deviation shaded."
-            + scratch,
+            f"{finetune_frames:,} frames each; episode length over the new goal's shortest path against frames, "
+            "one standard deviation shaded." + scratch,
             "",
             f"![fine-tuning]({plot.name})",
             "",
