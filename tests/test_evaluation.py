@@ -451,11 +451,13 @@ def test_the_report_counts_the_runs_that_reached_their_target_and_their_frames_p
 
 
 def test_a_finetuning_bin_that_no_trial_reached_is_a_gap_without_a_warning(recwarn):
-    from common.evaluation.finetune import binned_means
+    from common.evaluation.finetune import binned_mean_ratios
 
     # two trials whose episodes all end in the first half of 1,000 frames: the second half has no episode
-    rows = [{"source": "a", "trial": t, "frames": f, "length": 10.0 + t} for t in (0, 1) for f in (100, 300)]
-    centres, mean, spread = binned_means(rows, 1000, lambda r: r["length"], bins=4)
+    rows = [
+        {"source": "a", "trial": t, "frames": f, "length": 10.0 + t, "shortest": 1} for t in (0, 1) for f in (100, 300)
+    ]
+    centres, mean, spread = binned_mean_ratios(rows, 1000, bins=4)
     assert list(centres) == [125.0, 375.0, 625.0, 875.0]
     assert mean[:2].tolist() == [10.5, 10.5] and spread[:2].tolist() == [0.5, 0.5]
     assert np.isnan(mean[2:]).all() and np.isnan(spread[2:]).all()

@@ -16,7 +16,7 @@ import io
 import json
 import logging
 import warnings
-from collections.abc import Callable, Collection, Sequence
+from collections.abc import Collection, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -226,18 +226,17 @@ def read_curves(paths: Sequence[str | Path]) -> list[dict]:
     return rows
 
 
-def binned_means(
-    rows: list[dict], frames: int, value: Callable[[dict], float], bins: int = 20
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def binned_mean_ratios(rows: list[dict], frames: int, bins: int = 20) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Bin centres, and the mean and standard deviation over trials (of every source) of each trial's mean
-    `value` of its episodes per bin of frames (bins without an episode in a trial are skipped for that trial)."""
+    episode length over the shortest path per bin of frames (bins without an episode in a trial are skipped for
+    that trial)."""
     edges = np.linspace(0, frames, bins + 1)
     trials = sorted({(r["source"], r["trial"]) for r in rows})
     per_trial = np.full((len(trials), bins), np.nan)
     for t_index, trial in enumerate(trials):
         mine = [r for r in rows if (r["source"], r["trial"]) == trial]
         positions = np.clip(np.digitize([r["frames"] for r in mine], edges) - 1, 0, bins - 1)
-        values = np.array([value(r) for r in mine], dtype=float)
+        values = np.array([r["length"] / max(r["shortest"], 1) for r in mine], dtype=float)
         for b in range(bins):
             if (positions == b).any():
                 per_trial[t_index, b] = values[positions == b].mean()
@@ -265,7 +264,7 @@ def plot_curves(rows: list[dict], out: str | Path, title: str = "Fine-tuning on 
             mine = [r for r in rows if r["agent"] == agent and r["distance"] == distance]
             if not mine:
                 continue
-            x, mean, std = binned_means(mine, frames, lambda r: r["length"] / max(r["shortest"], 1))
+            x, mean, std = binned_mean_ratios(mine, frames)
             axis.plot(x, mean, label=agent)
             axis.fill_between(x, np.maximum(mean - std, 1.0), mean + std, alpha=0.25)
         axis.axhline(CONVERGED_RATIO, color="black", linestyle="--", linewidth=0.8, label=f"{CONVERGED_RATIO:g}x")
