@@ -231,15 +231,18 @@ def binned_mean_ratios(rows: list[dict], frames: int, bins: int = 20) -> tuple[n
     episode length over the shortest path per bin of frames (bins without an episode in a trial are skipped for
     that trial)."""
     edges = np.linspace(0, frames, bins + 1)
-    trials = sorted({(r["source"], r["trial"]) for r in rows})
-    per_trial = np.full((len(trials), bins), np.nan)
-    for t_index, trial in enumerate(trials):
-        mine = [r for r in rows if (r["source"], r["trial"]) == trial]
+    by_trial: dict[tuple, list[dict]] = {}
+    for r in rows:
+        by_trial.setdefault((r["source"], r["trial"]), []).append(r)
+    per_trial = np.full((len(by_trial), bins), np.nan)
+    for t_index, trial in enumerate(sorted(by_trial)):
+        mine = by_trial[trial]
         positions = np.clip(np.digitize([r["frames"] for r in mine], edges) - 1, 0, bins - 1)
-        values = np.array([r["length"] / max(r["shortest"], 1) for r in mine], dtype=float)
-        for b in range(bins):
-            if (positions == b).any():
-                per_trial[t_index, b] = values[positions == b].mean()
+        ratios = [r["length"] / max(r["shortest"], 1) for r in mine]
+        counts = np.bincount(positions, minlength=bins)
+        sums = np.bincount(positions, weights=ratios, minlength=bins)
+        reached = counts > 0
+        per_trial[t_index, reached] = sums[reached] / counts[reached]
     # a bin that no trial reached (short fine-tuning, long episodes) is NaN on purpose: the plot leaves a gap
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
