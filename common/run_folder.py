@@ -79,6 +79,31 @@ class RunFolder:
         """The run's recordings: dashboard.rrd, then one more per --resume."""
         return sorted(self.path.glob("dashboard*.rrd"), key=lambda p: (len(p.name), p.name))
 
+    def drop_metrics_after(self, frames: int) -> int:
+        """On --resume from a checkpoint at `frames`: metrics.jsonl loses the rows logged after that checkpoint
+        was saved (and a line a crash cut short), since the resumed run trains those frames again and would log
+        them twice; TensorBoard's SummaryWriter(purge_step=...) does the same. Returns how many rows went."""
+        if not self.metrics.is_file():
+            return 0
+        dropped = 0
+
+        def keep_rows_to_frames(partial: Path) -> None:
+            nonlocal dropped
+            with self.metrics.open("rb") as rows, partial.open("wb") as kept:
+                for line in rows:
+                    try:
+                        row = json.loads(line)
+                    except ValueError:
+                        dropped += 1
+                        continue
+                    if row.get("frames", 0) > frames:
+                        dropped += 1
+                    else:
+                        kept.write(line if line.endswith(b"\n") else line + b"\n")
+
+        atomic_write(self.metrics, keep_rows_to_frames)
+        return dropped
+
     def new_recording(self) -> Path:
         """The next recording file: dashboard.rrd, else the first free dashboard-<k>.rrd."""
         path, k = self.path / RECORDING, 1

@@ -687,7 +687,7 @@ class ParameterServer(TrainingState):
                 f"{cfg.lr:g}) listening on {', '.join(self.listen)}, version {self.version}, incarnation "
                 f"{self.incarnation}"
             )
-            start_frames, start = self.frames, time.perf_counter()
+            start_frames, start = self.start_clock()
             self.monitor(start)  # until stop: SIGTERM and Ctrl-C set it (run_learner), never raise here
             self.stop.set()
             for t in threads:

@@ -5,14 +5,16 @@ from __future__ import annotations
 
 import json
 import shutil
+import signal
 import subprocess
+import time
 
 import pytest
 import torch
 
 from common.addresses import free_endpoint
 from common.training.checkpoint import load_training_checkpoint
-from tests.service import usfnav, usfnav_at_once
+from tests.service import usfnav, usfnav_at_once, wait_for
 
 SMALL = ["--set", "history=1", "--set", "envs_per_worker=4", "--set", "dashboard=false"]
 
@@ -108,3 +110,51 @@ def test_a_run_keeps_its_latest_best_and_every_nth_checkpoint_and_names_what_it_
         expected=5,
     )  # fmt: skip
     assert reshaped.returncode == 2 and "changes the network's shape (history 1 -> 2)" in reshaped.stderr
+
+
+def logged_rows(run) -> list[dict]:
+    """metrics.jsonl's rows, without a last line still being written."""
+    rows = []
+    for line in (run / "metrics.jsonl").read_text().splitlines():
+        try:
+            rows.append(json.loads(line))
+        except ValueError:
+            pass
+    return rows
+
+
+def test_a_run_killed_past_its_checkpoint_resumes_with_its_curves_logged_once_and_its_whole_wall_time(
+    trained, tiny_dir, tmp_path, processes
+):
+    """SIGKILL after the run logged frames its checkpoint lacks: --resume drops those rows from metrics.jsonl (the
+    resumed run trains and logs those frames again), and summary.json's run_wall_seconds adds the time the
+    checkpoint had trained to the resumed segment's."""
+    run = tmp_path / "run"
+    shutil.copytree(trained, run)
+    first = torch.load(run / "checkpoint.pt", weights_only=True)
+    checkpointed = first["frames"]
+    assert first["wall_seconds"] >= json.loads((run / "summary.json").read_text())["wall_seconds"] > 0
+    options = ["--agent", "zhu", "--scenes", str(tiny_dir), "--out", str(run), "--resume", *SMALL]
+    killed = processes.start("killed", "train", *options, "--frames", "1000000", "--set", "checkpoint_seconds=3600")
+    wait_for(
+        lambda: any(r.get("frames", 0) > checkpointed + 400 for r in logged_rows(run)) or killed.poll() is not None,
+        10,
+        "rows past the checkpoint",
+    )
+    killed.send_signal(signal.SIGKILL)
+    killed.wait()
+    assert killed.returncode == -signal.SIGKILL, killed.log_path.read_text()
+    assert torch.load(run / "checkpoint.pt", weights_only=True)["frames"] == checkpointed
+
+    resumed_at = time.time()
+    again = usfnav("train", *options, "--frames", str(checkpointed + 1000), expected=20)
+    assert again.returncode == 0, again.stderr
+    assert "rows logged after this checkpoint" in again.stdout
+    rows = logged_rows(run)
+    assert not [r for r in rows if r["wall"] < resumed_at and r.get("frames", 0) > checkpointed]
+    assert max(r["frames"] for r in rows) > checkpointed  # the resumed run logged those frames once
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["resumed_at_frames"] == checkpointed
+    assert f"({summary['frames'] - checkpointed:,} since --resume at {checkpointed:,})" in again.stdout
+    assert summary["run_wall_seconds"] == pytest.approx(first["wall_seconds"] + summary["wall_seconds"])
+    assert torch.load(run / "checkpoint.pt", weights_only=True)["wall_seconds"] >= summary["run_wall_seconds"]

@@ -450,6 +450,29 @@ def test_the_report_counts_the_runs_that_reached_their_target_and_their_frames_p
     assert frames_to_learn_table({"a": run("zhu", 1, None)}) is None
 
 
+def test_the_training_table_gives_a_resumed_run_its_whole_wall_time_or_says_it_cannot():
+    from common.evaluation.report import training_table
+
+    task = {"episodes": 100, "mean_length_last_100": 12.0, "mean_shortest_last_100": 10.0}
+
+    def run(wall: float, **resume) -> dict:
+        return {"agent": "usf", "frames": 9_000_000, "frames_per_second": 4_000.0, "wall_seconds": wall,
+                "tasks": [task], **resume}  # fmt: skip
+
+    table = training_table(
+        {
+            "one-segment": run(600.0, resumed_at_frames=None, run_wall_seconds=600.0),
+            "resumed": run(1_440.0, resumed_at_frames=3_000_000, run_wall_seconds=2_280.0),
+            "resumed-from-an-old-checkpoint": run(1_440.0, resumed_at_frames=3_000_000, run_wall_seconds=None),
+            "summary-before-resumes-were-counted": run(600.0),
+        }
+    )
+    assert "| one-segment | usf | 9,000,000 | 10.0 min |" in table
+    assert "| resumed | usf | 9,000,000 | 38.0 min |" in table
+    assert "| resumed-from-an-old-checkpoint | usf | 9,000,000 | 24.0 min since --resume |" in table
+    assert "| summary-before-resumes-were-counted | usf | 9,000,000 | 10.0 min |" in table
+
+
 def test_a_finetuning_bin_that_no_trial_reached_is_a_gap_without_a_warning(recwarn):
     from common.evaluation.finetune import binned_mean_ratios
 

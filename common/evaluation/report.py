@@ -165,8 +165,17 @@ def run_summaries(out: Path, labels: Sequence[str]) -> dict[str, dict]:
     return {label: json.loads(path.read_text()) for label, path in paths.items() if path.is_file()}
 
 
+def run_wall_time(summary: dict) -> str:
+    """A run's wall time, every segment of it; a run resumed from a checkpoint that did not keep its wall time
+    has only its last segment's (and summaries from before run_wall_seconds existed, their one segment's)."""
+    if summary.get("run_wall_seconds") is not None:
+        return f"{summary['run_wall_seconds'] / 60:.1f} min"
+    resumed = " since --resume" if summary.get("resumed_at_frames") else ""
+    return f"{summary['wall_seconds'] / 60:.1f} min{resumed}"
+
+
 def training_table(runs: dict[str, dict]) -> str:
-    """How far each run trained."""
+    """How far each run trained (frames/s: its last segment's, after any --resume)."""
     lines = [
         "| run | agent | frames | wall time | frames/s | training goals: mean length (last 100 episodes) / shortest "
         "path |",
@@ -177,7 +186,7 @@ def training_table(runs: dict[str, dict]) -> str:
         length = np.mean([t["mean_length_last_100"] for t in tasks]) if tasks else float("nan")
         shortest = np.mean([t["mean_shortest_last_100"] for t in tasks]) if tasks else float("nan")
         lines.append(
-            f"| {label} | {summary['agent']} | {summary['frames']:,} | {summary['wall_seconds'] / 60:.1f} min | "
+            f"| {label} | {summary['agent']} | {summary['frames']:,} | {run_wall_time(summary)} | "
             f"{summary['frames_per_second']:,.0f} | {length:.0f} / {shortest:.1f} ({length / shortest:.1f}x) |"
         )
     return "\n".join(lines) + "\n"

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import copy
 import threading
-import time
 
 import torch
 
@@ -106,7 +105,7 @@ class HogwildTrainer(TrainingState):
         )
         self.warn_of_goals_without_envs()
         torch.set_num_threads(max(1, (torch.get_num_threads() or 1) // cfg.workers))
-        start_frames, start = self.frames, time.perf_counter()
+        start_frames, start = self.start_clock()
         monitor = threading.Thread(target=self.monitor, args=(start,), name="monitor", daemon=True)
         threads = [
             threading.Thread(target=self.run_worker, args=(i,), name=f"hogwild-{i}", daemon=True)

@@ -110,6 +110,10 @@ class TrainingState:
         self.stopped: str | None = None  # why the run ends: frames, minutes, target, a signal's name, error
         self.best_ratio: float | None = None  # the best checkpoint's worst-goal length ratio (lower is better)
         self.checkpoints_saved = 0
+        # the wall time of the run's segments before --resume, to the checkpoint resumed (None: a checkpoint
+        # saved before checkpoints kept it), and when this process's segment began (start_clock)
+        self.earlier_wall_seconds: float | None = 0.0
+        self.clock_started: float | None = None
         self.provenance = provenance(config.seed, config.precision, self.device, self.scenes)
         if resume:
             self.restore(self.folder.checkpoint)
@@ -233,6 +237,7 @@ class TrainingState:
             "tasks": [list(t) for t in self.tasks],
             "curriculum": [[scene, goal, radius] for (scene, goal), radius in self.curriculum_radii().items()],
             "best_ratio": self.best_ratio,
+            "wall_seconds": self.run_wall_seconds(),
             "provenance": {**self.provenance, "saved": utc_now()},
         }
 
@@ -265,7 +270,28 @@ class TrainingState:
         self.version_base = state.get("version", self.updates) - self.updates
         self.resumed_radii = {(scene, goal): radius for scene, goal, radius in state.get("curriculum", [])}
         self.best_ratio = state.get("best_ratio")
+        self.earlier_wall_seconds = state.get("wall_seconds")
         self.log.info(f"resumed from {saved.describe()}")
+        dropped = self.folder.drop_metrics_after(self.frames)
+        if dropped:
+            self.log.info(
+                f"{self.folder.metrics}: dropped the {dropped:,} rows logged after this checkpoint, whose training "
+                "is done again now"
+            )
+
+    def start_clock(self) -> tuple[int, float]:
+        """The frames and the time.perf_counter() this process's training begins at."""
+        self.clock_started = time.perf_counter()
+        return self.frames, self.clock_started
+
+    def run_wall_seconds(self, segment: float | None = None) -> float | None:
+        """The run's wall time, every segment: those before --resume, to the checkpoint resumed, and this
+        process's `segment` seconds (by default, so far); None when a checkpoint resumed did not keep its own."""
+        if self.earlier_wall_seconds is None:
+            return None
+        if segment is None:
+            segment = 0.0 if self.clock_started is None else time.perf_counter() - self.clock_started
+        return self.earlier_wall_seconds + segment
 
     def worst_ratio(self) -> float | None:
         """The worst task's mean episode length over its shortest path, once every task has as many episodes as
@@ -406,9 +432,11 @@ class TrainingState:
             self.telemetry.close()
 
     def write_summary(self, start_frames: int, wall: float, checkpoint: Path) -> dict:
-        """summary.json, after `wall` seconds of this process's run (a failed write is logged: the run's end
-        goes on)."""
+        """summary.json, after `wall` seconds of this process's run, which began at `start_frames` (a failed
+        write is logged: the run's end goes on). wall_seconds and frames_per_second are this process's;
+        run_wall_seconds adds the segments before a --resume."""
         summary = self.summary(wall, (self.frames - start_frames) / wall, checkpoint)
+        summary.update({"resumed_at_frames": start_frames or None, "run_wall_seconds": self.run_wall_seconds(wall)})
         try:
             write_json_atomically(self.folder.summary, summary)
         except OSError as exc:
@@ -497,8 +525,10 @@ def recent_frame_rate(samples: list[tuple[float, int]], now: float, frames: int)
 
 def summary_lines(summary: dict) -> list[str]:
     """What `usfnav train`, `learner` and `launch` print of a run's summary.json when it ends."""
+    resumed_at = summary.get("resumed_at_frames")
+    since = f" ({summary['frames'] - resumed_at:,} since --resume at {resumed_at:,})" if resumed_at else ""
     lines = [
-        f"done ({summary['stopped']}): {summary['frames']:,} frames in {summary['wall_seconds']:.0f} s "
+        f"done ({summary['stopped']}): {summary['frames']:,} frames{since} in {summary['wall_seconds']:.0f} s "
         f"({summary['frames_per_second']:,.0f} frames/s), {summary['updates']:,} updates; checkpoint "
         f"{summary['checkpoint']}"
     ]
