@@ -5,7 +5,7 @@
         [--scenes scenes/tiny] [--logs DIR]
 
 For each mode and each actor count it starts one real learner (`usfnav learner` on a free loopback port,
-the `tiny` scene preset, `dashboard = false`) and one or two helper processes that simulate the actors.
+the scenes of `--scenes`, `dashboard = false`) and one or two helper processes that simulate the actors.
 Each helper holds one Zenoh client session. For every simulated actor it does what a real actor does
 before acting: a `hello` query (with its envs and mode), the welcome, the weights, a liveliness token,
 stats once a second. It then builds one real update (a rollout of envs x t_max frames collected with the
@@ -71,6 +71,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
+DEFAULT_SCENES = ROOT / "scenes" / "tiny"
 sys.path.insert(0, str(ROOT))
 
 import numpy as np  # noqa: E402
@@ -836,9 +837,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--scenes",
         type=Path,
-        default=ROOT / "scenes" / "tiny",
-        help="scene folder of the learner; built with `usfnav scenes build --preset tiny` when it does not exist "
-        "(default: scenes/tiny in the repository)",
+        default=DEFAULT_SCENES,
+        help="scene folder of the learner (default: scenes/tiny in the repository, built with `usfnav scenes build "
+        "--preset tiny` when it does not exist; any other folder must exist)",
     )
     parser.add_argument(
         "--logs",
@@ -865,6 +866,9 @@ def main() -> int:
         parser.error("--helpers must be at least 1, --seconds positive and --warmup not negative")
     args.envs = args.envs or config.actor_envs
     if not args.scenes.exists():
+        if args.scenes.resolve() != DEFAULT_SCENES:  # a tiny preset under another name would mislabel every figure
+            build = f"usfnav scenes build --preset thesis --out {args.scenes}"
+            parser.error(f"--scenes: {args.scenes} does not exist ({build})")
         print(f"building the tiny scene preset in {args.scenes}", flush=True)
         built = usfnav("scenes", "build", "--preset", "tiny", "--out", str(args.scenes))
         if built.returncode != 0:

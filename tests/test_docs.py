@@ -11,6 +11,8 @@ import functools
 import io
 import re
 import shlex
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -326,6 +328,22 @@ def test_every_benchmark_command_line_uses_options_its_script_has():
     assert len(bench_commands(PAGES + SCRIPTS)) > 20
     wrong = wrong_bench_options(PAGES + SCRIPTS)
     assert not wrong, "\n".join(wrong)
+
+
+@pytest.mark.parametrize("script", ["learner_capacity.py", "gradient_sum.py"])
+def test_a_benchmark_given_a_scene_folder_that_does_not_exist_says_how_to_build_it_and_measures_nothing(
+    script: str, tmp_path: Path
+):
+    missing = tmp_path / "thesis"  # a documented figure's folder, not yet built on this machine
+    result = subprocess.run(
+        [sys.executable, str(ROOT / "bench" / script), "--scenes", str(missing)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert result.returncode == 2, result.stdout + result.stderr
+    assert "usfnav scenes build --preset thesis" in result.stderr and not result.stdout
+    assert not missing.exists()
 
 
 @pytest.mark.parametrize("page", PAGES, ids=_shown)
