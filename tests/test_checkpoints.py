@@ -13,6 +13,7 @@ import pytest
 import torch
 
 from common.addresses import free_endpoint
+from common.dashboard.plot import metrics_rows
 from common.training.checkpoint import load_training_checkpoint
 from tests.service import usfnav, usfnav_at_once, wait_for
 
@@ -112,17 +113,6 @@ def test_a_run_keeps_its_latest_best_and_every_nth_checkpoint_and_names_what_it_
     assert reshaped.returncode == 2 and "changes the network's shape (history 1 -> 2)" in reshaped.stderr
 
 
-def logged_rows(run) -> list[dict]:
-    """metrics.jsonl's rows, without a last line still being written."""
-    rows = []
-    for line in (run / "metrics.jsonl").read_text().splitlines():
-        try:
-            rows.append(json.loads(line))
-        except ValueError:
-            pass
-    return rows
-
-
 def test_a_run_killed_past_its_checkpoint_resumes_with_its_curves_logged_once_and_its_whole_wall_time(
     trained, tiny_dir, tmp_path, processes
 ):
@@ -137,7 +127,7 @@ def test_a_run_killed_past_its_checkpoint_resumes_with_its_curves_logged_once_an
     options = ["--agent", "zhu", "--scenes", str(tiny_dir), "--out", str(run), "--resume", *SMALL]
     killed = processes.start("killed", "train", *options, "--frames", "1000000", "--set", "checkpoint_seconds=3600")
     wait_for(
-        lambda: any(r.get("frames", 0) > checkpointed + 400 for r in logged_rows(run)) or killed.poll() is not None,
+        lambda: any(r.get("frames", 0) > checkpointed + 400 for r in metrics_rows(run)) or killed.poll() is not None,
         10,
         "rows past the checkpoint",
     )
@@ -150,7 +140,7 @@ def test_a_run_killed_past_its_checkpoint_resumes_with_its_curves_logged_once_an
     again = usfnav("train", *options, "--frames", str(checkpointed + 1000), expected=20)
     assert again.returncode == 0, again.stderr
     assert "rows logged after this checkpoint" in again.stdout
-    rows = logged_rows(run)
+    rows = metrics_rows(run)
     assert not [r for r in rows if r["wall"] < resumed_at and r.get("frames", 0) > checkpointed]
     assert max(r["frames"] for r in rows) > checkpointed  # the resumed run logged those frames once
     summary = json.loads((run / "summary.json").read_text())
