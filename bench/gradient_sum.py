@@ -9,8 +9,8 @@ check and the clipping) and adds the buffer to the step's sum. This times that c
 of the agent's network for these scenes (random values, encoded in bfloat16 and decoded as the learner
 decodes it), and beside it, in the same rounds, two alternatives that skip the widening copy:
 
-- `norms in float32 of the bfloat16 views, mixed add`: `vector_norm(view, dtype=float32)`, then the float32
-  sum's `add_` of the bfloat16 blob;
+- `norms in float32 of the bfloat16 views, mixed add`: `vector_norm(view, dtype=float32)`, then each
+  tensor's bfloat16 view added to its part of the float32 sum (`add_` across dtypes);
 - `norms in bfloat16, widen, add`: the norms of the bfloat16 views (rounded to bfloat16, so the clip scale
   is off by up to 0.4%), then the same widening copy and add as the learner.
 
@@ -54,11 +54,9 @@ def wire_gradient(net: torch.nn.Module) -> dict[str, torch.Tensor]:
 def alternatives(net: torch.nn.Module, grads: dict[str, torch.Tensor]) -> dict[str, Callable[[], None]]:
     parameters = dict(net.named_parameters())
     learner_sum = GradientSum(parameters, max_norm=40.0)
-    total = learner_sum.sum.numel()
-    first = next(iter(grads.values()))
-    blob = torch.empty(0, dtype=first.dtype).set_(first.untyped_storage(), first.storage_offset(), (total,))
-    flat_sum, widened = torch.zeros(total), torch.empty(total)
-    widened_views = torch.split(widened, [p.numel() for p in parameters.values()])
+    sizes = [p.numel() for p in parameters.values()]
+    flat_sum, widened = torch.zeros(sum(sizes)), torch.empty(sum(sizes))
+    sum_views, widened_views = torch.split(flat_sum, sizes), torch.split(widened, sizes)
 
     def learner() -> None:
         learner_sum.add(grads, 1280, None, {"loss": 1.0})
@@ -67,7 +65,8 @@ def alternatives(net: torch.nn.Module, grads: dict[str, torch.Tensor]) -> dict[s
         norms = torch.stack([torch.linalg.vector_norm(g, dtype=torch.float32) for g in grads.values()])
         if not torch.isfinite(norms).all():
             raise ValueError("not finite")
-        flat_sum.add_(blob)
+        for view, g in zip(sum_views, grads.values()):
+            view.add_(g.reshape(-1))
 
     def norms_bf16_widen_add() -> None:
         norms = torch.stack([torch.linalg.vector_norm(g) for g in grads.values()])
