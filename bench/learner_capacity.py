@@ -11,8 +11,10 @@ before acting: a `hello` query (with its envs and mode), the welcome, the weight
 stats once a second. It then builds one real update (a rollout of envs x t_max frames collected with the
 learner's weights in the vector env, and in gradient mode the gradient of that rollout) and replays it at
 full rate on that actor's key, re-encoded with the newest weights version and the learner's incarnation so
-that nothing is dropped as stale. Like a real actor it keeps at most `max_updates_in_flight` updates
-unconsumed, counts credit back from the weights' `consumed` map and never waits more than 2 s for it.
+that nothing is dropped as stale. On one host its messages go from Zenoh's shared memory, written once per
+weights version, so that a send costs the helper a reference rather than a 12.6 MB copy. Like a real actor
+it keeps at most `max_updates_in_flight` updates unconsumed, counts credit back from the weights' `consumed`
+map and never waits more than 2 s for it.
 `--no-credit` ignores credit, to show how the learner degrades when it is flooded: what it drops is
 counted, and its memory stays bounded by its queue limits.
 
@@ -27,8 +29,10 @@ It prints one markdown row per (mode, actors), measured over `--seconds` after `
 - learner RSS: its resident memory before the load, and its peak (VmHWM) with, in brackets, the largest
   part of it that was shared memory (RssShmem: Zenoh's pools, the learner's own and those of same-host
   senders it maps, which remote actors would not add);
-- learner CPU: the cores' worth of CPU time the learner used in the window (2.00: two cores busy);
-- credit waits: times a synthetic actor waited the full 2 s for credit and pushed anyway.
+- learner CPU: the cores' worth of CPU time the learner used in the window (2.00: two cores busy); helpers'
+  CPU: the same for the synthetic actors' processes, which on one machine take it from the learner;
+- credit waits: times a synthetic actor waited the full 2 s for credit and pushed anyway, in the window
+  (those since the load began, start-up included, are in the notes below the table).
 Below the table: drop and rejection reasons, the credit that never came back once the learner's queue had
 drained (it should be none), the machine's load average at each point's end, and the size of one update.
 
@@ -133,7 +137,7 @@ class SimulatedActor:
     consumed: int = 0  # of those, how many the learner took off its queue (from the weights' `consumed`)
     waiting_since: float = 0.0
     credit_waits: int = 0
-    payload: bytes = b""
+    payload: zenoh.ZBytes | bytes = b""
     payload_version: int = -1  # the weights version `payload` was encoded with
     frames_at_last_stats: int = 0
 
@@ -163,10 +167,12 @@ def fetch_weights(session: zenoh.Session, keys: Keys) -> bytes:
 
 def build_update(
     welcome: Welcome, weights_payload: bytes, keys: Keys, mode: str, envs: int
-) -> tuple[Callable[[str, str, int], bytes], int]:
+) -> tuple[Callable[[str, str, str, int], bytes], bytes, int]:
     """One real update, as a real actor with `envs` envs makes it: a rollout of t_max steps collected with
-    the learner's weights (and in gradient mode its gradient). Returns an encoder of that update for
-    (actor, incarnation, version), and its frames."""
+    the learner's weights (and in gradient mode its gradient). Returns an encoder for (actor, token,
+    incarnation, version), the bytes that follow what it encodes, and the update's frames. A gradient's
+    tensors are the same whoever sends it, so its encoder makes only the frame's header, and the tensors
+    follow it; a rollout's encoder makes the whole message."""
     config = welcome.config
     scenes = [load_scene(s.path) for s in welcome.scenes]  # the learner's own files: same host
     device = torch.device("cpu")  # a load generator: leave any accelerator to the learner
@@ -186,22 +192,59 @@ def build_update(
     rollout = collector.collect(weights.version)
     if mode == GRADIENTS:
         update = compute_update(net, rollout, collector.table, config, weights.beta)
-        # in the wire's format once: a send then costs one copy, and the load generator stays cheap beside the learner
         wire = WIRE_DTYPES[config.wire_precision]
         grads = {name: g.to(wire) for (name, _), g in zip(net.named_parameters(), update.grads) if g is not None}
+        # a framed message's header names its tensors, never their sizes: with no values it is the whole header
+        no_values = {name: g.new_empty(0) for name, g in grads.items()}
 
         def encode(actor: str, token: str, incarnation: str, version: int) -> bytes:
-            gradient = Gradient(actor, incarnation, version, update.frames, update.kl, update.losses, grads, token)
+            gradient = Gradient(actor, incarnation, version, update.frames, update.kl, update.losses, no_values, token)
             return encode_gradient(keys.run, gradient, config.wire_precision)
 
-        return encode, update.frames
+        whole = encode_gradient(
+            keys.run,
+            Gradient("a", "i", 0, update.frames, update.kl, update.losses, grads, "t"),
+            config.wire_precision,
+        )
+        header = encode("a", "t", "i", 0)
+        if not whole.startswith(header):
+            raise RuntimeError("a gradient's frame header is not what the wire format sends before its tensors")
+        return encode, whole[len(header) :], update.frames
 
     def encode(actor: str, token: str, incarnation: str, version: int) -> bytes:
         return encode_rollout(
             keys.run, RolloutMessage(actor, incarnation, dataclasses.replace(rollout, version=version), token)
         )
 
-    return encode, rollout.frames
+    return encode, b"", rollout.frames
+
+
+class Payloads:
+    """Each simulated actor's message for one weights version. Where the helper's session uses shared memory
+    (the default on one host) it is written once into a shared-memory buffer of Zenoh's, and every send of it
+    passes only a reference: the learner receives what a same-host sender's session would hand it anyway,
+    while the load generator stops copying 12.6 MB per send on the cores it shares with the learner. Elsewhere
+    (a session with shared memory off, as across bench/multi_host.py's links, or a /dev/shm too small for the
+    pool, as a container's 64 MB default) it is plain bytes. zenoh-python calls this API unstable."""
+
+    def __init__(self, shared_memory: bool, message_bytes: int, actors: int):
+        self.provider = None
+        # a buffer for each actor's current message and one it may still be replacing, and a few spare
+        pool = (2 * actors + 4) * message_bytes
+        if shared_memory and (not Path("/dev/shm").is_dir() or shutil.disk_usage("/dev/shm").free < pool):
+            # tmpfs takes a pool larger than its free space, then a write past it kills the process with SIGBUS
+            print(f"/dev/shm has less than {pool:,} bytes free: sending plain bytes", file=sys.stderr)
+        elif shared_memory:
+            self.provider = zenoh.shm.ShmProvider.default_backend(pool)
+            self.policy = zenoh.shm.BlockOn(zenoh.shm.GarbageCollect())  # the learner frees each once it copied it
+
+    def make(self, header: bytes, tail: bytes) -> zenoh.ZBytes | bytes:
+        if self.provider is None:
+            return header + tail
+        buffer = self.provider.alloc(len(header) + len(tail), self.policy)
+        buffer[0 : len(header)] = header
+        buffer[len(header) : len(header) + len(tail)] = tail
+        return zenoh.ZBytes(buffer)
 
 
 def weights_header(payload: bytes, keys: Keys) -> tuple[str, int, float, dict]:
@@ -242,7 +285,7 @@ def helper_main(job: dict) -> None:
             for name in job["names"]
         }
         first = welcomes[job["names"][0]]
-        encode, frames_per_update = build_update(first, fetch_weights(session, keys), keys, mode, envs)
+        encode, tail, frames_per_update = build_update(first, fetch_weights(session, keys), keys, mode, envs)
         incarnation, max_in_flight = first.incarnation, first.config.updates_in_flight(mode)
         version = first.version
         update_key = keys.gradients if mode == GRADIENTS else keys.rollouts
@@ -256,7 +299,8 @@ def helper_main(job: dict) -> None:
             for name in job["names"]
         ]
         tokens = [session.liveliness().declare_token(keys.actor_alive(a.name)) for a in actors]  # noqa: F841
-        sample_payload = encode(actors[0].name, actors[0].token, incarnation, version)
+        sample_payload = encode(actors[0].name, actors[0].token, incarnation, version) + tail
+        payloads = Payloads(job.get("zenoh_config") is None, len(sample_payload) + 64, len(actors))
         reply(ready=True, frames_per_update=frames_per_update, bytes_per_update=len(sample_payload))
 
         go, stop = threading.Event(), threading.Event()
@@ -269,7 +313,8 @@ def helper_main(job: dict) -> None:
                 if command == "go":
                     go.set()
                 elif command == "mark":
-                    marks.append((time.time(), totals["sent"]))
+                    waits = sum(a.credit_waits for a in actors)
+                    marks.append((time.time(), totals["sent"], time.process_time(), waits))
                 elif command == "stop":
                     break
             stop.set()  # "stop", or the parent went away (end of stdin)
@@ -308,7 +353,8 @@ def helper_main(job: dict) -> None:
                     a.credit_waits += 1
                 a.waiting_since = 0.0
                 if a.payload_version != version:  # a real actor computes each update from its newest weights
-                    a.payload, a.payload_version = encode(a.name, a.token, incarnation, version), version
+                    a.payload = payloads.make(encode(a.name, a.token, incarnation, version), tail)
+                    a.payload_version = version
                 a.publisher.put(a.payload)
                 a.pushed += 1
                 totals["sent"] += 1
@@ -568,11 +614,13 @@ def measure(mode: str, actors: int, args: argparse.Namespace, folder: Path) -> d
             "latency_p99": percentile(latencies, 99),
             "idle_rss": idle_rss,
             "peak_rss": peak_rss,
-            "credit_waits": sum(d["credit_waits"] for d in done),
+            "credit_waits": sum(d["marks"][1][3] - d["marks"][0][3] for d in done if len(d["marks"]) == 2),
+            "credit_waits_total": sum(d["credit_waits"] for d in done),
             "unreturned": sum(d["unreturned"] for d in done),
             "pushed": sum(d["pushed"] for d in done),
             "dropped_total": sum(after.dropped.values()),
             "learner_cores": (cpu1 - cpu0) / seconds,
+            "helper_cores": sum(d["marks"][1][2] - d["marks"][0][2] for d in done if len(d["marks"]) == 2) / seconds,
             "load_average": os.getloadavg()[0],
             "shm_rss": max((m[3] for m in memory), default=0),
             "memory": memory,
@@ -659,7 +707,8 @@ def measure_train(args: argparse.Namespace, folder: Path) -> dict:
 # --- the report -------------------------------------------------------------------------------------------
 HEADER = (
     "| mode | actors | sent/s | applied/s | learner steps/s | frames/s | queue max | dropped | rejected "
-    "| lag mean / max | weights p50 / p99 ms | learner RSS MiB: idle / peak (shm) | learner CPU | credit waits |"
+    "| lag mean / max | weights p50 / p99 ms | learner RSS MiB: idle / peak (shm) | learner CPU | helpers' CPU "
+    "| credit waits |"
 )
 
 
@@ -677,7 +726,7 @@ def row(r: dict) -> str:
         f"| {r['steps_per_second']:,.1f} | {r['frames_per_second']:,.0f} | {r['queue_max']} / {r['queue_size']} "
         f"| {sum(r['dropped'].values()):,} | {sum(r['rejected'].values()):,} | {lag_cell(r['lag'])} | {latency} "
         f"| {r['idle_rss']:,.0f} / {r['peak_rss']:,.0f} ({r['shm_rss']:,.0f}) | {r['learner_cores']:.2f} "
-        f"| {r['credit_waits']:,} |"
+        f"| {r['helper_cores']:.2f} | {r['credit_waits']:,} |"
     )
 
 
@@ -729,6 +778,13 @@ def print_report(results: list[dict], real: dict[str, float], train: float | Non
         what = f"{r['mode']}, {r['actors']} actors" + ("" if r["credit"] else ", no credit")
         if r["dropped"]:
             notes.append(f"- {what}: dropped " + ", ".join(f"{n:,} {k}" for k, n in sorted(r["dropped"].items())))
+        if r["dropped_total"] != sum(r["dropped"].values()):
+            notes.append(f"- {what}: the learner dropped {r['dropped_total']:,} since the load began, start-up counted")
+        if r["credit_waits_total"] != r["credit_waits"]:
+            notes.append(
+                f"- {what}: {r['credit_waits_total']:,} credit waits since the load began, "
+                f"{r['credit_waits']:,} of them in the window"
+            )
         if r["unreturned"]:
             notes.append(
                 f"- {what}: of {r['pushed']:,} updates pushed, {r['unreturned']:,} never had their credit returned "

@@ -146,7 +146,7 @@ def test_a_gradient_with_nan_or_infinity_is_refused_and_the_sum_is_unchanged_bit
     gradient_sum = GradientSum(dict(net.named_parameters()), max_norm=40.0)
     ones = {n: torch.full_like(p, 0.5) for n, p in net.named_parameters()}
     gradient_sum.add(ones, 80, None, {"loss": 1.0})
-    before = gradient_sum.sum.clone()
+    before = [g.clone() for g in gradient_sum.update().grads]
     name = next(iter(ones))
     for bad in (float("nan"), float("inf"), 1e38):  # 1e38: finite, but its norm overflows float32
         values = {**ones, name: torch.full_like(ones[name], bad)}
@@ -154,10 +154,45 @@ def test_a_gradient_with_nan_or_infinity_is_refused_and_the_sum_is_unchanged_bit
         decoded = decode_gradient(encoded, RUN, spec)
         with pytest.raises(ProtocolError, match="NaN or infinity"):
             gradient_sum.add(decoded.grads, 80, None, {"loss": 1.0})
-        assert torch.equal(gradient_sum.sum, before) and gradient_sum.count == 1
+        assert gradient_sum.count == 1
     with pytest.raises(ProtocolError, match="loss is nan"):
         gradient_sum.add(ones, 80, None, {"loss": float("nan")})
-    assert torch.equal(gradient_sum.sum, before)
+    after = gradient_sum.update()
+    assert gradient_sum.count == 1 and after.frames == 80
+    assert all(torch.equal(a, b) for a, b in zip(after.grads, before, strict=True))
+
+
+def test_the_sum_is_each_widened_gradient_clipped_with_its_float32_norms_and_added_bit_for_bit(monkeypatch):
+    """The learner takes the norms of the bfloat16 values and sums block by block; the step must be what
+    widening each gradient, clipping each tensor with its float32 norm and adding it to the whole buffer
+    gives, to the last bit, whichever tensors are clipped or just below the clip."""
+    monkeypatch.setattr("learner.gradient_sum.BLOCK", 7)  # blocks that split tensors, and one left short
+    net = small_net()
+    spec = ModelSpec(net)
+    max_norm = 1.0
+    gradient_sum = GradientSum(dict(net.named_parameters()), max_norm=max_norm)
+    expected = {n: torch.zeros_like(p) for n, p in net.named_parameters()}
+    clipped = near = 0
+    for i in range(6):
+        grads = {}
+        for n, p in net.named_parameters():
+            g = torch.randn_like(p)
+            # norms at 0.5x to 1.5x the clip, some within bfloat16's rounding of it
+            grads[n] = g / g.norm() * max_norm * (0.5 + torch.rand(()).item()) if i % 2 else g / g.norm() * 0.999
+        encoded = encode_gradient(RUN, Gradient(**gradient_message(net, grads=grads)), "bf16")
+        decoded = decode_gradient(encoded, RUN, spec)
+        gradient_sum.add(decoded.grads, 80, None, {"loss": 1.0})
+        for n, g in decoded.grads.items():
+            widened = g.float()
+            norm = torch.linalg.vector_norm(widened)
+            scale = (max_norm / norm).clamp(max=1.0).item()
+            clipped += scale < 1.0
+            near += 0.99 < norm.item() < 1.01
+            expected[n].add_(widened, alpha=scale)
+    assert clipped and near
+    summed = gradient_sum.update()
+    assert all(torch.equal(s, expected[n]) for s, n in zip(summed.grads, expected, strict=True))
+    assert torch.equal(gradient_sum.update().grads[0], summed.grads[0])  # the same step read twice
 
 
 def test_the_sum_of_gradients_is_each_clipped_per_tensor_then_added():
@@ -177,7 +212,7 @@ def test_the_sum_of_gradients_is_each_clipped_per_tensor_then_added():
         expected = clipped + partial[name] * min(1.0, 1.0 / partial[name].norm().item()) if name in partial else clipped
         assert torch.allclose(summed, expected, rtol=1e-6, atol=1e-7), name
     gradient_sum.clear()
-    assert gradient_sum.count == 0 and not gradient_sum.sum.any()
+    assert gradient_sum.count == 0 and gradient_sum.update().frames == 0
     assert all(g is None for g in gradient_sum.update().grads)
 
 
