@@ -323,6 +323,18 @@ def start_time(pid: int) -> str | None:
         return None
 
 
+def described(pids: list[int]) -> str:
+    """Each PID with its command line, as a failed check shows it."""
+    lines = []
+    for pid in pids:
+        try:
+            argv = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+        except FileNotFoundError:
+            argv = [b"(gone)"]
+        lines.append(f"{pid} ({b' '.join(argv).decode(errors='replace').strip()[:200]})")
+    return ", ".join(lines)
+
+
 def running(pid: int, started: str) -> bool:
     """The process (pid, start time) exists and is not a zombie."""
     try:
@@ -332,8 +344,11 @@ def running(pid: int, started: str) -> bool:
     return fields[19] == started and fields[0] != "Z"
 
 
-def session_members(sessions: set[int]) -> set[tuple[int, str]]:
-    """Every live process whose session is one of `sessions` (each started process leads its own)."""
+def session_members(sessions: dict[int, str | None]) -> set[tuple[int, str]]:
+    """Every live process whose session is one of `sessions` (each started process leads its own: its PID,
+    with the leader's start time). Linux gives a session's number to no new process while the session has a
+    member, so where that PID now names a newer process, the session is empty and its number is another's."""
+    sessions = {sid: started for sid, started in sessions.items() if start_time(sid) in (None, started)}
     found = set()
     for entry in Path("/proc").iterdir():
         if entry.name.isdigit():
@@ -353,7 +368,7 @@ class Tracked(Processes):
     def __init__(self, folder: Path):
         super().__init__(folder)
         self.seen: set[tuple[int, str]] = set()
-        self.sessions: set[int] = set()
+        self.sessions: dict[int, str | None] = {}  # leader PID: its start time
         self.stop = threading.Event()
         self.thread = threading.Thread(target=self._children, name="soak-children", daemon=True)
         self.thread.start()
@@ -362,7 +377,7 @@ class Tracked(Processes):
         started = start_time(process.pid)
         if started is not None:
             self.seen.add((process.pid, started))
-        self.sessions.add(process.pid)
+        self.sessions[process.pid] = started
 
     def start(self, name: str, *args: str, prefix: tuple[str, ...] = ()):
         process = super().start(name, *args, prefix=prefix)
@@ -654,7 +669,7 @@ class Soak:
         finally:
             self.close()
             left = self.processes.left_behind()
-            report.check("no process left behind", not left, f"still running: {left}" if left else "")
+            report.check("no process left behind", not left, f"still running: {described(left)}" if left else "")
             report.figure("processes left behind", str(len(left)), len(left))
             report.figure("wall time", f"{time.monotonic() - self.begun:.0f} s")
         return report
@@ -689,7 +704,8 @@ class Soak:
                 self.learner_kill(run)
             run.finish(report, "loopback")
             early = self.processes.left_behind()
-            report.check("loopback: no process outlives the run", not early, f"still running: {early}" if early else "")
+            detail = f"still running: {described(early)}" if early else ""
+            report.check("loopback: no process outlives the run", not early, detail)
 
     def actor_kills(self, run: Run, kills: int) -> None:
         report, watch = self.report, run.watch
