@@ -300,6 +300,7 @@ def helper_main(job: dict) -> None:
         ]
         tokens = [session.liveliness().declare_token(keys.actor_alive(a.name)) for a in actors]  # noqa: F841
         sample_payload = encode(actors[0].name, actors[0].token, incarnation, version) + tail
+        # a later header may be a few bytes longer (a version of more digits, a longer name): room for it
         payloads = Payloads(job.get("zenoh_config") is None, len(sample_payload) + 64, len(actors))
         reply(ready=True, frames_per_update=frames_per_update, bytes_per_update=len(sample_payload))
 
