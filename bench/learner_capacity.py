@@ -299,10 +299,10 @@ def helper_main(job: dict) -> None:
             for name in job["names"]
         ]
         tokens = [session.liveliness().declare_token(keys.actor_alive(a.name)) for a in actors]  # noqa: F841
-        sample_payload = encode(actors[0].name, actors[0].token, incarnation, version) + tail
+        message_bytes = len(encode(actors[0].name, actors[0].token, incarnation, version)) + len(tail)
         # a later header may be a few bytes longer (a version of more digits, a longer name): room for it
-        payloads = Payloads(job.get("zenoh_config") is None, len(sample_payload) + 64, len(actors))
-        reply(ready=True, frames_per_update=frames_per_update, bytes_per_update=len(sample_payload))
+        payloads = Payloads(job.get("zenoh_config") is None, message_bytes + 64, len(actors))
+        reply(ready=True, frames_per_update=frames_per_update, bytes_per_update=message_bytes)
 
         go, stop = threading.Event(), threading.Event()
         marks: list[tuple[float, int]] = []
