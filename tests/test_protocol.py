@@ -190,9 +190,10 @@ def test_the_sum_is_each_widened_gradient_clipped_with_its_float32_norms_and_add
             near += 0.99 < norm.item() < 1.01
             expected[n].add_(widened, alpha=scale)
     assert clipped and near
-    summed = gradient_sum.update()
-    assert all(torch.equal(s, expected[n]) for s, n in zip(summed.grads, expected, strict=True))
-    assert torch.equal(gradient_sum.update().grads[0], summed.grads[0])  # the same step read twice
+    summed = [g.clone() for g in gradient_sum.update().grads]  # the update's views are of one buffer, reused
+    assert all(torch.equal(s, expected[n]) for s, n in zip(summed, expected, strict=True))
+    again = gradient_sum.update().grads  # the same step read twice
+    assert all(torch.equal(a, s) for a, s in zip(again, summed, strict=True))
 
 
 def test_the_sum_of_gradients_is_each_clipped_per_tensor_then_added():
